@@ -1,0 +1,56 @@
+"""The ``bundlewarp`` command.
+
+    bundlewarp run quadrotor --method none --method cbf --method mcbf --trials 100 --seed 0
+    bundlewarp list
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .experiments.methods import METHODS
+from .experiments.runner import SCALES, RunConfig, run
+from .scenes import REGISTRY
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="bundlewarp", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="collect data, train the Neural ODE, run trials per method, report metrics")
+    r.add_argument("scene", help=f"one of {sorted(REGISTRY)}")
+    r.add_argument("--method", action="append", default=None,
+                   help=f"repeatable or comma-separated; one of {sorted(METHODS)} (default: none,cbf,mcbf)")
+    r.add_argument("--trials", type=int, default=100, help="trials (worlds, run in one batch)")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--scale", default="paper", choices=sorted(SCALES), help="data/training size (protocol unchanged)")
+    r.add_argument("--device", default="cpu", help="cpu or cuda")
+    r.add_argument("--fault", action="append", default=[], help="e.g. gaussian:0.01, bias:0.02, drift:0.005, delay:0.05, failure:1.0")
+    r.add_argument("--horizon", type=int, default=None, help="steps per trial (default: the protocol's)")
+    r.add_argument("--out", default="runs", help="folder for run results")
+    sub.add_parser("list", help="list scenes and methods")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.command == "list":
+        print("scenes: " + ", ".join(sorted(REGISTRY)))
+        for m in METHODS.values():
+            print(f"method {m.name:9s} {m.description}")
+        return 0
+    methods = tuple(x for item in (args.method or ["none,cbf,mcbf"]) for x in item.split(",") if x)
+    cfg = RunConfig(scene=args.scene, methods=methods, trials=args.trials, seed=args.seed, scale=args.scale,
+                    device=args.device, faults=tuple(args.fault), horizon=args.horizon)
+    try:
+        if args.scene not in REGISTRY:
+            raise ValueError(f"scene: unknown scene {args.scene!r}; accepted: {sorted(REGISTRY)}")
+        run(cfg, root=args.out)
+    except ValueError as err:
+        print(f"bundlewarp: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

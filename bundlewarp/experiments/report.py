@@ -1,0 +1,238 @@
+"""Results on disk and on screen: the metrics table, atomic JSON/CSV writers, trajectory plots.
+
+Every writer creates a temporary file in the target's directory and moves it into place with
+``os.replace``, so a reader never sees a half-written file and an interrupted run leaves none.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import tempfile
+from collections.abc import Callable, Mapping
+
+import torch
+
+from ..metrics import METRICS, PERCENT, UNITS
+
+__all__ = ["format_table", "write_json_atomic", "write_csv_atomic", "write_trials_csv_atomic",
+           "write_torch_atomic", "write_npz_atomic", "plot_trajectories"]
+
+Summary = Mapping[str, Mapping[str, float]]  # metric -> {"mean", "std", "n"}, as metrics.summarize
+
+
+def _fmt(value: float, decimals: int) -> str:
+    if math.isnan(value):
+        return "nan"
+    if value != 0 and abs(value) < 10.0 ** -decimals:
+        return f"{value:.1e}"
+    return f"{value:.{decimals}f}"
+
+
+def format_table(rows: Mapping[str, Summary]) -> str:
+    """A fixed-width text table: one row per method, ``mean±std`` per metric of :data:`METRICS`.
+
+    ``rows``: ``{method: metrics.summarize(...)}``. Column ``n`` is the number of trials (SR's n);
+    a metric summarised over a different count (GRS: only the trials that reached the goal)
+    shows it as ``[n]``. A metric missing from a summary shows ``-``.
+    """
+    if not isinstance(rows, Mapping) or not rows:
+        raise ValueError("rows: expected a non-empty dict method -> summary")
+    header = ["method", "n"] + [f"{k} ({UNITS[k]})" if UNITS[k] else k for k in METRICS]
+    body = []
+    for method, summary in rows.items():
+        if not isinstance(summary, Mapping):
+            raise ValueError(f"rows[{method!r}]: expected a summary dict metric -> {{mean, std, n}}")
+        trials = summary["SR"]["n"] if "SR" in summary else max((s["n"] for s in summary.values()), default=0)
+        cells = [str(method), str(trials)]
+        for k in METRICS:
+            if k not in summary:
+                cells.append("-")
+                continue
+            s = summary[k]
+            decimals = 1 if k in PERCENT or k == "GRS" else 3
+            cell = f"{_fmt(s['mean'], decimals)}±{_fmt(s['std'], decimals)}"
+            cells.append(cell if s["n"] == trials else f"{cell} [{s['n']}]")
+        body.append(cells)
+    widths = [max(len(r[i]) for r in [header] + body) for i in range(len(header))]
+
+    def line(cells):
+        return "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+
+    rule = "-" * len(line(header))
+    return "\n".join([line(header), rule] + [line(r) for r in body])
+
+
+def _write_atomic(path: str | os.PathLike, write: Callable[[io.IOBase], None], binary: bool = False) -> None:
+    """Call ``write(file)`` on a temporary file beside ``path``, then move it onto ``path``."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(path)}.", suffix=".tmp")
+    text_options = {} if binary else {"newline": "", "encoding": "utf-8"}
+    try:
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; results are meant to be shared
+        with os.fdopen(fd, "wb" if binary else "w", **text_options) as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def _plain(obj):
+    """JSON-ready copy: tensors and numpy values to lists/numbers, non-finite floats to None."""
+    if isinstance(obj, Mapping):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, torch.Tensor):
+        return _plain(obj.detach().cpu().tolist())
+    if hasattr(obj, "tolist"):  # numpy arrays and scalars
+        return _plain(obj.tolist())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def write_json_atomic(path: str | os.PathLike, obj) -> None:
+    """Write ``obj`` as strict JSON (indent 2) atomically. Tensors and numpy arrays become lists;
+    NaN and ±inf become ``null`` (strict JSON has no NaN); other non-JSON types raise TypeError."""
+    text = json.dumps(_plain(obj), indent=2, allow_nan=False) + "\n"
+    _write_atomic(path, lambda f: f.write(text))
+
+
+def write_torch_atomic(path: str | os.PathLike, obj) -> None:
+    """``torch.save(obj)`` atomically (checkpoints, rollout records)."""
+    _write_atomic(path, lambda f: torch.save(obj, f), binary=True)
+
+
+def write_npz_atomic(path: str | os.PathLike, arrays: Mapping[str, "np.ndarray"]) -> None:
+    """``numpy.savez_compressed(**arrays)`` atomically."""
+    import numpy as np
+
+    _write_atomic(path, lambda f: np.savez_compressed(f, **arrays), binary=True)
+
+
+def _write_csv(path, header: list[str], records: list[list]) -> None:
+    def write(f):
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(records)
+    _write_atomic(path, write)
+
+
+def write_csv_atomic(path: str | os.PathLike, rows: Mapping[str, Summary]) -> None:
+    """Write ``metrics.csv``: columns ``method, metric, mean, std, n``, one row per method × metric
+    (SR and CSR in percent, as summarised; NaN written as ``nan``)."""
+    if not isinstance(rows, Mapping):
+        raise ValueError("rows: expected a dict method -> summary")
+    records = [[method, metric, s["mean"], s["std"], s["n"]]
+               for method, summary in rows.items() for metric, s in summary.items()]
+    _write_csv(path, ["method", "metric", "mean", "std", "n"], records)
+
+
+def write_trials_csv_atomic(path: str | os.PathLike, per_trial: Mapping[str, Mapping[str, torch.Tensor]]) -> None:
+    """Write per-trial metrics: columns ``method, trial, <metric>...``, one row per method × trial.
+
+    ``per_trial``: ``{method: metrics.compute(record)}``; every metric of a method must be ``[N]``
+    with the same N. Metric columns are the union over methods in first-seen order (empty where a
+    method lacks one); SR and CSR stay 0..1 shares here.
+    """
+    if not isinstance(per_trial, Mapping):
+        raise ValueError("per_trial: expected a dict method -> {metric: [N] tensor}")
+    names = list(dict.fromkeys(k for values in per_trial.values() for k in values))
+    records = []
+    for method, values in per_trial.items():
+        sizes = {tuple(v.shape) for v in values.values()}
+        if len(sizes) != 1 or len(next(iter(sizes))) != 1:
+            raise ValueError(f"per_trial[{method!r}]: metric shapes {sorted(sizes)}; accepted: one common [N]")
+        columns = [values[k].detach().cpu().tolist() if k in values else None for k in names]
+        (n,) = sizes.pop()
+        for i in range(n):
+            records.append([method, i] + ["" if c is None else c[i] for c in columns])
+    _write_csv(path, ["method", "trial"] + names, records)
+
+
+def _check(name: str, t, shape: tuple) -> torch.Tensor:
+    if not isinstance(t, torch.Tensor) or tuple(t.shape) != shape:
+        got = tuple(t.shape) if isinstance(t, torch.Tensor) else type(t).__name__
+        raise ValueError(f"{name}: got {got}; accepted: a tensor of shape {list(shape)}")
+    return t.detach().cpu().double().numpy()
+
+
+def plot_trajectories(path_png: str | os.PathLike, pos: Mapping[str, torch.Tensor], goal: torch.Tensor,
+                      obstacle_centres: torch.Tensor, obstacle_radii: torch.Tensor, start: torch.Tensor,
+                      margin: float = 0.0, max_trials: int = 6, title: str | None = None) -> None:
+    """Plot trajectories to a PNG: per method a top view (x–y) and a side view (x–z).
+
+    pos: ``{method: [T+1, N, 3]}`` positions (m); T may differ between methods, N may not.
+    goal, start, obstacle_centres: ``[N, 3]`` (m); obstacle_radii: ``[N]`` (m), one sphere per
+    trial, drawn as its true outline (solid) and, when ``margin > 0``, the outline grown by the
+    safety margin (dashed). Trial i keeps one colour in every panel. Only the first
+    ``max_trials`` trials are drawn. Uses matplotlib's Agg canvas (no global backend change).
+    """
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+        from matplotlib.lines import Line2D
+        from matplotlib.colors import to_rgba
+        from matplotlib.patches import Circle, Patch
+    except ImportError as err:
+        raise ImportError("plot_trajectories needs matplotlib: pip install 'bundlewarp[plot]'") from err
+    if not isinstance(pos, Mapping) or not pos:
+        raise ValueError("pos: expected a non-empty dict method -> [T+1, N, 3] tensor")
+    n = goal.shape[0] if isinstance(goal, torch.Tensor) and goal.ndim == 2 else -1
+    if n < 1:
+        raise ValueError(f"goal: got {tuple(getattr(goal, 'shape', ()))}; accepted: [N, 3] with N >= 1")
+    paths = {}
+    for method, p in pos.items():
+        if not isinstance(p, torch.Tensor) or p.ndim != 3 or tuple(p.shape[1:]) != (n, 3):
+            raise ValueError(f"pos[{method!r}]: got {tuple(getattr(p, 'shape', ()))}; accepted: [T+1, {n}, 3] (N from goal)")
+        paths[method] = p.detach().cpu().double().numpy()
+    goal = _check("goal", goal, (n, 3))
+    start = _check("start", start, (n, 3))
+    centres = _check("obstacle_centres", obstacle_centres, (n, 3))
+    radii = _check("obstacle_radii", obstacle_radii, (n,))
+    if not isinstance(max_trials, int) or max_trials < 1:
+        raise ValueError(f"max_trials: got {max_trials!r}; accepted: an int >= 1")
+    if not math.isfinite(margin) or margin < 0:
+        raise ValueError(f"margin: got {margin!r}; accepted: a finite number >= 0 (m)")
+
+    shown = min(n, max_trials)
+    colours = [f"C{i % 10}" for i in range(shown)]
+    fig = Figure(figsize=(11, 4.6 * len(paths)), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(len(paths), 2, squeeze=False)
+    for row, (method, p) in zip(axes, paths.items()):
+        for ax, (j, view) in zip(row, [(1, "top view (x–y)"), (2, "side view (x–z)")]):
+            for i, c in enumerate(colours):
+                ax.add_patch(Circle((centres[i, 0], centres[i, j]), radii[i], facecolor=to_rgba(c, 0.2),
+                                    edgecolor=c, linewidth=1.2))
+                if margin > 0:
+                    ax.add_patch(Circle((centres[i, 0], centres[i, j]), radii[i] + margin, fill=False,
+                                        edgecolor=c, linestyle="--", linewidth=1.0))
+                ax.plot(p[:, i, 0], p[:, i, j], color=c, linewidth=1.6)
+                ax.plot(start[i, 0], start[i, j], "o", color=c, markeredgecolor="k", markersize=7)
+                ax.plot(goal[i, 0], goal[i, j], "*", color=c, markeredgecolor="k", markersize=13)
+            ax.set_aspect("equal", adjustable="datalim")
+            ax.set_xlabel("x (m)")
+            ax.set_ylabel("y (m)" if j == 1 else "z (m)")
+            ax.set_title(f"{method} — {view}")
+            ax.grid(True, alpha=0.3)
+    handles = [Line2D([], [], color="0.3", linewidth=1.6, label="trajectory"),
+               Line2D([], [], marker="o", color="0.6", markeredgecolor="k", linestyle="", label="start"),
+               Line2D([], [], marker="*", color="0.6", markeredgecolor="k", markersize=12, linestyle="",
+                      label="goal"),
+               Patch(facecolor=to_rgba("0.3", 0.2), edgecolor="0.3", label="obstacle")]
+    if margin > 0:
+        handles.append(Line2D([], [], color="0.3", linestyle="--", label=f"obstacle + {margin:g} m margin"))
+    fig.legend(handles=handles, loc="outside lower center", ncols=len(handles), frameon=False)
+    fig.suptitle(title or f"Trajectories (first {shown} of {n} trials; one colour per trial)")
+    _write_atomic(path_png, lambda f: fig.savefig(f, format="png", dpi=110), binary=True)

@@ -1,0 +1,205 @@
+"""The whole job for one scene: collect data → train the Neural ODE → run each method's trials →
+metrics, table, files. Every stage writes its result atomically under ``runs/<id>/`` and is
+skipped when that result is already there, so an interrupted run resumes where it stopped.
+
+Files: ``config.json``; ``data.pt`` (measured training trajectories); ``model-<loss>.pt`` and
+``train-<loss>/`` (trainer checkpoints); ``eval-<method>.pt`` (rollout record) and
+``eval-<method>.json`` (per-trial metrics); ``metrics.json``, ``metrics.csv``, ``trials.csv``,
+``trajectories.npz``, ``trajectories.png``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .. import metrics as metrics_mod
+from ..dynamics import NeuralODE
+from ..scenes import make
+from ..sensors import parse_fault
+from ..training.data import finite_difference_dataset
+from ..training.collect import collect_transitions
+from ..training.dynamics import TrainConfig, train_dynamics
+from . import report
+from .episode import FilterSettings, run_episode
+from .methods import get_method
+
+#: Data and training sizes per scale. The protocol (trials, horizon, noise) is the paper's at both.
+SCALES = {
+    "quick": {"data_worlds": 16, "data_steps": 300, "max_epochs": 4, "patience": 20, "window": 10},
+    "paper": {"data_worlds": 128, "data_steps": 1500, "max_epochs": 60, "patience": 20, "window": 10},
+}
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything that determines a run. ``horizon=None`` takes the scene's protocol horizon."""
+
+    scene: str
+    methods: tuple[str, ...] = ("none", "cbf", "mcbf")
+    trials: int = 100
+    seed: int = 0
+    scale: str = "paper"
+    device: str = "cpu"
+    faults: tuple[str, ...] = ()
+    horizon: int | None = None
+    alpha1: float = 4.0
+    alpha2: float = 4.0
+    scene_params: dict = field(default_factory=dict)
+
+    def validate(self) -> None:
+        if self.scale not in SCALES:
+            raise ValueError(f"scale: got {self.scale!r}; accepted: {sorted(SCALES)}")
+        if self.trials < 1:
+            raise ValueError(f"trials: got {self.trials}; accepted: >= 1")
+        if not self.methods:
+            raise ValueError("methods: empty; accepted: one or more of none, cbf, mcbf, mcbf-mse")
+        for m in self.methods:
+            get_method(m)
+        for f in self.faults:
+            parse_fault(f)
+        if self.horizon is not None and self.horizon < 1:
+            raise ValueError(f"horizon: got {self.horizon}; accepted: >= 1 steps")
+        if self.device.startswith("cuda") and not torch.cuda.is_available():
+            raise ValueError(f"device: {self.device!r} asked but CUDA is not available; accepted: cpu")
+
+    def run_id(self) -> str:
+        """Stable name of the run folder: scene, scale, seed and a digest of the rest (not the
+        method list, so adding a method reuses the data and models)."""
+        d = dataclasses.asdict(self)
+        d.pop("methods")
+        digest = hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:8]
+        return f"{self.scene}-{self.scale}-seed{self.seed}-n{self.trials}-{digest}"
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _stage_data(cfg: RunConfig, out: str) -> dict:
+    path = os.path.join(out, "data.pt")
+    if os.path.exists(path):
+        _log(f"[data] reusing {path}")
+        return torch.load(path)
+    s = SCALES[cfg.scale]
+    _log(f"[data] collecting {s['data_worlds']} worlds x {s['data_steps']} steps")
+    scene = make(cfg.scene, s["data_worlds"], cfg.device, seed=cfg.seed + 1000, **cfg.scene_params)
+    data = {k: v.cpu() for k, v in collect_transitions(scene, s["data_steps"], seed=cfg.seed + 1000).items()}
+    report.write_torch_atomic(path, data)
+    return data
+
+
+def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str, scene) -> tuple[NeuralODE, torch.Tensor]:
+    """Train (or load) the Neural ODE with ``loss``; returns it and the estimator's process_var."""
+    path = os.path.join(out, f"model-{loss}.pt")
+    spec = scene.spec
+    model = NeuralODE(spec.learn_dim, spec.control_dim, invariance=scene.symmetry())
+    if os.path.exists(path):
+        _log(f"[train:{loss}] reusing {path}")
+        saved = torch.load(path)
+        model.load_state_dict(saved["state_dict"])
+        return model.to(cfg.device).eval(), saved["process_var"].to(cfg.device)
+    s = SCALES[cfg.scale]
+    ds = finite_difference_dataset(data["z_meas"], data["z_radius"], data["u"], float(data["dt"]), window=s["window"])
+    model.fit_normalisation(ds.z, ds.u, ds.zdot)
+    tc = TrainConfig(max_epochs=s["max_epochs"], patience=s["patience"], loss=loss)
+    _log(f"[train:{loss}] {len(ds)} samples, up to {tc.max_epochs} epochs")
+    t0 = time.time()
+    result = train_dynamics(model, ds, tc, checkpoint_dir=os.path.join(out, f"train-{loss}"), seed=cfg.seed)
+    model.eval()
+    with torch.no_grad():
+        _, val = ds.split(tc.val_fraction, cfg.seed)
+        resid = model(val.z, val.u) - val.zdot
+        # residual variance minus the target noise variance = what the model misses
+        err_var = (resid.var(0) - val.sigma.mean(0)).clamp_min(0.01 * resid.var(0))
+    process_var = err_var * spec.dt
+    report.write_torch_atomic(path, {"state_dict": model.state_dict(), "process_var": process_var,
+                                     "best_val": result.best_val, "epochs": result.epochs,
+                                     "train_seconds": time.time() - t0})
+    return model.to(cfg.device), process_var.to(cfg.device)
+
+
+def _stage_eval(cfg: RunConfig, out: str, method_name: str, model, process_var, scene, episode, faults):
+    rec_path = os.path.join(out, f"eval-{method_name}.pt")
+    if os.path.exists(rec_path):
+        _log(f"[eval:{method_name}] reusing {rec_path}")
+        return torch.load(rec_path)
+    method = get_method(method_name)
+    _log(f"[eval:{method_name}] {cfg.trials} trials")
+    t0 = time.time()
+    rec = run_episode(scene, episode, method, model, process_var, seed=cfg.seed + 2000,
+                      faults=[parse_fault(f) for f in faults],
+                      settings=FilterSettings(alpha1=cfg.alpha1, alpha2=cfg.alpha2), steps=cfg.horizon)
+    rec = {k: v.cpu() for k, v in rec.items()}
+    rec["success"] = scene.success({k: v.to(scene.device) for k, v in rec.items()}).cpu()
+    rec["seconds"] = torch.tensor(time.time() - t0)
+    report.write_torch_atomic(rec_path, rec)
+    return rec
+
+
+def metric_record(scene, episode, rec: dict) -> dict:
+    """The metrics' view of a rollout record."""
+    spec = scene.spec
+    x = rec["x"]
+    return {"pos": scene.position(x.reshape(-1, x.shape[-1]).to(scene.device)).reshape(x.shape[0], x.shape[1], -1).cpu(),
+            "goal": episode.goal[:, :3].cpu(), "h": rec["h"], "u": rec["u"],
+            "u_min": torch.tensor(spec.control_min), "u_max": torch.tensor(spec.control_max),
+            "success": rec["success"], "goal_tolerance": spec.goal_tolerance, "dt": spec.dt}
+
+
+def run(cfg: RunConfig, root: str = "runs") -> dict:
+    """Run (or resume) the whole job; returns ``{method: summary}`` and writes every file."""
+    cfg.validate()
+    out = os.path.join(root, cfg.run_id())
+    os.makedirs(out, exist_ok=True)
+    report.write_json_atomic(os.path.join(out, "config.json"), dataclasses.asdict(cfg))
+    _log(f"run folder: {out}")
+    data = _stage_data(cfg, out)
+    scene = make(cfg.scene, cfg.trials, cfg.device, seed=cfg.seed, **cfg.scene_params)
+    episode = scene.reset(cfg.seed)
+    models = {}
+    summaries, per_trial, pos = {}, {}, {}
+    for name in cfg.methods:
+        method = get_method(name)
+        if method.loss not in models:
+            models[method.loss] = _stage_model(cfg, out, data, method.loss, scene)
+        model, process_var = models[method.loss]
+        rec = _stage_eval(cfg, out, name, model, process_var, scene, episode, cfg.faults)
+        mrec = metric_record(scene, episode, rec)
+        per_trial[name] = metrics_mod.compute(mrec)
+        summaries[name] = metrics_mod.summarize(per_trial[name])
+        summaries[name]["filter_slack_steps"] = {"mean": float((rec["status"] == 1).float().mean()), "std": 0.0,
+                                                 "n": int(rec["status"].numel())}
+        summaries[name]["filter_failed_steps"] = {"mean": float((rec["status"] == 2).float().mean()), "std": 0.0,
+                                                  "n": int(rec["status"].numel())}
+        summaries[name]["seconds"] = {"mean": float(rec["seconds"]), "std": 0.0, "n": 1}
+        pos[name] = mrec["pos"]
+    report.write_json_atomic(os.path.join(out, "metrics.json"), summaries)
+    report.write_csv_atomic(os.path.join(out, "metrics.csv"), summaries)
+    report.write_trials_csv_atomic(os.path.join(out, "trials.csv"), per_trial)
+    report.write_npz_atomic(os.path.join(out, "trajectories.npz"),
+                            {**{f"pos_{k}": v.numpy() for k, v in pos.items()},
+                             "goal": episode.goal.cpu().numpy(), "obstacles": episode.obstacles.cpu().numpy()})
+    obstacles = episode.obstacles.cpu()
+    try:
+        report.plot_trajectories(os.path.join(out, "trajectories.png"), pos, episode.goal[:, :3].cpu(),
+                                 obstacles[:, :3], obstacles[:, 3], pos[cfg.methods[0]][0],
+                                 margin=float(getattr(scene, "safety_margin", 0.0)),
+                                 title=f"{cfg.scene}: {cfg.trials} trials, seed {cfg.seed}")
+    except ImportError as err:
+        _log(f"[plot] skipped: {err}")
+    table = report.format_table({k: {m: v[m] for m in metrics_mod.METRICS} for k, v in summaries.items()})
+    print(table)
+    return summaries
+
+
+def _to_numpy(d: dict) -> dict:
+    return {k: np.asarray(v) for k, v in d.items()}

@@ -1,0 +1,180 @@
+"""Measurement-aware control barrier functions and their affine rows in u.
+
+Barriers ``b0`` (:func:`sphere_barrier`, :func:`box_barrier`) are safe where ``b0 ≥ 0``. The
+measurement-aware barrier is the robust, computable form of ``b(x, y) = b0(x, h(x)) − L_b‖y − h(x)‖``:
+evaluated at the measured state with fiber radius δ it is ``b = b0 − α(L_b·δ)`` (α class-K, linear
+by default), where ``L_b·δ`` is the first-order worst case of ``b0`` over the fiber, computed by
+autograd (so ``L_b`` is computed, never assumed).
+
+:func:`barrier_rows` turns a barrier into affine constraints ``A u ≥ l`` for the safety filter from
+any dynamics model ``f̂(z, u) -> ż`` on the learned state ``z = [q, q̇]`` (``q`` the ``config_dim``
+configuration coordinates). ``∂f̂/∂u`` comes from autograd at ``u_nom`` (exact for control-affine
+models, first order otherwise).
+
+- relative degree 1 (``b0`` sees a state that ``u`` moves directly):
+  ``∇b·f̂(z, u) + α1·b ≥ 0``.
+- relative degree 2 (position constraints under force/acceleration control, a HOCBF):
+  ``ψ1 = ∇_q b·q̇ + α1·b``, constraint ``∇_z ψ1 · [q̇, q̈(z, u)] + α2·ψ1 ≥ 0`` with ``q̈`` the model's
+  acceleration output and ``q̇`` read from z (the kinematic identity is exact, so it is not learned).
+
+Measurement awareness (radii given): the condition is made to hold for every state and environment
+in the fiber. Write the final condition as ``C = κ·b + R(z, env, u)`` with ``κ = α1`` (degree 1)
+or ``α1·α2`` (degree 2) and ``R`` the Lie-derivative terms. ``b`` is the measurement-aware barrier
+``b0 − α(M_b)``, a certified lower bound of the true ``b0``; ``R`` is lowered by its own first-order
+worst case ``M_R = Σ_j |∂R/∂z_j|·δz_j + ‖∂R/∂env‖·δ_env`` (a box bound per state component, a ball
+bound on the environment estimate), taken at the measured point and at the first-order worst
+point, whichever is larger. So ``C_true ≥ κ·b + R − M_R``: the filter's row implies the true
+condition to first order, without counting the barrier's own uncertainty twice.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+
+__all__ = ["sphere_barrier", "box_barrier", "linear_class_k", "BarrierRows", "barrier_rows"]
+
+
+def sphere_barrier(p: torch.Tensor, centre: torch.Tensor, radius: torch.Tensor | float) -> torch.Tensor:
+    """``‖p − c‖ − r`` (m) for points ``p [N, 3]``, centres ``[N, 3]``, radii scalar or ``[N]``. ``[N]``."""
+    return (p - centre).norm(dim=-1) - radius
+
+
+def box_barrier(p: torch.Tensor, centre: torch.Tensor, half_extents: torch.Tensor, margin: float = 0.0) -> torch.Tensor:
+    """Signed distance from ``p [N, 3]`` to an axis-aligned box (centre ``[N, 3]``, half extents
+    ``[N, 3]`` or ``[3]``) minus ``margin``: positive outside, negative inside. ``[N]`` (m)."""
+    q = (p - centre).abs() - half_extents
+    outside = q.clamp_min(0.0).norm(dim=-1)
+    inside = q.max(dim=-1).values.clamp_max(0.0)
+    return outside + inside - margin
+
+
+def linear_class_k(gain: float = 1.0) -> Callable[[torch.Tensor], torch.Tensor]:
+    """α(s) = gain·s, the standard extended class-K function."""
+    if not gain > 0:
+        raise ValueError(f"gain: got {gain}; accepted: > 0")
+    return lambda s: gain * s
+
+
+@dataclass
+class BarrierRows:
+    """Affine safety constraints ``A u ≥ l`` and what went into them (all batched ``[N, c, …]``)."""
+
+    A: torch.Tensor       # [N, c, m]
+    l: torch.Tensor       # [N, c]
+    b0: torch.Tensor      # [N, c] nominal barrier at the measured point
+    margin: torch.Tensor  # [N, c] total measurement margin subtracted from the final constraint
+
+
+def _worst_case(fn: Callable, z: torch.Tensor, env: torch.Tensor, z_radius: torch.Tensor, env_radius: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """First-order worst case of ``fn(z, env) -> [N, c]`` over the fiber (box on z, ball on env).
+
+    Returns ``(value [N, c], margin [N, c])``; the margin is the larger of the first-order bound at
+    the measured point and at the worst point it predicts (a guard against curvature).
+    """
+
+    def bound_at(zz, ee):
+        """Per row: (value, first-order margin, ∂/∂z, ∂/∂env) at (zz, ee)."""
+        with torch.enable_grad():
+            zz = zz.detach().requires_grad_(True)
+            ee = ee.detach().requires_grad_(True)
+            val = fn(zz, ee)
+            out = []
+            for j in range(val.shape[1]):
+                gz, ge = torch.autograd.grad(val[:, j].sum(), (zz, ee), retain_graph=True, allow_unused=True)
+                gz = torch.zeros_like(zz) if gz is None else gz
+                ge = torch.zeros_like(ee) if ge is None else ge
+                out.append(((gz.abs() * z_radius).sum(-1) + ge.norm(dim=-1) * env_radius, gz, ge))
+        return val.detach(), out
+
+    val, rows = bound_at(z, env)
+    margins = []
+    for j, (m0, gz, ge) in enumerate(rows):
+        z_worst = z - torch.sign(gz) * z_radius
+        env_worst = env - ge / ge.norm(dim=-1, keepdim=True).clamp_min(1e-12) * env_radius.unsqueeze(-1)
+        margins.append(torch.maximum(m0, bound_at(z_worst, env_worst)[1][j][0]))
+    return val, torch.stack(margins, dim=1)
+
+
+def barrier_rows(barrier: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], model: Callable,
+                 z: torch.Tensor, env: torch.Tensor, u_nom: torch.Tensor, config_dim: int,
+                 relative_degree: int = 2, alpha1: float = 1.0, alpha2: float = 1.0,
+                 z_radius: torch.Tensor | None = None, env_radius: torch.Tensor | None = None,
+                 class_k: Callable[[torch.Tensor], torch.Tensor] | None = None) -> BarrierRows:
+    """Affine CBF rows in u for every world.
+
+    Args:
+        barrier: ``b0(z [N, d], env [N, e]) -> [N, c]``, depends on the configuration ``z[:, :config_dim]``.
+        model: ``f̂(z, u) -> ż [N, d]``; for relative degree 2 its ``[:, config_dim:]`` part is ``q̈``.
+        z, env: the measured learned state and environment estimate.
+        u_nom: ``[N, m]`` linearisation point (the nominal control).
+        z_radius ``[N, d]``, env_radius ``[N]``: fiber radius bounds; ``None`` = exact measurements
+            (the measurement-blind CBF).
+        class_k: α applied to the measurement margin of ``b`` (default identity, ``b = b0 − L_b δ``).
+    """
+    n, d = z.shape
+    if u_nom.ndim != 2 or u_nom.shape[0] != n:
+        raise ValueError(f"u_nom: shape {tuple(u_nom.shape)}; accepted: [{n}, m]")
+    if env.ndim != 2 or env.shape[0] != n:
+        raise ValueError(f"env: shape {tuple(env.shape)}; accepted: [{n}, e]")
+    if relative_degree not in (1, 2):
+        raise ValueError(f"relative_degree: got {relative_degree}; accepted: 1 or 2")
+    if not (0 < config_dim <= d) or (relative_degree == 2 and 2 * config_dim != d):
+        raise ValueError(f"config_dim: got {config_dim} for state dim {d}; accepted: z = [q, q̇] with 2·config_dim = {d}")
+    for name, t in (("z", z), ("env", env), ("u_nom", u_nom)):
+        if not torch.isfinite(t).all():
+            raise ValueError(f"{name}: contains NaN or inf; accepted: finite values")
+    robust = z_radius is not None
+    zr = torch.zeros_like(z) if z_radius is None else z_radius
+    er = torch.zeros(n, dtype=z.dtype, device=z.device) if env_radius is None else env_radius
+    if zr.shape != z.shape or er.shape != (n,):
+        raise ValueError(f"z_radius/env_radius: shapes {tuple(zr.shape)}, {tuple(er.shape)}; accepted: {tuple(z.shape)}, ({n},)")
+    alpha = class_k if class_k is not None else (lambda s: s)
+
+    # The robust barrier b = b0 − α(L_b δ), its margin frozen at the measured point.
+    b0_val, b_margin = _worst_case(barrier, z, env, zr, er)
+    shrink = alpha(b_margin) if robust else torch.zeros_like(b0_val)
+
+    u0 = u_nom.detach()
+
+    def constraint(zz, ee, uu):
+        """C(z, env, u) >= 0 is the barrier condition (linear in the model's output)."""
+        with torch.enable_grad():
+            zz = zz if zz.requires_grad else zz.detach().requires_grad_(True)
+            b = barrier(zz, ee) - shrink
+            zdot = model(zz, uu)
+            if relative_degree == 1:
+                rows = []
+                for j in range(b.shape[1]):
+                    g = torch.autograd.grad(b[:, j].sum(), zz, create_graph=True)[0]
+                    rows.append((g * zdot).sum(-1) + alpha1 * b[:, j])
+                return torch.stack(rows, dim=1)
+            qd = zz[:, config_dim:]
+            kin = torch.cat([qd, zdot[:, config_dim:]], dim=1)  # [q̇, q̈]
+            rows = []
+            for j in range(b.shape[1]):
+                gq = torch.autograd.grad(b[:, j].sum(), zz, create_graph=True)[0][:, :config_dim]
+                psi1 = (gq * qd).sum(-1) + alpha1 * b[:, j]
+                gpsi = torch.autograd.grad(psi1.sum(), zz, create_graph=True)[0]
+                rows.append((gpsi * kin).sum(-1) + alpha2 * psi1)
+            return torch.stack(rows, dim=1)
+
+    # Affine in u: C(u) ≈ C(u0) + (∂C/∂u)(u − u0).
+    with torch.enable_grad():
+        uu = u0.clone().requires_grad_(True)
+        c_val = constraint(z.detach(), env.detach(), uu)
+        A = torch.stack([torch.autograd.grad(c_val[:, j].sum(), uu, retain_graph=True)[0]
+                         for j in range(c_val.shape[1])], dim=1)
+    c_val = c_val.detach()
+    if robust:
+        # C = coef·b + rest(z, env): the b term is already a certified lower bound (b ≤ b0_true),
+        # so only the rest (the Lie-derivative terms) takes a worst case of its own.
+        coef = alpha1 if relative_degree == 1 else alpha1 * alpha2
+        _, c_margin = _worst_case(lambda zz, ee: constraint(zz, ee, u0) - coef * barrier(zz, ee), z, env, zr, er)
+    else:
+        c_margin = torch.zeros_like(c_val)
+    l = -(c_val - c_margin) + (A * u0.unsqueeze(1)).sum(-1)
+    return BarrierRows(A=A.detach(), l=l.detach(), b0=b0_val, margin=c_margin + shrink)

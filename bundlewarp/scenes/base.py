@@ -1,0 +1,108 @@
+"""The Scene contract (../shared/DESIGN.md): spec, reset -> Episode, step, constraints, sensors,
+nominal controller, success, learned state, and the pieces the mCBF needs from a scene."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from ..sensors import SensorArray
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """Static description of a scene.
+
+    dt: seconds per ``Scene.step`` (the control period). horizon: steps per protocol episode.
+    control_min / control_max: per-channel input bounds (SI units), length ``control_dim``.
+    learn_dim: size of ``learn_state(x)``, laid out ``[q, q̇]`` (configuration, then its rate),
+    so a learned model's output ``ż`` holds the configuration acceleration in ``[config_dim:]``.
+    """
+
+    name: str
+    state_dim: int
+    control_dim: int
+    measurement_dim: int
+    learn_dim: int
+    config_dim: int
+    dt: float
+    horizon: int
+    control_min: tuple[float, ...]
+    control_max: tuple[float, ...]
+    constraint_names: tuple[str, ...]
+    goal_tolerance: float  # metres: the goal ball used by success and GRS
+
+
+@dataclass
+class Episode:
+    """One batch of protocol trials: every tensor is ``[N, ...]`` on the scene's device.
+
+    x0: true start states. goal: goal (position first; scene-defined tail such as yaw).
+    obstacles: scene-defined geometry (e.g. sphere centre and radius ``[N, 4]``).
+    params: randomised physical parameters, one entry per parameter, ``[N, ...]`` each.
+    """
+
+    x0: torch.Tensor
+    goal: torch.Tensor
+    obstacles: torch.Tensor
+    params: dict[str, torch.Tensor] = field(default_factory=dict)
+    seed: int = 0
+
+
+class Scene:
+    """Base class. A scene holds its constants and the current episode's per-world parameters;
+    ``step(x, u)`` is a pure function of its arguments and those parameters."""
+
+    spec: SceneSpec
+    sensors: SensorArray
+    num_worlds: int
+    device: torch.device
+
+    def reset(self, seed: int) -> Episode:
+        raise NotImplementedError
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def constraints(self, x: torch.Tensor) -> torch.Tensor:
+        """True safety margins ``h [N, c]``, safe when ``>= 0`` (metres or radians)."""
+        raise NotImplementedError
+
+    def learn_state(self, x: torch.Tensor) -> torch.Tensor:
+        """``z [N, learn_dim]``, laid out ``[q, q̇]``."""
+        raise NotImplementedError
+
+    def symmetry(self):
+        """The group acting on the learned state that the dynamics respect (a
+        :mod:`bundlewarp.symmetry` invariance), or ``None``."""
+        return None
+
+    def position(self, x: torch.Tensor) -> torch.Tensor:
+        """The position the protocol's goal and path length refer to, ``[N, 3]`` metres."""
+        raise NotImplementedError
+
+    def nominal_controller(self, z_hat: torch.Tensor, episode: Episode) -> torch.Tensor:
+        """``u_nom [N, m]`` from the estimated learned state (never the true state)."""
+        raise NotImplementedError
+
+    def success(self, record: dict[str, torch.Tensor]) -> torch.Tensor:
+        """``[N] bool`` by the protocol's criteria from a rollout record (``"x": [T+1, N, n]``)."""
+        raise NotImplementedError
+
+    # -- what the measurement-aware barrier needs ---------------------------------------------
+    def state_measurement(self, y: torch.Tensor, radius: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The learned state as read from the measurement: ``(z_meas [N, d], z_radius [N, d])``,
+        ``z_radius`` bounding ``|z_meas − z|`` per component (from the fiber radius bound)."""
+        raise NotImplementedError
+
+    def environment_estimate(self, y: torch.Tensor, radius: torch.Tensor, z_meas: torch.Tensor
+                             ) -> tuple[torch.Tensor, torch.Tensor]:
+        """What the sensors say about the environment, ``(env [N, e], env_radius [N])``, with
+        ``env_radius`` bounding ``‖env − env_true‖`` (e.g. the obstacle centre in world frame)."""
+        raise NotImplementedError
+
+    def barrier(self, z: torch.Tensor, env: torch.Tensor) -> torch.Tensor:
+        """Nominal barrier ``b0(z, env) -> [N, c]`` (depends on the configuration part of z),
+        differentiable in both; ``b0 >= 0`` is the safe set."""
+        raise NotImplementedError

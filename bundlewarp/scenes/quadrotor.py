@@ -1,0 +1,510 @@
+"""Quadrotor (Crazyflie-class) navigating past a sphere obstacle: a Newton free rigid body.
+
+State ``x [N, 13] = [p (3) m world, q (4) unit quaternion xyzw body->world, v (3) m/s world,
+ω (3) rad/s BODY frame]``; body axes x forward, y left, z up.
+
+Control ``u = a_cmd [N, 3]``: the commanded world-frame acceleration [m/s²], within
+``spec.control_min/max``. Inside :meth:`QuadrotorScene.step` an onboard geometric SO(3) tracking
+controller (Lee et al. 2010) turns it into four rotor speeds with the FIRMWARE constants
+(nominal mass, k_f, k_m, g), which differ from each world's true values; the rotors then act on the
+true body. :meth:`QuadrotorScene.step_rotors` is the raw level (rotor speeds in rpm).
+
+Physics per step of ``dt / substeps`` (SolverSemiImplicit, no angular damping): thrust
+``k_f ω²`` along +z_body, X-layout roll/pitch torques, yaw torque ``±k_m ω²`` (rotor order and
+spin in ``bundlewarp.kernels.quadrotor``), linear drag ``−c_d v``, a gust field and per-world
+gravity ``−g e3``. Randomised per world and trial (``Episode.params``): mass ±5 % (inertia scaled
+with it), k_f ±5 %, g ∈ [9.71, 9.91] m/s², c_d ∈ [0.003, 0.01] N s/m, the gust, the depth-noise
+ratios; k_m and the arm stay nominal. The learner never reads these.
+
+Gust (a frozen field, so ``step`` stays a pure function of ``(x, u)``): strength s ~ U[0, gust_max]
+(0.2 N), ``F(p) = b(p)(F_c + F_w sin(κ·p + φ))`` with ‖F_c‖ = 0.6 s, ‖F_w‖ = 0.4 s in random
+directions, wavelength 2π/‖κ‖ = 0.3 m (the force varies slowly along the flight), and a smooth bump
+``b`` over a zone centred on the start->goal path (at 30-70 % of it, radius ≤ 0.3 m and ≤ 0.8 of
+the distance to the nearer end), so ‖F‖ ≤ gust_max and the start and goal are calm: a steady
+horizontal force tilts a hovering drone by atan(F/mg), 5° at only 0.023 N, which would make the
+attitude goal unreachable.
+
+Protocol (reset): arena [−1, 1]² x [0, 2] m; start x, y ~ U[−0.45, 0.45], z ~ U[0.05, 0.15],
+level, random yaw, at rest; goal z ~ U[0.5, 0.7] within 0.5 m horizontally (path length ≥ 0.52 m),
+goal yaw ~ U[−π, π]; sphere obstacle r_obs = 0.07 m at 40-60 % of the straight path, offset
+≤ 0.03 m sideways, at least 0.26 m from the start and goal (4 cm outside the safety zone).
+Constraint: ``h(x) = ‖p − p_obs‖ − r_obs − d_safe`` [N, 1] metres (d_safe = 0.15 m).
+Learned state ``z = [p, v]`` (6): the closed-loop translational dynamics ``ż = [v, v̇(v, a_cmd)]``.
+Success: ``‖p(T) − p_goal‖ ≤ 0.10 m`` and the attitude within 5° of level at the goal yaw.
+
+Sensors (:class:`QuadrotorSensors`): localisation of p and v, exact IMU attitude, four depth
+sensors at the arm tips.
+"""
+
+from __future__ import annotations
+
+import math
+
+import newton
+import torch
+import warp as wp
+
+from ..kernels import quadrotor as kq
+from ..sensors import SensorArray, SensorBlock
+from ..sim import WarpOp, torch_stream, warp_call
+from .base import Episode, Scene, SceneSpec
+
+__all__ = ["QuadrotorScene", "QuadrotorSensors", "quat_rotate", "yaw_quat"]
+
+# Crazyflie 2.x, public figures (the firmware's nominal constants)
+MASS = 0.027  # kg
+INERTIA = (1.4e-5, 1.4e-5, 2.17e-5)  # kg m², diagonal
+K_F = 3.16e-10  # N / rpm²
+K_M = 7.94e-12  # N m / rpm²
+ARM = 0.046  # m, centre to rotor
+GRAVITY = 9.81  # m/s², nominal
+# onboard attitude loop, angular-acceleration gains per body axis (ζ = 0.9; 20, 20, 10 rad/s)
+K_ATT = (400.0, 400.0, 100.0)  # 1/s²
+K_RATE = (36.0, 36.0, 18.0)  # 1/s
+YAW_ERROR_MAX = 0.5  # rad, largest heading step the attitude set-point takes toward the goal yaw
+# protocol
+ARENA_HALF = 1.0  # m: arena [-1, 1]² x [0, 2]
+BEACON = (0.0, 0.0, 0.0)  # localisation beacon: arena centre, floor
+START_CLEARANCE = 0.04  # m between the start/goal and the obstacle's safety zone
+GUST_WAVELENGTH = 0.3  # m
+MAX_PHYSICS_DT = 1e-2  # s, largest physics step accepted (the attitude loop diverges near 5e-2 s)
+
+
+def quat_rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Rotate ``v [..., 3]`` by unit quaternions ``q [..., 4]`` (xyzw)."""
+    u, w = q[..., :3], q[..., 3:4]
+    t = 2.0 * torch.cross(u, v, dim=-1)
+    return v + w * t + torch.cross(u, t, dim=-1)
+
+
+def yaw_quat(yaw: torch.Tensor) -> torch.Tensor:
+    """Level attitude with heading ``yaw [N]`` rad -> quaternion ``[N, 4]`` xyzw."""
+    z = torch.zeros_like(yaw)
+    return torch.stack([z, z, torch.sin(0.5 * yaw), torch.cos(0.5 * yaw)], dim=-1)
+
+
+def _norm(v: torch.Tensor) -> torch.Tensor:
+    """Euclidean norm over the last axis, smooth at 0 (keeps gradients finite)."""
+    return torch.sqrt((v * v).sum(-1) + 1e-12)
+
+
+class QuadrotorSensors(SensorArray):
+    """The drone's sensors; ``y [N, 26]`` laid out in block order:
+
+    - ``loc_p`` (3): position from onboard localisation, ‖v‖ ≤ δ_p = 0.002 m (1 + ‖p − b‖/1 m),
+      beacon ``b`` at the arena centre floor;
+    - ``loc_v`` (3): velocity, ‖v‖ ≤ δ_v = 0.01 m/s (1 + ‖p − b‖/1 m);
+    - ``att`` (4): attitude quaternion xyzw from the IMU, exact (radius 0);
+    - ``depth_front``, ``depth_back``, ``depth_left``, ``depth_right`` (4 each), mounted at the arm
+      tips ``s_i = p + R ℓ e_i`` (e_i = +x, −x, +y, −y body, ℓ = 0.046 m):
+      ``y_i = [p_obs − s_i, ‖p_obs − s_i‖] + v_i``, ``‖v_i‖ ≤ γ_i ‖p_obs − s_i‖`` with per-world,
+      per-sensor ratios γ_i ∈ [0.01, 0.03] unknown to the controller (datasheet γ_max = 0.03).
+
+    ``set_environment`` installs each world's obstacle centre and γ (the scene does it on reset).
+    """
+
+    DEPTH = ("depth_front", "depth_back", "depth_left", "depth_right")
+    MOUNT = ((1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0))
+
+    def __init__(self, device, loc_p_radius: float = 0.002, loc_v_radius: float = 0.01,
+                 gamma_max: float = 0.03, arm: float = ARM):
+        super().__init__([SensorBlock("loc_p", 3), SensorBlock("loc_v", 3), SensorBlock("att", 4)]
+                         + [SensorBlock(n, 4) for n in self.DEPTH])
+        if not (0.0 < gamma_max < 1.0):
+            raise ValueError(f"gamma_max: got {gamma_max}; accepted: 0 < gamma_max < 1")
+        self.device = torch.device(device)
+        self.loc_p_radius, self.loc_v_radius = float(loc_p_radius), float(loc_v_radius)
+        self.gamma_max = float(gamma_max)
+        self.beacon = torch.tensor(BEACON, dtype=torch.float32, device=self.device)
+        self.mount = torch.tensor(self.MOUNT, dtype=torch.float32, device=self.device) * arm  # [4, 3] body
+        self._depth_norm = [self.block_slice(n).stop - 1 for n in self.DEPTH]  # columns of ‖·‖ in y
+        self.obstacle = None
+        self.gamma = None
+
+    def set_environment(self, obstacle_centre: torch.Tensor, gamma: torch.Tensor) -> None:
+        """Per-world obstacle centre ``[N, 3]`` m and depth noise ratios ``gamma [N, 4]``."""
+        if gamma.ndim != 2 or gamma.shape[1] != 4 or ((gamma < 0) | (gamma > self.gamma_max)).any():
+            raise ValueError(f"gamma: need [N, 4] in [0, {self.gamma_max}]; got shape {tuple(gamma.shape)}")
+        if obstacle_centre.shape != (gamma.shape[0], 3):
+            raise ValueError(f"obstacle_centre: need [{gamma.shape[0]}, 3]; got {tuple(obstacle_centre.shape)}")
+        self.obstacle, self.gamma = obstacle_centre, gamma
+
+    def mount_points(self, p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """Sensor positions ``[N, 4, 3]`` in the world frame from position and attitude."""
+        n = p.shape[0]
+        return p[:, None, :] + quat_rotate(q[:, None, :].expand(n, 4, 4), self.mount.expand(n, 4, 3))
+
+    def _depth_vectors(self, x: torch.Tensor) -> torch.Tensor:
+        q = x[:, 3:7] / x[:, 3:7].norm(dim=1, keepdim=True)
+        return self.obstacle[:, None, :] - self.mount_points(x[:, 0:3], q)  # [N, 4, 3]
+
+    def h(self, x: torch.Tensor) -> torch.Tensor:
+        d = self._depth_vectors(x)
+        depth = torch.cat([d, _norm(d)[..., None]], dim=-1).reshape(x.shape[0], 16)
+        q = x[:, 3:7] / x[:, 3:7].norm(dim=1, keepdim=True)
+        return torch.cat([x[:, 0:3], x[:, 7:10], q, depth], dim=1)
+
+    def block_radius(self, x: torch.Tensor) -> torch.Tensor:
+        dist = (x[:, 0:3] - self.beacon).norm(dim=1, keepdim=True)
+        depth = _norm(self._depth_vectors(x))  # [N, 4]
+        return torch.cat([self.loc_p_radius * (1.0 + dist), self.loc_v_radius * (1.0 + dist),
+                          torch.zeros_like(dist), self.gamma * depth], dim=1)
+
+    def block_radius_bound(self, y: torch.Tensor) -> torch.Tensor:
+        """From y alone: δ_p = c_p(1 + d) with d ≤ d̂ + δ_p gives δ̂_p = c_p(1 + d̂)/(1 − c_p);
+        δ̂_v = c_v(1 + d̂ + δ̂_p); depth: y_d ≥ (1 − γ)d, so δ̂_i = γ_max y_d / (1 − γ_max)."""
+        d_hat = (y[:, 0:3] - self.beacon).norm(dim=1, keepdim=True)
+        c_p = self.loc_p_radius
+        rp = c_p * (1.0 + d_hat) / (1.0 - c_p)
+        rv = self.loc_v_radius * (1.0 + d_hat + rp)
+        y_d = y[:, self._depth_norm].clamp_min(0.0)
+        rd = self.gamma_max * y_d / (1.0 - self.gamma_max)
+        return torch.cat([rp, rv, torch.zeros_like(rp), rd], dim=1)
+
+
+class QuadrotorScene(Scene):
+    """N Crazyflie-class drones in one Newton model (one world each), see the module docstring.
+
+    Args:
+        num_worlds: N >= 1. device: ``"cpu"`` or ``"cuda[:k]"``. seed: first episode's seed.
+        dt: control period [s] (default 2e-3). substeps: physics steps per control step (the
+            onboard controller runs every physics step; ``dt / substeps <= 1e-2 s``).
+        horizon: steps per protocol episode (default 2000 = 4 s).
+        gust_max: bound on the gust force [N] (default 0.2). mass_spread, k_f_spread: relative
+            half-widths of the true mass and thrust coefficient (default 0.05).
+        gravity_range [m/s²], drag_range [N s/m], gamma_range (depth noise ratios): uniform ranges.
+        accel_limit: control bounds ±a per axis [m/s²] (default (4, 4, 4); a_z < 0.8 g).
+        omega_max: rotor speed limit [rpm] (default 22 000).
+    """
+
+    def __init__(self, num_worlds: int, device="cpu", seed: int = 0, dt: float = 2e-3, substeps: int = 1,
+                 horizon: int = 2000, gust_max: float = 0.2, mass_spread: float = 0.05, k_f_spread: float = 0.05,
+                 gravity_range=(9.71, 9.91), drag_range=(0.003, 0.01), gamma_range=(0.01, 0.03),
+                 accel_limit=(4.0, 4.0, 4.0), omega_max: float = 22000.0):
+        if not isinstance(num_worlds, int) or num_worlds < 1:
+            raise ValueError(f"num_worlds: got {num_worlds!r}; accepted: an int >= 1")
+        if not isinstance(substeps, int) or substeps < 1:
+            raise ValueError(f"substeps: got {substeps!r}; accepted: an int >= 1")
+        if not (isinstance(dt, (int, float)) and 0.0 < dt and dt / substeps <= MAX_PHYSICS_DT):
+            raise ValueError(f"dt: got {dt!r}; accepted: 0 < dt / substeps <= {MAX_PHYSICS_DT} s")
+        if not isinstance(horizon, int) or horizon < 1:
+            raise ValueError(f"horizon: got {horizon!r}; accepted: an int >= 1")
+        if not (0.0 <= gust_max < math.inf):
+            raise ValueError(f"gust_max: got {gust_max!r}; accepted: finite, >= 0 N")
+        for name, val in (("mass_spread", mass_spread), ("k_f_spread", k_f_spread)):
+            if not (0.0 <= val < 0.5):
+                raise ValueError(f"{name}: got {val!r}; accepted: 0 <= {name} < 0.5")
+        for name, rng, lo in (("gravity_range", gravity_range, 1.0), ("drag_range", drag_range, 0.0),
+                              ("gamma_range", gamma_range, 0.0)):
+            if len(rng) != 2 or not (lo <= rng[0] <= rng[1] < math.inf):
+                raise ValueError(f"{name}: got {rng!r}; accepted: (lo, hi) with {lo} <= lo <= hi, finite")
+        if gamma_range[1] > 0.03:
+            raise ValueError(f"gamma_range: got {gamma_range!r}; accepted: hi <= 0.03 (the datasheet bound)")
+        accel_limit = tuple(float(a) for a in accel_limit)
+        if len(accel_limit) != 3 or min(accel_limit) <= 0.0 or accel_limit[2] >= 0.8 * GRAVITY:
+            raise ValueError(f"accel_limit: got {accel_limit!r}; accepted: 3 values > 0 with a_z < {0.8 * GRAVITY}")
+        if not (0.0 < omega_max < math.inf):
+            raise ValueError(f"omega_max: got {omega_max!r}; accepted: finite rpm > 0")
+        try:
+            self.device = torch.device(device)
+        except (RuntimeError, TypeError):
+            self.device = None
+        if self.device is None or self.device.type not in ("cpu", "cuda"):
+            raise ValueError(f"device: got {device!r}; accepted: 'cpu' or 'cuda[:k]'")
+        self.num_worlds = num_worlds
+        self.substeps, self.physics_dt = substeps, float(dt) / substeps
+        self.gust_max, self.mass_spread, self.k_f_spread = float(gust_max), float(mass_spread), float(k_f_spread)
+        self.gravity_range, self.drag_range = tuple(gravity_range), tuple(drag_range)
+        self.gamma_range = tuple(gamma_range)
+        self.omega_max = float(omega_max)
+        self.obstacle_radius, self.d_safe = 0.07, 0.15
+        # nominal translational PD (flies straight at the goal), speed limit
+        self.k_p, self.k_d, self.v_max = 25.0, 9.0, 0.5
+        self.spec = SceneSpec(
+            name="quadrotor", state_dim=13, control_dim=3, measurement_dim=26, learn_dim=6, config_dim=3,
+            dt=float(dt), horizon=horizon, control_min=tuple(-a for a in accel_limit), control_max=accel_limit,
+            constraint_names=("obstacle",), goal_tolerance=0.10)
+        self.sensors = QuadrotorSensors(self.device)
+
+        wp.init()
+        self._wp_device = wp.device_from_torch(self.device)
+        drone = newton.ModelBuilder(gravity=(0.0, 0.0, -GRAVITY))
+        drone.add_body(mass=MASS, inertia=wp.mat33(INERTIA[0], 0.0, 0.0, 0.0, INERTIA[1], 0.0, 0.0, 0.0, INERTIA[2]),
+                       label="crazyflie")
+        builder = newton.ModelBuilder(gravity=(0.0, 0.0, -GRAVITY))
+        builder.replicate(drone, num_worlds)
+        self.model = builder.finalize(device=self._wp_device)
+        self.solver = newton.solvers.SolverSemiImplicit(self.model, angular_damping=0.0)
+        self.control = self.model.control()
+        n = num_worlds
+        self._step_op = WarpOp(self._step_fn, (wp.float32, wp.vec3), (((n, 13), wp.float32),))
+        self._rotor_op = WarpOp(self._rotor_fn, (wp.float32, wp.vec4), (((n, 13), wp.float32),))
+        self._wrench_op = WarpOp(self._wrench_fn, (wp.float32, wp.vec4), (((n, 6), wp.spatial_vector),))
+        self._command_op = WarpOp(self._command_fn, (wp.float32, wp.vec3), (((n, 4), wp.vec4),))
+        self.reset(seed)
+
+    # -- episode ------------------------------------------------------------------------------
+    def reset(self, seed: int) -> Episode:
+        """Sample one trial per world (protocol in the module docstring), install it, return it."""
+        g = torch.Generator().manual_seed(int(seed))
+        n = self.num_worlds
+
+        def U(lo, hi, *shape):
+            return lo + (hi - lo) * torch.rand(n, *shape, generator=g)
+
+        def unit(*shape):
+            v = torch.randn(n, *shape, 3, generator=g)
+            return v / v.norm(dim=-1, keepdim=True)
+
+        r_obs = self.obstacle_radius
+        start = torch.cat([U(-0.45, 0.45, 2), U(0.05, 0.15, 1)], dim=1)
+        goal_z = U(0.5, 0.7, 1)
+        dz = goal_z - start[:, 2:3]
+        reach = r_obs + self.d_safe + START_CLEARANCE  # start/goal distance to the obstacle centre
+        rho_min2 = ((2.0 * reach) ** 2 - dz ** 2).clamp_min(0.0)  # path length >= 2 reach
+        rho = torch.sqrt(rho_min2 + (0.25 - rho_min2) * torch.rand(n, 1, generator=g))
+        ang = U(0.0, 2.0 * math.pi, 1)
+        goal_p = torch.cat([start[:, :2] + rho * torch.cat([torch.cos(ang), torch.sin(ang)], 1), goal_z], dim=1)
+        path = goal_p - start
+        length = path.norm(dim=1, keepdim=True)
+        along = path / length
+        f_lo = torch.maximum(torch.full_like(length, 0.4), reach / length)
+        f_hi = torch.minimum(torch.full_like(length, 0.6), 1.0 - reach / length)
+        frac = f_lo + (f_hi - f_lo) * torch.rand(n, 1, generator=g)
+        side = unit()
+        side = side - (side * along).sum(1, keepdim=True) * along
+        side = side / side.norm(dim=1, keepdim=True)
+        centre = start + frac * path + side * U(0.0, 0.03, 1)
+
+        gust_frac = U(0.3, 0.7, 1)
+        strength = U(0.0, self.gust_max, 1)
+        yaw_start, yaw_goal = U(-math.pi, math.pi), U(-math.pi, math.pi)
+        mass = MASS * (1.0 + self.mass_spread * U(-1.0, 1.0))
+        params = {
+            "mass": mass,
+            "inertia": torch.tensor(INERTIA) * (mass / MASS)[:, None],
+            "k_f": K_F * (1.0 + self.k_f_spread * U(-1.0, 1.0)),
+            "k_m": torch.full((n,), K_M),
+            "gravity": U(*self.gravity_range),
+            "drag": U(*self.drag_range),
+            "gust_const": 0.6 * strength * unit(),
+            "gust_wave": 0.4 * strength * unit(),
+            "gust_wavevector": (2.0 * math.pi / GUST_WAVELENGTH) * unit(),
+            "gust_phase": U(0.0, 2.0 * math.pi),
+            "gust_centre": start + gust_frac * path,
+            "gust_radius": (0.8 * torch.minimum(gust_frac, 1.0 - gust_frac) * length).clamp_max(0.3)[:, 0],
+            "gamma": U(*self.gamma_range, 4),
+            "yaw_goal": yaw_goal,
+        }
+        zeros3 = torch.zeros(n, 3)
+        x0 = torch.cat([start, yaw_quat(yaw_start), zeros3, zeros3], dim=1)
+        dev = self.device
+        episode = Episode(
+            x0=x0.to(dev), goal=torch.cat([goal_p, yaw_goal[:, None]], 1).to(dev),
+            obstacles=torch.cat([centre, torch.full((n, 1), r_obs)], 1).to(dev),
+            params={k: v.to(dev).float().contiguous() for k, v in params.items()}, seed=int(seed))
+        self.set_episode(episode)
+        return episode
+
+    PARAM_SHAPES = {"mass": (), "inertia": (3,), "k_f": (), "k_m": (), "gravity": (), "drag": (),
+                    "gust_const": (3,), "gust_wave": (3,), "gust_wavevector": (3,), "gust_phase": (),
+                    "gust_centre": (3,), "gust_radius": (), "gamma": (4,), "yaw_goal": ()}
+
+    def set_episode(self, episode: Episode) -> None:
+        """Install an episode's per-world parameters (e.g. after editing ``episode.params``)."""
+        n, p = self.num_worlds, episode.params
+        for k, shape in self.PARAM_SHAPES.items():
+            t = p.get(k)
+            if not isinstance(t, torch.Tensor) or t.shape != (n, *shape) or t.device != self.device \
+                    or t.dtype != torch.float32 or not torch.isfinite(t).all():
+                raise ValueError(f"params[{k!r}]: need a finite float32 tensor {(n, *shape)} on {self.device}")
+        if any((p[k] <= 0).any() for k in ("mass", "inertia", "k_f", "gust_radius")):
+            raise ValueError("params: mass, inertia, k_f and gust_radius must be > 0")
+        if episode.obstacles.shape != (n, 4) or episode.goal.shape != (n, 4):
+            raise ValueError(f"episode: obstacles and goal need shape ({n}, 4)")
+        self.episode = episode
+        self.params = {k: p[k].detach().clone() for k in self.PARAM_SHAPES}  # later edits need set_episode
+        m = self.model
+        inertia = torch.diag_embed(self.params["inertia"])
+        grav = torch.zeros(m.gravity.shape[0], 3, device=self.device)
+        grav[:, 2] = -GRAVITY
+        grav[:n, 2] = -self.params["gravity"]
+        with torch_stream(self.device):  # one body per world: body index = world index
+            m.body_mass.assign(wp.from_torch(self.params["mass"]))
+            m.body_inv_mass.assign(wp.from_torch((1.0 / self.params["mass"]).contiguous()))
+            m.body_inertia.assign(wp.from_torch(inertia.contiguous(), dtype=wp.mat33))
+            m.body_inv_inertia.assign(wp.from_torch(torch.diag_embed(1.0 / self.params["inertia"]).contiguous(),
+                                                    dtype=wp.mat33))
+            m.gravity.assign(wp.from_torch(grav, dtype=wp.vec3))
+        vec = {k: wp.vec3 for k in ("gust_const", "gust_wave", "gust_wavevector", "gust_centre")}
+        self._wp = {k: wp.from_torch(self.params[k], dtype=vec.get(k, wp.float32)) for k in
+                    ("k_f", "k_m", "drag", "gust_const", "gust_wave", "gust_wavevector", "gust_phase",
+                     "gust_centre", "gust_radius", "yaw_goal")}
+        self.sensors.set_environment(episode.obstacles[:, :3].contiguous(), self.params["gamma"])
+
+    # -- Warp programs (run through sim.warp_call) --------------------------------------------
+    def _new_state(self, requires_grad: bool) -> newton.State:
+        """Fresh body buffers for one physics step (the only State arrays this model uses)."""
+        s = newton.State()
+        n, d = self.num_worlds, self._wp_device
+        s.body_q = wp.empty(n, dtype=wp.transform, device=d, requires_grad=requires_grad)
+        s.body_qd = wp.empty(n, dtype=wp.spatial_vector, device=d, requires_grad=requires_grad)
+        s.body_f = wp.empty(n, dtype=wp.spatial_vector, device=d, requires_grad=requires_grad)
+        return s
+
+    def _launch(self, kernel, inputs, outputs):
+        wp.launch(kernel, dim=self.num_worlds, inputs=inputs, outputs=outputs, device=self._wp_device)
+
+    def _controller(self, state, a_cmd, w):
+        lo, hi = self.spec.control_min, self.spec.control_max
+        self._launch(kq.geometric_controller,
+                     [state.body_q, state.body_qd, a_cmd, self._wp["yaw_goal"], wp.vec3(*lo), wp.vec3(*hi), MASS,
+                      GRAVITY, wp.vec3(*INERTIA), wp.vec3(*K_ATT), wp.vec3(*K_RATE), K_F, K_M, ARM,
+                      self.omega_max ** 2, YAW_ERROR_MAX], [w])
+
+    def _wrench(self, state, w):
+        p = self._wp
+        self._launch(kq.rotor_wrench,
+                     [state.body_q, state.body_qd, w, p["k_f"], p["k_m"], p["drag"], p["gust_const"], p["gust_wave"],
+                      p["gust_wavevector"], p["gust_phase"], p["gust_centre"], p["gust_radius"], ARM], [state.body_f])
+
+    def _integrate(self, x_in, x_out, command, requires_grad: bool, rotors: bool):
+        states = [self._new_state(requires_grad) for _ in range(self.substeps + 1)]
+        self._launch(kq.state_to_body, [x_in], [states[0].body_q, states[0].body_qd])
+        if rotors:
+            w = wp.empty(self.num_worlds, dtype=wp.vec4, device=self._wp_device, requires_grad=requires_grad)
+            self._launch(kq.rotor_speed_squared, [command, self.omega_max], [w])
+        for s in range(self.substeps):
+            if not rotors:
+                w = wp.empty(self.num_worlds, dtype=wp.vec4, device=self._wp_device, requires_grad=requires_grad)
+                self._controller(states[s], command, w)
+            self._wrench(states[s], w)
+            self.solver.step(states[s], states[s + 1], self.control, None, self.physics_dt)
+        self._launch(kq.body_to_state, [states[-1].body_q, states[-1].body_qd], [x_out])
+
+    def _step_fn(self, ins, outs, requires_grad):
+        self._integrate(ins[0], outs[0], ins[1], requires_grad, rotors=False)
+
+    def _rotor_fn(self, ins, outs, requires_grad):
+        self._integrate(ins[0], outs[0], ins[1], requires_grad, rotors=True)
+
+    def _wrench_fn(self, ins, outs, requires_grad):
+        s = self._new_state(requires_grad)
+        w = wp.empty(self.num_worlds, dtype=wp.vec4, device=self._wp_device, requires_grad=requires_grad)
+        self._launch(kq.state_to_body, [ins[0]], [s.body_q, s.body_qd])
+        self._launch(kq.rotor_speed_squared, [ins[1], self.omega_max], [w])
+        s.body_f = outs[0]
+        self._wrench(s, w)
+
+    def _command_fn(self, ins, outs, requires_grad):
+        s = self._new_state(requires_grad)
+        self._launch(kq.state_to_body, [ins[0]], [s.body_q, s.body_qd])
+        self._controller(s, ins[1], outs[0])
+
+    # -- dynamics -----------------------------------------------------------------------------
+    def _check(self, name: str, t, width: int) -> None:
+        n = self.num_worlds
+        if not isinstance(t, torch.Tensor) or t.shape != (n, width):
+            raise ValueError(f"{name}: got shape {tuple(getattr(t, 'shape', ()))}; accepted: ({n}, {width})")
+        if t.dtype != torch.float32 or t.device != self.device:
+            raise ValueError(f"{name}: got {t.dtype} on {t.device}; accepted: torch.float32 on {self.device}")
+        if not torch.isfinite(t).all():
+            raise ValueError(f"{name}: contains NaN or inf")
+
+    def _check_state(self, x) -> None:
+        self._check("x", x, 13)
+        if (x[:, 3:7].norm(dim=1) < 1e-6).any():
+            raise ValueError("x: quaternion x[:, 3:7] has zero norm; accepted: a unit quaternion xyzw")
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """One control step: ``x [N, 13]``, ``u = a_cmd [N, 3]`` m/s² (clamped to the control
+        bounds by the firmware) -> ``x_next [N, 13]``. Differentiable in x and u."""
+        self._check_state(x)
+        self._check("u", u, 3)
+        return warp_call(self._step_op, x, u)[0]
+
+    def step_rotors(self, x: torch.Tensor, omega_rpm: torch.Tensor) -> torch.Tensor:
+        """Raw level: rotor speeds ``omega_rpm [N, 4]`` (rotor order in ``kernels.quadrotor``,
+        clamped to ``[0, omega_max]``) held for one control step. Differentiable in x and ω."""
+        self._check_state(x)
+        self._check("omega_rpm", omega_rpm, 4)
+        return warp_call(self._rotor_op, x, omega_rpm)[0]
+
+    def wrench(self, x: torch.Tensor, omega_rpm: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """External wrench at ``x`` under rotor speeds ``omega_rpm`` (gravity excluded):
+        ``(force [N, 3] N, torque [N, 3] N m)``, both world frame, torque about the COM."""
+        self._check_state(x)
+        self._check("omega_rpm", omega_rpm, 4)
+        f = warp_call(self._wrench_op, x, omega_rpm)[0]
+        return f[:, :3], f[:, 3:]
+
+    def rotor_command(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Rotor speeds ``[N, 4]`` rpm the onboard controller commands at ``x`` for ``u = a_cmd``."""
+        self._check_state(x)
+        self._check("u", u, 3)
+        return torch.sqrt(warp_call(self._command_op, x, u)[0])
+
+    # -- protocol -----------------------------------------------------------------------------
+    def constraints(self, x: torch.Tensor) -> torch.Tensor:
+        return (_norm(x[:, 0:3] - self.episode.obstacles[:, :3]) - self.obstacle_radius - self.d_safe)[:, None]
+
+    def learn_state(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.cat([x[:, 0:3], x[:, 7:10]], dim=1)
+
+    def position(self, x: torch.Tensor) -> torch.Tensor:
+        return x[:, 0:3]
+
+    def nominal_controller(self, z_hat: torch.Tensor, episode: Episode) -> torch.Tensor:
+        """PD straight at the goal (through any obstacle): ``v_des = (k_p/k_d)(p_goal − p)`` with
+        ‖v_des‖ ≤ 0.5 m/s, ``a_cmd = k_d (v_des − v)`` clamped to the bounds [m/s²]."""
+        e = episode.goal[:, :3] - z_hat[:, 0:3]
+        v_des = (self.k_p / self.k_d) * e
+        v_des = v_des * (self.v_max / _norm(v_des).clamp_min(self.v_max))[:, None]
+        a = self.k_d * (v_des - z_hat[:, 3:6])
+        lo = torch.tensor(self.spec.control_min, device=a.device)
+        hi = torch.tensor(self.spec.control_max, device=a.device)
+        return torch.maximum(torch.minimum(a, hi), lo)
+
+    def attitude_error(self, x: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+        """Angle [rad] ``[N]`` between the attitude in ``x`` and level at heading ``yaw [N]``."""
+        q = x[:, 3:7] / x[:, 3:7].norm(dim=1, keepdim=True)
+        c = (q * yaw_quat(yaw)).sum(1).abs().clamp_max(1.0)
+        return 2.0 * torch.acos(c)
+
+    def success(self, record: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Final position within ``goal_tolerance`` of the goal and attitude within 5° of level at
+        the goal yaw. ``record["x"] [T+1, N, 13]``; the goal is ``record["goal"]`` if present,
+        else the current episode's."""
+        x = record["x"][-1]
+        goal = record.get("goal", self.episode.goal)
+        close = (x[:, 0:3] - goal[:, :3]).norm(dim=1) <= self.spec.goal_tolerance
+        return close & (self.attitude_error(x, goal[:, 3]) <= math.radians(5.0))
+
+    # -- mCBF hooks (measurements only) -------------------------------------------------------
+    def state_measurement(self, y: torch.Tensor, radius: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``z_meas = [loc_p, loc_v]``, ``z_radius [N, 6]``: each component's error is at most its
+        block's ball radius (``radius`` as from ``MeasurementProcess.measure``)."""
+        sp, sv = self.sensors.block_slice("loc_p"), self.sensors.block_slice("loc_v")
+        return torch.cat([y[:, sp], y[:, sv]], 1), torch.cat([radius[:, sp], radius[:, sv]], 1)
+
+    def environment_estimate(self, y: torch.Tensor, radius: torch.Tensor, z_meas: torch.Tensor
+                             ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Obstacle centre ``[N, 3]`` from the depth sensor with the smallest radius bound:
+        ``ô = p̂ + R̂ ℓ e_i + y_i[:3]`` (R̂ from the exact ``att`` block), and
+        ``env_radius [N] = δ̂_i + δ̂_p`` bounding ``‖ô − p_obs‖``."""
+        s = self.sensors
+        starts = [s.block_slice(name).start for name in s.DEPTH]
+        rd = radius[:, starts]  # [N, 4]
+        best = rd.argmin(dim=1)
+        vec = torch.stack([y[:, k:k + 3] for k in starts], dim=1)  # [N, 4, 3]
+        q = y[:, s.block_slice("att")]
+        q = q / q.norm(dim=1, keepdim=True)
+        mounts = s.mount_points(z_meas[:, 0:3], q)  # [N, 4, 3]
+        idx = best[:, None, None].expand(-1, 1, 3)
+        env = (mounts + vec).gather(1, idx)[:, 0]
+        env_radius = rd.gather(1, best[:, None])[:, 0] + radius[:, s.block_slice("loc_p").start]
+        return env, env_radius
+
+    def barrier(self, z: torch.Tensor, env: torch.Tensor) -> torch.Tensor:
+        """``b0 = ‖p − ô‖ − r_obs − d_safe`` ``[N, 1]`` metres, differentiable in z and env."""
+        return (_norm(z[:, 0:3] - env) - self.obstacle_radius - self.d_safe)[:, None]

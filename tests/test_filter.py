@@ -1,0 +1,434 @@
+"""SafetyFilter: every backend against an exact reference, KKT certificates, status truthfulness."""
+
+import functools
+import itertools
+import math
+
+import daqp
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from scipy.optimize import linprog, nnls
+
+from bundlewarp.filter import BACKENDS, FAILED, SLACK, SOLVED, FilterInfo, SafetyFilter
+
+F64 = torch.float64
+
+
+def feasible_batch(N, n, c, seed, margin=0.5, spread=3.0):
+    """Random rows through a point inside a random per-world box; u_nom pushed well outside."""
+    g = torch.Generator().manual_seed(seed)
+    lo = -0.5 - 1.5 * torch.rand(N, n, generator=g, dtype=F64)
+    hi = 0.5 + 1.5 * torch.rand(N, n, generator=g, dtype=F64)
+    inside = lo + (hi - lo) * (0.1 + 0.8 * torch.rand(N, n, generator=g, dtype=F64))
+    A = torch.randn(N, c, n, generator=g, dtype=F64)
+    l = torch.einsum("icn,in->ic", A, inside) - margin * torch.rand(N, c, generator=g, dtype=F64)
+    u_nom = inside + spread * torch.randn(N, n, generator=g, dtype=F64)
+    return u_nom, A, l, lo, hi
+
+
+def exact_by_enumeration(u_nom, A, l, lo, hi):
+    """Exact projection by enumerating every face: each subset of rows held with equality and each
+    coordinate free / at its lower / at its upper bound. The optimum is the cheapest feasible
+    projection of u_nom onto a face's affine hull. numpy, one world: u_nom [n], A [c,n], l [c]."""
+    act = np.isfinite(l)
+    Aa, la = A[act], l[act]
+    m, n = Aa.shape
+    S = np.array(list(itertools.product([0.0, 1.0], repeat=m))).reshape(-1, m)  # [P1, m]
+    B = np.array(list(itertools.product([0, 1, 2], repeat=n)))  # [P2, n]
+    free = (B == 0).astype(float)
+    fixed = np.where(B == 1, lo, hi) * (1 - free)
+    A_S = Aa[None] * S[:, :, None]  # [P1, m, n]
+    A_SF = A_S[:, None] * free[None, :, None, :]  # [P1, P2, m, n]
+    rhs = S[:, None] * (la[None, None] - np.einsum("pmn,qn->pqm", A_S, fixed))
+    r = rhs - np.einsum("pqmn,n->pqm", A_SF, u_nom)
+    G = A_SF @ np.swapaxes(A_SF, -1, -2)
+    mu = np.einsum("pqij,pqj->pqi", np.linalg.pinv(G), r)
+    u = free * (u_nom + np.einsum("pqmn,pqm->pqn", A_SF, mu)) + fixed
+    ok = (u >= lo - 1e-10).all(-1) & (u <= hi + 1e-10).all(-1)
+    if m:
+        ok &= (np.einsum("mn,pqn->pqm", Aa, u) >= la - 1e-10).all(-1)
+    cost = np.where(ok, ((u - u_nom) ** 2).sum(-1), np.inf)
+    return u.reshape(-1, n)[np.argmin(cost)]
+
+
+def exact_by_daqp(u_nom, A, l, lo, hi):
+    """DAQP (dual active set, exact) on the raw, unscaled problem of one world."""
+    act = np.isfinite(l)
+    n, m = len(u_nom), int(act.sum())
+    x, _, flag, _ = daqp.solve(np.eye(n), -u_nom, np.ascontiguousarray(A[act]), np.r_[hi, np.full(m, np.inf)],
+                               np.r_[lo, l[act]], primal_tol=1e-12)
+    assert flag == 1
+    return x
+
+
+def reference(u_nom, A, l, lo, hi):
+    """Enumeration where it is affordable (2^c 3^n faces), DAQP beyond."""
+    n, c = A.shape[2], A.shape[1]
+    exact = exact_by_enumeration if 2**c * 3**n <= 40_000 else exact_by_daqp
+    arrays = [t.numpy() for t in (u_nom, A, l, lo, hi)]
+    return torch.from_numpy(np.stack([exact(*(x[i] for x in arrays)) for i in range(len(arrays[0]))]))
+
+
+@functools.lru_cache(maxsize=None)
+def reference_case(n, c):
+    """The batch of test_backend_matches_exact_reference and its exact solution, shared by backends."""
+    args = feasible_batch(12, n, c, seed=100 * n + c)
+    return args, reference(*args)
+
+
+def kkt_residual(u, u_nom, A, l, lo, hi, active_tol=1e-7):
+    """Independent KKT certificate for one world (numpy): primal violation and the best
+    stationarity residual with nonnegative multipliers on the active constraints only (so dual
+    feasibility and complementarity hold by construction)."""
+    act = np.isfinite(l)
+    Aa, la = A[act], l[act]
+    scale = 1.0 + np.abs(lo).max() + np.abs(hi).max()
+    norms = np.linalg.norm(Aa, axis=1) if len(la) else np.zeros(0)
+    row_gap = Aa @ u - la
+    primal = max(np.max(-row_gap / np.maximum(norms, 1e-300), initial=0.0), np.max(lo - u, initial=0), np.max(u - hi, initial=0))
+    cols = [-Aa[j] for j in range(len(la)) if row_gap[j] <= active_tol * scale * norms[j]]
+    n = len(u)
+    cols += [np.eye(n)[i] for i in range(n) if u[i] >= hi[i] - active_tol * scale]
+    cols += [-np.eye(n)[i] for i in range(n) if u[i] <= lo[i] + active_tol * scale]
+    target = u_nom - u
+    if not cols:
+        return primal, np.abs(target).max()
+    _, res = nnls(np.stack(cols, 1), target)
+    return primal, res
+
+
+BACKEND_CASES = [
+    (backend, n, c)
+    for backend in ("proxsuite", "daqp", "closed_form", "auto")
+    for n in (4, 7)
+    for c in (1, 4, 8)
+    if not (backend == "closed_form" and c > 1)
+]
+
+
+@pytest.mark.parametrize("backend,n,c", BACKEND_CASES)
+def test_backend_matches_exact_reference(backend, n, c):
+    args, u_ref = reference_case(n, c)
+    u, info = SafetyFilter(backend).solve(*args)
+    assert info.solved.all()
+    assert (u - u_ref).abs().max() < 1e-6
+    assert not info.infeasible.any()
+
+
+@pytest.mark.parametrize("backend,n,c", BACKEND_CASES)
+def test_kkt_conditions_hold_at_returned_u(backend, n, c):
+    args = feasible_batch(32, n, c, seed=7 * n + c)
+    u, info = SafetyFilter(backend).solve(*args)
+    assert info.solved.all()
+    for i in range(32):
+        primal, stationarity = kkt_residual(u[i].numpy(), *(t[i].numpy() for t in args))
+        assert primal < 1e-8 and stationarity < 1e-7, (i, primal, stationarity)
+
+
+def test_kkt_certificate_rejects_project_then_clip():
+    # a·u >= 1 with a = (1, 1), u_nom = (-2, 0), box [-1, 1]^2: projecting first gives (-0.5, 1.5),
+    # clipping that gives (-0.5, 1) with a·u = 0.5 < 1: infeasible. The exact answer is (0, 1).
+    u_nom = torch.tensor([[-2.0, 0.0]], dtype=F64)
+    A = torch.tensor([[[1.0, 1.0]]], dtype=F64)
+    l = torch.tensor([[1.0]], dtype=F64)
+    lo, hi = -torch.ones(2, dtype=F64), torch.ones(2, dtype=F64)
+    clipped = np.array([-0.5, 1.0])
+    primal, _ = kkt_residual(clipped, u_nom[0].numpy(), A[0].numpy(), l[0].numpy(), lo.numpy(), hi.numpy())
+    assert primal > 0.1
+    for backend in BACKENDS:
+        u, info = SafetyFilter(backend).solve(u_nom, A, l, lo, hi)
+        assert info.solved.all()
+        torch.testing.assert_close(u, torch.tensor([[0.0, 1.0]], dtype=F64), atol=1e-8, rtol=0)
+
+
+def test_closed_form_picks_the_one_active_row_of_many():
+    u_nom, A, l, lo, hi = feasible_batch(40, 7, 5, seed=3)
+    keep = torch.arange(40) % 5
+    l = torch.where(torch.arange(5)[None] == keep[:, None], l, -math.inf)
+    u_cf, info_cf = SafetyFilter("closed_form").solve(u_nom, A, l, lo, hi)
+    u_ref, info_ref = SafetyFilter("daqp").solve(u_nom, A, l, lo, hi)
+    assert (u_cf - u_ref).abs().max() < 1e-9
+    assert info_cf.solved.all() and (info_cf.iterations == 0).all() and (info_ref.iterations > 0).any()
+
+
+def test_closed_form_rejects_two_active_rows():
+    args = feasible_batch(3, 4, 2, seed=0)
+    with pytest.raises(ValueError, match="closed_form"):
+        SafetyFilter("closed_form").solve(*args)
+
+
+def test_auto_uses_closed_form_for_one_row_and_proxsuite_for_more():
+    args1 = feasible_batch(8, 4, 1, seed=1)
+    _, info1 = SafetyFilter("auto").solve(*args1)
+    assert (info1.iterations == 0).all()
+    args4 = feasible_batch(8, 4, 4, seed=1)
+    u_auto, info4 = SafetyFilter("auto").solve(*args4)
+    u_px, _ = SafetyFilter("proxsuite").solve(*args4)
+    assert (info4.iterations > 0).all() and torch.equal(u_auto, u_px)
+
+
+def infeasible_batch(N, n, c, seed):
+    """Rows whose bounds exceed what the box allows for most worlds: l_j > max over the box jointly."""
+    u_nom, A, l, lo, hi = feasible_batch(N, n, c, seed)
+    g = torch.Generator().manual_seed(seed + 1)
+    return u_nom, A, l + 2.0 * A.norm(dim=2) * (1 + torch.rand(N, c, generator=g, dtype=F64)), lo, hi
+
+
+def lp_margin(A, l, lo, hi):
+    """min t s.t. â_j·u + t ≥ l_j/‖a_j‖, lo ≤ u ≤ hi (scipy HiGHS). t < 0: strictly feasible; t > 0:
+    infeasible. Zero rows count as +inf if l > 0. None when there is no active row."""
+    act = np.isfinite(l)
+    norms = np.linalg.norm(A, axis=1)
+    if (act & (norms == 0) & (l > 0)).any():
+        return math.inf
+    act &= norms > 0
+    if not act.any():
+        return None
+    Aa, la = A[act] / norms[act, None], l[act] / norms[act]
+    n = A.shape[1]
+    res = linprog(
+        np.r_[np.zeros(n), 1.0],
+        A_ub=-np.hstack([Aa, np.ones((len(la), 1))]),
+        b_ub=-la,
+        bounds=[(lo[i], hi[i]) for i in range(n)] + [(None, None)],
+        method="highs",
+    )
+    assert res.status == 0, res.message
+    return res.fun
+
+
+@pytest.mark.parametrize("n,c", [(4, 1), (7, 4), (7, 8)])
+def test_infeasible_worlds_get_slack_and_all_backends_agree(n, c):
+    args = infeasible_batch(24, n, c, seed=11 * n + c)
+    results = {b: SafetyFilter(b).solve(*args) for b in BACKENDS if not (b == "closed_form" and c > 1)}
+    u_ref, info_ref = results["daqp"]
+    margins = [lp_margin(*(t[i].numpy() for t in args[1:])) for i in range(24)]
+    assert sum(m > 1e-6 for m in margins) >= 12  # the batch really is mostly infeasible
+    for i, m in enumerate(margins):
+        assert info_ref.status[i] == (SLACK if m > 1e-6 else SOLVED), (i, m)
+    for b, (u, info) in results.items():
+        assert torch.equal(info.status, info_ref.status), b
+        assert (u - u_ref).abs().max() < 1e-6, b
+        assert torch.isfinite(u).all() and (info.slack[info.infeasible] > 0).all()
+
+
+def test_slack_solution_is_the_penalised_optimum():
+    # one world, one row a = (1, 0), l = 3, box [-1, 1]^2, u_nom = (0, 0.5): the rows cannot hold;
+    # minimise (u1)^2 + (u2 - 0.5)^2 + ρ s^2 with u1 + s >= 3: u1 = 1 (box), s = 2.
+    u_nom = torch.tensor([[0.0, 0.5]], dtype=F64)
+    A = torch.tensor([[[1.0, 0.0]]], dtype=F64)
+    l = torch.tensor([[3.0]], dtype=F64)
+    lo, hi = -torch.ones(2, dtype=F64), torch.ones(2, dtype=F64)
+    for backend in BACKENDS:
+        u, info = SafetyFilter(backend, slack_penalty=1e6).solve(u_nom, A, l, lo, hi)
+        assert info.status.tolist() == [SLACK] and info.infeasible.all() and not info.solved.any()
+        torch.testing.assert_close(u, torch.tensor([[1.0, 0.5]], dtype=F64), atol=1e-9, rtol=0)
+        torch.testing.assert_close(info.slack, torch.tensor([2.0], dtype=F64), atol=1e-9, rtol=0)
+    # box [-2, 2]^2, ρ = 4: unboxed the split would be u1 = 2.4, s = 0.6; the box caps u1 at 2, so
+    # s = 1 (multiplier λ = ρ s = 4, u1 = clip(0 + λ) = 2)
+    narrow = torch.tensor([2.0, 2.0], dtype=F64)
+    for backend in BACKENDS:
+        u, info = SafetyFilter(backend, slack_penalty=4.0).solve(u_nom, A, l, -narrow, narrow)
+        assert info.status.tolist() == [SLACK]
+        torch.testing.assert_close(u, torch.tensor([[2.0, 0.5]], dtype=F64), atol=1e-8, rtol=0)
+        torch.testing.assert_close(info.slack, torch.tensor([1.0], dtype=F64), atol=1e-8, rtol=0)
+
+
+def test_slack_penalty_trades_control_against_violation():
+    # one row u1 + u2 >= 8 over the box [-1, 3]^2 (at most 6) at u_nom = (0, 0): infeasible; a small ρ
+    # keeps u nearer u_nom and leaves more slack than a large one.
+    u_nom = torch.zeros(1, 2, dtype=F64)
+    A = torch.tensor([[[1.0, 1.0]]], dtype=F64)
+    lo, hi = -torch.ones(2, dtype=F64), 3 * torch.ones(2, dtype=F64)
+    for backend in BACKENDS:
+        u_small, info_small = SafetyFilter(backend, slack_penalty=0.5).solve(u_nom, A, torch.tensor([[8.0]], dtype=F64), lo, hi)
+        u_big, _ = SafetyFilter(backend, slack_penalty=1e6).solve(u_nom, A, torch.tensor([[8.0]], dtype=F64), lo, hi)
+        # ρ = 0.5: u = λ(1,1) with 2λ + λ/0.5 = 8 -> λ = 2, s = 4
+        torch.testing.assert_close(u_small, torch.tensor([[2.0, 2.0]], dtype=F64), atol=1e-8, rtol=0)
+        torch.testing.assert_close(info_small.slack, torch.tensor([4.0], dtype=F64), atol=1e-8, rtol=0)
+        torch.testing.assert_close(u_big, torch.tensor([[3.0, 3.0]], dtype=F64), atol=1e-6, rtol=0)
+
+
+def test_zero_rows_are_ignored_or_force_slack():
+    u_nom, A, l, lo, hi = feasible_batch(4, 4, 2, seed=5)
+    A[:, 1] = 0.0
+    l[:2, 1] = -0.5  # 0 ≥ -0.5 always holds
+    l[2:, 1] = 0.25  # 0 ≥ 0.25 never holds
+    for backend in ("proxsuite", "daqp", "auto"):
+        u, info = SafetyFilter(backend).solve(u_nom, A, l, lo, hi)
+        assert info.status.tolist() == [SOLVED, SOLVED, SLACK, SLACK], backend
+        torch.testing.assert_close(info.slack[2:], torch.full((2,), 0.25, dtype=F64), atol=1e-9, rtol=0)
+        one_row, _ = SafetyFilter("closed_form").solve(u_nom, A[:, :1], l[:, :1], lo, hi)
+        # the zero row changes nothing about u (solved) and only adds its constant slack otherwise
+        assert (u[:2] - one_row[:2]).abs().max() < 1e-6
+        assert (A[2:, 0] * u[2:]).sum(1).ge(l[2:, 0] - 1e-6).all()
+
+
+def test_batchqp_is_reused_and_updated_in_place():
+    f = SafetyFilter("proxsuite")
+    first = feasible_batch(16, 7, 4, seed=21)
+    f.solve(*first)
+    batch = f._batch
+    second = feasible_batch(16, 7, 4, seed=22)
+    u, info = f.solve(*second)
+    assert f._batch is batch
+    assert info.solved.all() and not info.exact_fallback.any()
+    assert (u - reference(*second)).abs().max() < 1e-6
+    f.solve(*feasible_batch(8, 7, 4, seed=23))
+    assert f._batch is not batch  # new shape, new batch
+
+
+def test_float32_in_float32_out_and_shared_box():
+    u_nom, A, l, lo, hi = feasible_batch(16, 4, 4, seed=9)
+    box_lo, box_hi = lo[0], hi[0]
+    u64, info64 = SafetyFilter("proxsuite").solve(u_nom, A, l, box_lo, box_hi)
+    u64_rows, _ = SafetyFilter("proxsuite").solve(u_nom, A, l, box_lo.expand(16, 4), box_hi.expand(16, 4))
+    assert (u64 - u64_rows).abs().max() < 1e-9
+    args32 = [t.float() for t in (u_nom, A, l, box_lo, box_hi)]
+    for backend in ("proxsuite", "daqp", "auto"):
+        u32, info32 = SafetyFilter(backend).solve(*args32)
+        assert u32.dtype == torch.float32 and info32.slack.dtype == torch.float32
+        assert info32.status.dtype == torch.int8 and info32.iterations.dtype == torch.int32
+        assert (u32.double() - SafetyFilter(backend).solve(*[t.double() for t in args32])[0]).abs().max() < 1e-6
+
+
+def test_filter_info_fields_are_per_world_tensors():
+    args = feasible_batch(5, 4, 4, seed=2)
+    _, info = SafetyFilter().solve(*args)
+    assert isinstance(info, FilterInfo)
+    for name in ("status", "solved", "infeasible", "slack", "iterations", "exact_fallback"):
+        assert getattr(info, name).shape == (5,), name
+    assert info.solved.dtype == torch.bool and torch.equal(info.solved, info.status == SOLVED)
+
+
+def _bad_inputs():
+    u_nom, A, l, lo, hi = feasible_batch(3, 4, 2, seed=0)
+    nan_A = A.clone()
+    nan_A[0, 0, 0] = math.nan
+    plus_inf_l = l.clone()
+    plus_inf_l[1, 0] = math.inf
+    return [
+        ("u_nom", (u_nom[0], A, l, lo, hi)),
+        ("A", (u_nom, A[:, :, :3], l, lo, hi)),
+        ("l", (u_nom, A, l[:, :1], lo, hi)),
+        ("u_min", (u_nom, A, l, lo[:, :2], hi)),
+        ("u_max", (u_nom, A, l, lo, hi[:2])),
+        ("A", (u_nom, nan_A, l, lo, hi)),
+        ("l", (u_nom, A, plus_inf_l, lo, hi)),
+        ("u_min, u_max", (u_nom, A, l, hi, lo)),
+        ("dtype", (u_nom.int(), A, l, lo, hi)),
+        ("A: dtype", (u_nom, A.float(), l, lo, hi)),
+        ("u_max", (u_nom, A, l, lo, hi.numpy())),
+    ]
+
+
+@pytest.mark.parametrize("name,args", _bad_inputs())
+def test_bad_inputs_raise_value_error_naming_the_parameter(name, args):
+    with pytest.raises(ValueError, match=name):
+        SafetyFilter().solve(*args)
+
+
+@pytest.mark.parametrize("kwargs,name", [
+    ({"backend": "osqp"}, "backend"), ({"slack_penalty": 0.0}, "slack_penalty"),
+    ({"slack_penalty": math.inf}, "slack_penalty"), ({"num_threads": 0}, "num_threads"),
+])
+def test_bad_settings_raise_value_error(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        SafetyFilter(**kwargs)
+
+
+def test_unknown_backend_message_lists_accepted_names():
+    with pytest.raises(ValueError, match="closed_form.*daqp.*proxsuite"):
+        SafetyFilter("osqp")
+
+
+# ----------------------------------------------------------------------------- fuzz
+
+ROW_KINDS = ("random", "zero", "duplicate", "opposite", "inactive", "tiny", "huge")
+
+
+@st.composite
+def batches(draw):
+    N = draw(st.integers(1, 5))
+    n = draw(st.integers(1, 7))
+    c = draw(st.integers(0, 6))
+    kinds = draw(st.lists(st.sampled_from(ROW_KINDS), min_size=c, max_size=c))
+    box_scale = 10.0 ** draw(st.integers(-4, 4))
+    row_scale = 10.0 ** draw(st.integers(-4, 4))
+    nominal_scale = 10.0 ** draw(st.integers(-2, 3))
+    shift = draw(st.sampled_from([0.0, 0.1, 1.0, 10.0]))  # pushes l past the feasible point
+    degenerate_box = draw(st.booleans())
+    seed = draw(st.integers(0, 2**31 - 1))
+    rng = np.random.default_rng(seed)
+    center = box_scale * rng.normal(size=(N, n))
+    half = box_scale * rng.uniform(0.1, 1.0, size=(N, n))
+    if degenerate_box:
+        half[:, 0] = 0.0
+    lo, hi = center - half, center + half
+    inside = lo + (hi - lo) * rng.uniform(size=(N, n))
+    A = row_scale * rng.normal(size=(N, c, n))
+    for j, kind in enumerate(kinds):
+        if kind == "zero":
+            A[:, j] = 0.0
+        elif kind in ("duplicate", "opposite") and j > 0:
+            A[:, j] = A[:, j - 1] * (1.0 if kind == "duplicate" else -1.0)
+        elif kind == "tiny":
+            A[:, j] *= 1e-9
+        elif kind == "huge":
+            A[:, j] *= 1e6
+    l = np.einsum("icn,in->ic", A, inside) + shift * box_scale * np.linalg.norm(A, axis=2) * rng.uniform(-0.5, 1, size=(N, c))
+    for j, kind in enumerate(kinds):
+        if kind == "inactive":
+            l[:, j] = -np.inf
+        elif kind == "zero":
+            l[:, j] = rng.choice([-1.0, 0.0, 1.0], size=N)
+    u_nom = inside + nominal_scale * box_scale * rng.normal(size=(N, n))
+    return [torch.from_numpy(x) for x in (u_nom, A, l, lo, hi)]
+
+
+@settings(max_examples=int(__import__("os").environ.get("FUZZ_N", 60)), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(batches())
+def test_fuzz_never_nan_and_status_is_truthful(batch):
+    u_nom, A, l, lo, hi = batch
+    N, n = u_nom.shape
+    margins = [lp_margin(A[i].numpy(), l[i].numpy(), lo[i].numpy(), hi[i].numpy()) for i in range(N)]
+    box_size = 1.0 + float(torch.maximum(lo.abs(), hi.abs()).max())
+    single_row = int(torch.isfinite(l).sum(1).max()) <= 1 if l.shape[1] else True
+    statuses = {}
+    for backend in BACKENDS:
+        if backend == "closed_form" and not single_row:
+            continue
+        u, info = SafetyFilter(backend).solve(u_nom, A, l, lo, hi)
+        assert torch.isfinite(u).all() and torch.isfinite(info.slack).all()
+        assert ((u >= lo) & (u <= hi)).all()
+        assert (info.status != FAILED).all(), backend
+        gap = torch.where(torch.isfinite(l), l - torch.einsum("icn,in->ic", A, u), torch.zeros_like(l))
+        norms = A.norm(dim=2)
+        for i in range(N):
+            m = margins[i]
+            if info.status[i] == SOLVED:  # rows hold to tolerance (relative to row and box size)
+                assert (gap[i] <= 1e-7 * box_size * norms[i]).all(), (backend, i, gap[i])
+                assert m is None or m <= 1e-7 * box_size, (backend, i, m)
+            else:  # declared infeasible: the LP must not find a strictly feasible point
+                assert m is not None and m >= -1e-7 * box_size, (backend, i, m)
+                assert info.infeasible[i] and info.slack[i] >= 0
+            if m is not None and m > 1e-6 * box_size:
+                assert info.status[i] == SLACK, (backend, i, m)
+        statuses[backend] = info.status
+    # backends agree on status wherever the LP margin is clear of the tolerance band
+    clear = torch.tensor([m is None or abs(m) > 1e-6 * box_size for m in margins])
+    for backend, status in statuses.items():
+        assert torch.equal(status[clear], statuses["daqp"][clear]), backend
+
+
+def test_no_rows_gives_clipped_nominal_and_empty_batch_is_fine():
+    u_nom, A, l, lo, hi = feasible_batch(6, 4, 0, seed=4)
+    for backend in BACKENDS:
+        u, info = SafetyFilter(backend).solve(u_nom, A, l, lo, hi)
+        assert (u - torch.minimum(torch.maximum(u_nom, lo), hi)).abs().max() < 1e-8 and info.solved.all(), backend
+    u, info = SafetyFilter().solve(*feasible_batch(0, 4, 2, seed=4))
+    assert u.shape == (0, 4) and info.status.shape == (0,)

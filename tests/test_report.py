@@ -1,0 +1,163 @@
+"""The metrics table, the atomic JSON/CSV writers and the trajectory plot."""
+
+import csv
+import json
+import math
+import os
+import sys
+
+import pytest
+import torch
+
+from bundlewarp.experiments import report
+from bundlewarp.metrics import METRICS, summarize
+
+
+def summaries():
+    ours = summarize({"SR": torch.tensor([1.0, 0.0, 1.0, 1.0]), "PL": torch.tensor([1.0, 2.0, 3.0, 4.0]),
+                      "GRS": torch.tensor([10.0, float("nan"), 20.0, 30.0]),
+                      "CS": torch.tensor([1e-5, 2e-5, 3e-5, 4e-5])})
+    base = summarize({name: torch.tensor([0.5, 0.25]) for name in METRICS})
+    return {"ours": ours, "baseline": base}
+
+
+def test_table_has_one_aligned_row_per_method_with_mean_std():
+    text = report.format_table(summaries())
+    lines = text.splitlines()
+    assert len(lines) == 4 and len({len(line) for line in lines}) == 1, text
+    header, ours, base = lines[0], lines[2], lines[3]
+    for name in METRICS:
+        assert name in header
+    assert ours.startswith("ours") and base.startswith("baseline")
+    assert "75.0±50.0" in ours                # SR in percent, sample std
+    assert "20.0±10.0 [3]" in ours            # GRS over the 3 trials that reached the goal
+    assert "2.5e-05±1.3e-05" in ours          # tiny values keep their digits
+    assert ours.split()[1] == "4" and ours.count(" - ") >= 5   # n column; missing metrics shown as "-"
+    assert "0.375±0.177" in base and "37.5±17.7" in base
+
+
+def test_table_rejects_empty_rows():
+    with pytest.raises(ValueError, match="rows"):
+        report.format_table({})
+
+
+def test_json_is_strict_atomic_and_overwrites(tmp_path):
+    path = tmp_path / "out" / "summary.json"
+    report.write_json_atomic(path, {"old": 1})
+    report.write_json_atomic(path, {"ours": summaries()["ours"], "x": torch.tensor([1.5, float("nan")]),
+                                    "k": (1, 2)})
+
+    def no_constants(name):
+        raise AssertionError(f"non-strict JSON constant {name}")
+
+    data = json.loads(path.read_text(), parse_constant=no_constants)
+    assert data["x"] == [1.5, None] and data["k"] == [1, 2] and "old" not in data
+    assert data["ours"]["SR"] == {"mean": 75.0, "std": 50.0, "n": 4}
+    assert os.listdir(path.parent) == ["summary.json"]
+
+
+def test_unserialisable_json_leaves_the_old_file_and_no_temp(tmp_path):
+    path = tmp_path / "summary.json"
+    report.write_json_atomic(path, {"ok": True})
+    with pytest.raises(TypeError):
+        report.write_json_atomic(path, {"bad": object()})
+    assert json.loads(path.read_text()) == {"ok": True} and os.listdir(tmp_path) == ["summary.json"]
+
+
+def test_interrupted_write_removes_its_temp_file(tmp_path):
+    path = tmp_path / "metrics.csv"
+    path.write_text("previous\n")
+
+    def fail(f):
+        f.write("half")
+        raise RuntimeError("interrupted")
+
+    with pytest.raises(RuntimeError, match="interrupted"):
+        report._write_atomic(path, fail)
+    assert path.read_text() == "previous\n" and os.listdir(tmp_path) == ["metrics.csv"]
+
+
+def test_metrics_csv_one_row_per_method_and_metric(tmp_path):
+    rows = summaries()
+    path = tmp_path / "metrics.csv"
+    report.write_csv_atomic(path, rows)
+    with open(path, newline="") as f:
+        read = list(csv.DictReader(f))
+    assert len(read) == sum(len(s) for s in rows.values())
+    assert list(read[0]) == ["method", "metric", "mean", "std", "n"]
+    for r in read:
+        s = rows[r["method"]][r["metric"]]
+        for key in ("mean", "std"):
+            assert float(r[key]) == s[key] or (math.isnan(float(r[key])) and math.isnan(s[key]))
+        assert int(r["n"]) == s["n"]
+    assert os.listdir(tmp_path) == ["metrics.csv"]
+
+
+def test_trials_csv_round_trips_per_trial_values(tmp_path):
+    per_trial = {"ours": {"SR": torch.tensor([1.0, 0.0]), "GRS": torch.tensor([3.0, float("nan")])},
+                 "base": {"SR": torch.tensor([0.0, 1.0, 1.0]), "PL": torch.tensor([0.1, 0.2, 0.3])}}
+    path = tmp_path / "trials.csv"
+    report.write_trials_csv_atomic(path, per_trial)
+    with open(path, newline="") as f:
+        read = list(csv.DictReader(f))
+    assert list(read[0]) == ["method", "trial", "SR", "GRS", "PL"]
+    assert [(r["method"], r["trial"]) for r in read] == [("ours", "0"), ("ours", "1"), ("base", "0"),
+                                                          ("base", "1"), ("base", "2")]
+    assert float(read[0]["GRS"]) == 3.0 and math.isnan(float(read[1]["GRS"])) and read[0]["PL"] == ""
+    assert float(read[4]["PL"]) == pytest.approx(0.3) and float(read[3]["SR"]) == 1.0
+
+
+def test_trials_csv_rejects_ragged_metrics(tmp_path):
+    with pytest.raises(ValueError, match="common"):
+        report.write_trials_csv_atomic(tmp_path / "t.csv", {"m": {"SR": torch.zeros(2), "PL": torch.zeros(3)}})
+    assert os.listdir(tmp_path) == []
+
+
+def scene_batch(n=4, steps=60):
+    """Straight-ish paths from start to goal bending around a sphere in the middle."""
+    g = torch.Generator().manual_seed(1)
+    start = torch.rand(n, 3, generator=g) * 0.4 + torch.tensor([-0.9, -0.2, 0.05])
+    goal = torch.rand(n, 3, generator=g) * 0.4 + torch.tensor([0.5, -0.2, 0.5])
+    s = torch.linspace(0, 1, steps + 1)[:, None, None]
+    line = start + s * (goal - start)
+    centre = 0.5 * (start + goal) + torch.tensor([0.0, 0.05, -0.05])
+    bend = torch.sin(math.pi * s) * torch.tensor([0.0, 0.3, 0.1])
+    return {"ours": line + bend, "baseline": line}, goal, centre, torch.full((n,), 0.07), start
+
+
+def test_plot_writes_a_png_with_drawn_content(tmp_path):
+    from PIL import Image
+
+    pos, goal, centre, radius, start = scene_batch()
+    path = tmp_path / "traj.png"
+    report.plot_trajectories(path, pos, goal, centre, radius, start, margin=0.15, max_trials=3)
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 20_000
+    image = Image.open(path).convert("L")
+    assert image.size[0] > 800 and image.size[1] > 800        # two methods -> two rows of panels
+    lo, hi = image.getextrema()
+    assert hi - lo > 200
+    assert os.listdir(tmp_path) == ["traj.png"]
+
+
+@pytest.mark.parametrize("change, match", [
+    (lambda a: a.update(goal=torch.zeros(4, 2)), "goal"),
+    (lambda a: a.update(start=torch.zeros(3, 3)), "start"),
+    (lambda a: a.update(obstacle_radii=torch.zeros(4, 1)), "obstacle_radii"),
+    (lambda a: a["pos"].update(bad=torch.zeros(5, 2, 3)), "pos"),
+    (lambda a: a.update(max_trials=0), "max_trials"),
+    (lambda a: a.update(margin=-1.0), "margin"),
+])
+def test_plot_rejects_bad_shapes(tmp_path, change, match):
+    pos, goal, centre, radius, start = scene_batch()
+    args = dict(pos=pos, goal=goal, obstacle_centres=centre, obstacle_radii=radius, start=start)
+    change(args)
+    with pytest.raises(ValueError, match=match):
+        report.plot_trajectories(tmp_path / "x.png", **args)
+    assert os.listdir(tmp_path) == []
+
+
+def test_plot_without_matplotlib_says_how_to_install(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "matplotlib.figure", None)
+    pos, goal, centre, radius, start = scene_batch()
+    with pytest.raises(ImportError, match=r"bundlewarp\[plot\]"):
+        report.plot_trajectories(tmp_path / "x.png", pos, goal, centre, radius, start)
