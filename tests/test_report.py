@@ -9,6 +9,7 @@ import sys
 import pytest
 import torch
 
+from bundlewarp.atomic import write_atomic
 from bundlewarp.experiments import report
 from bundlewarp.metrics import METRICS, summarize
 
@@ -73,7 +74,7 @@ def test_interrupted_write_removes_its_temp_file(tmp_path):
         raise RuntimeError("interrupted")
 
     with pytest.raises(RuntimeError, match="interrupted"):
-        report._write_atomic(path, fail)
+        write_atomic(path, fail)
     assert path.read_text() == "previous\n" and os.listdir(tmp_path) == ["metrics.csv"]
 
 

@@ -1,6 +1,5 @@
 """Sensors: fibers, covariance, in-fiber noise, and every fault as specified."""
 
-import math
 
 import pytest
 import torch

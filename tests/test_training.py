@@ -208,19 +208,19 @@ def test_interrupted_run_resumes_to_the_same_result(tmp_path, monkeypatch, capsy
     ref_model = _small_model()
     ref = train_dynamics(ref_model, ds, cfg, checkpoint_dir=tmp_path / "ref", seed=7, progress=False)
 
-    save = trainer._atomic_save
+    save = trainer.write_torch_atomic
     calls = {"n": 0}
 
-    def dying_save(obj, path):
-        save(obj, path)
+    def dying_save(path, obj):
+        save(path, obj)
         calls["n"] += 1
         if calls["n"] == 3:                               # killed right after epoch 3's checkpoint
             raise _Killed
 
-    monkeypatch.setattr(trainer, "_atomic_save", dying_save)
+    monkeypatch.setattr(trainer, "write_torch_atomic", dying_save)
     with pytest.raises(_Killed):
         train_dynamics(_small_model(), ds, cfg, checkpoint_dir=tmp_path / "run", seed=7, progress=False)
-    monkeypatch.setattr(trainer, "_atomic_save", save)
+    monkeypatch.setattr(trainer, "write_torch_atomic", save)
     assert torch.load(tmp_path / "run" / CHECKPOINT_NAME, weights_only=True)["epoch"] == 3
 
     fresh = NeuralODE(2, 1, hidden=(16, 16))              # different initial weights: replaced on resume

@@ -7,15 +7,14 @@ Every writer creates a temporary file in the target's directory and moves it int
 from __future__ import annotations
 
 import csv
-import io
 import json
 import math
 import os
-import tempfile
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 
 import torch
 
+from ..atomic import write_atomic, write_torch_atomic
 from ..metrics import METRICS, PERCENT, UNITS
 
 __all__ = ["format_table", "write_json_atomic", "write_csv_atomic", "write_trials_csv_atomic",
@@ -66,26 +65,6 @@ def format_table(rows: Mapping[str, Summary]) -> str:
     return "\n".join([line(header), rule] + [line(r) for r in body])
 
 
-def _write_atomic(path: str | os.PathLike, write: Callable[[io.IOBase], None], binary: bool = False) -> None:
-    """Call ``write(file)`` on a temporary file beside ``path``, then move it onto ``path``."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(path)}.", suffix=".tmp")
-    text_options = {} if binary else {"newline": "", "encoding": "utf-8"}
-    try:
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; results are meant to be shared
-        with os.fdopen(fd, "wb" if binary else "w", **text_options) as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
 def _plain(obj):
     """JSON-ready copy: tensors and numpy values to lists/numbers, non-finite floats to None."""
     if isinstance(obj, Mapping):
@@ -105,19 +84,14 @@ def write_json_atomic(path: str | os.PathLike, obj) -> None:
     """Write ``obj`` as strict JSON (indent 2) atomically. Tensors and numpy arrays become lists;
     NaN and ±inf become ``null`` (strict JSON has no NaN); other non-JSON types raise TypeError."""
     text = json.dumps(_plain(obj), indent=2, allow_nan=False) + "\n"
-    _write_atomic(path, lambda f: f.write(text))
+    write_atomic(path, lambda f: f.write(text))
 
 
-def write_torch_atomic(path: str | os.PathLike, obj) -> None:
-    """``torch.save(obj)`` atomically (checkpoints, rollout records)."""
-    _write_atomic(path, lambda f: torch.save(obj, f), binary=True)
-
-
-def write_npz_atomic(path: str | os.PathLike, arrays: Mapping[str, "np.ndarray"]) -> None:
+def write_npz_atomic(path: str | os.PathLike, arrays: Mapping) -> None:
     """``numpy.savez_compressed(**arrays)`` atomically."""
     import numpy as np
 
-    _write_atomic(path, lambda f: np.savez_compressed(f, **arrays), binary=True)
+    write_atomic(path, lambda f: np.savez_compressed(f, **arrays), binary=True)
 
 
 def _write_csv(path, header: list[str], records: list[list]) -> None:
@@ -125,7 +99,7 @@ def _write_csv(path, header: list[str], records: list[list]) -> None:
         w = csv.writer(f)
         w.writerow(header)
         w.writerows(records)
-    _write_atomic(path, write)
+    write_atomic(path, write)
 
 
 def write_csv_atomic(path: str | os.PathLike, rows: Mapping[str, Summary]) -> None:
@@ -235,4 +209,4 @@ def plot_trajectories(path_png: str | os.PathLike, pos: Mapping[str, torch.Tenso
         handles.append(Line2D([], [], color="0.3", linestyle="--", label=f"obstacle + {margin:g} m margin"))
     fig.legend(handles=handles, loc="outside lower center", ncols=len(handles), frameon=False)
     fig.suptitle(title or f"Trajectories (first {shown} of {n} trials; one colour per trial)")
-    _write_atomic(path_png, lambda f: fig.savefig(f, format="png", dpi=110), binary=True)
+    write_atomic(path_png, lambda f: fig.savefig(f, format="png", dpi=110), binary=True)

@@ -18,7 +18,6 @@ import sys
 import time
 from dataclasses import dataclass, field
 
-import numpy as np
 import torch
 
 from .. import metrics as metrics_mod
@@ -200,6 +199,3 @@ def run(cfg: RunConfig, root: str = "runs") -> dict:
     print(table)
     return summaries
 
-
-def _to_numpy(d: dict) -> dict:
-    return {k: np.asarray(v) for k, v in d.items()}

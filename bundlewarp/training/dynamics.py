@@ -15,7 +15,6 @@ from __future__ import annotations
 import math
 import os
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -23,6 +22,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from ..atomic import write_torch_atomic
 from ..losses import LOSSES
 from .data import DynamicsDataset
 
@@ -83,21 +83,6 @@ class TrainResult:
     history: list[dict] = field(default_factory=list)
     path: Path | None = None
     stopped_early: bool = False
-
-
-def _atomic_save(obj, path: Path) -> None:
-    """``torch.save`` to a temporary file in the same folder, then ``os.replace``."""
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            torch.save(obj, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _state_copy(model: nn.Module) -> dict:
@@ -202,10 +187,10 @@ def train_dynamics(model: nn.Module, dataset: DynamicsDataset, config: TrainConf
             bad += 1
         done = bad >= config.patience
         if path is not None:
-            _atomic_save({"meta": meta, "model": model.state_dict(), "optimizer": opt.state_dict(),
-                          "scheduler": sched.state_dict(), "epoch": epoch, "history": history,
-                          "best_val": best_val, "bad_epochs": bad, "done": done,
-                          "best_state": best_state}, path)
+            write_torch_atomic(path, {"meta": meta, "model": model.state_dict(), "optimizer": opt.state_dict(),
+                                      "scheduler": sched.state_dict(), "epoch": epoch, "history": history,
+                                      "best_val": best_val, "bad_epochs": bad, "done": done,
+                                      "best_state": best_state})
         if every and (epoch % every == 0 or done or epoch == config.max_epochs):
             print(f"[dynamics] epoch {epoch:4d}/{config.max_epochs} train {train_loss:.4e} "
                   f"val {val_loss:.4e} best {best_val:.4e} lr {lr:.2e} "

@@ -1,0 +1,52 @@
+"""End to end through the CLI at a tiny scale: files written, table printed, stages resumed, and
+bad input rejected with a message naming the parameter."""
+
+import json
+import os
+
+import pytest
+import torch
+
+from bundlewarp.cli import main
+from bundlewarp.experiments.runner import RunConfig
+
+
+ARGS = ["run", "quadrotor", "--scale", "quick", "--trials", "3", "--horizon", "40", "--seed", "5"]
+
+
+def test_run_writes_results_and_resumes(tmp_path, capsys):
+    out = str(tmp_path / "runs")
+    assert main(ARGS + ["--out", out]) == 0
+    table = capsys.readouterr().out
+    for name in ("none", "cbf", "mcbf", "SR", "CSR", "MMC", "ACM", "CS"):
+        assert name in table
+    (run_dir,) = [os.path.join(out, d) for d in os.listdir(out)]
+    for f in ("config.json", "data.pt", "model-bundle.pt", "eval-none.pt", "eval-cbf.pt", "eval-mcbf.pt",
+              "metrics.json", "metrics.csv", "trials.csv", "trajectories.npz", "trajectories.png"):
+        assert os.path.getsize(os.path.join(run_dir, f)) > 0, f
+    summary = json.load(open(os.path.join(run_dir, "metrics.json")))
+    assert set(summary) == {"none", "cbf", "mcbf"}
+    assert 0.0 <= summary["mcbf"]["CSR"]["mean"] <= 100.0
+    rec = torch.load(os.path.join(run_dir, "eval-mcbf.pt"))
+    assert rec["x"].shape == (41, 3, 13) and rec["u"].shape == (40, 3, 3)
+    assert (rec["status"] >= 0).all()  # the filter ran and reported a status every step
+    stamps = {f: os.path.getmtime(os.path.join(run_dir, f)) for f in ("data.pt", "model-bundle.pt", "eval-mcbf.pt")}
+    # a second identical command reuses every stage and reports the same numbers
+    assert main(ARGS + ["--out", out]) == 0
+    err = capsys.readouterr().err
+    assert "reusing" in err
+    assert stamps == {f: os.path.getmtime(os.path.join(run_dir, f)) for f in stamps}
+    assert json.load(open(os.path.join(run_dir, "metrics.json"))) == summary
+
+
+def test_bad_input_is_named(capsys):
+    assert main(["run", "submarine", "--trials", "2"]) == 2
+    assert "scene" in capsys.readouterr().err
+    assert main(["run", "quadrotor", "--method", "magic"]) == 2
+    assert "method" in capsys.readouterr().err
+    assert main(["run", "quadrotor", "--fault", "wobble:1"]) == 2
+    assert "fault" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="trials"):
+        RunConfig(scene="quadrotor", trials=0).validate()
+    with pytest.raises(ValueError, match="scale"):
+        RunConfig(scene="quadrotor", scale="huge").validate()
