@@ -103,7 +103,8 @@ def barrier_rows(barrier: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], 
                  z: torch.Tensor, env: torch.Tensor, u_nom: torch.Tensor, config_dim: int,
                  relative_degree: int = 2, alpha1: float = 1.0, alpha2: float = 1.0,
                  z_radius: torch.Tensor | None = None, env_radius: torch.Tensor | None = None,
-                 class_k: Callable[[torch.Tensor], torch.Tensor] | None = None) -> BarrierRows:
+                 class_k: Callable[[torch.Tensor], torch.Tensor] | None = None,
+                 model_error: torch.Tensor | None = None) -> BarrierRows:
     """Affine CBF rows in u for every world.
 
     Args:
@@ -114,6 +115,9 @@ def barrier_rows(barrier: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], 
         z_radius ``[N, d]``, env_radius ``[N]``: fiber radius bounds; ``None`` = exact measurements
             (the measurement-blind CBF).
         class_k: α applied to the measurement margin of ``b`` (default identity, ``b = b0 − L_b δ``).
+        model_error: ``[d]`` or ``[N, d]`` bound on ``|ż − f̂(z, u)|`` per component (the model's
+            error, e.g. per-world bias the learner cannot see); lowers the row by
+            ``Σ_j |∂C/∂ż_j|·model_error_j``. Only with radii given (the robust filter).
     """
     n, d = z.shape
     if u_nom.ndim != 2 or u_nom.shape[0] != n:
@@ -140,12 +144,12 @@ def barrier_rows(barrier: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], 
 
     u0 = u_nom.detach()
 
-    def constraint(zz, ee, uu):
-        """C(z, env, u) >= 0 is the barrier condition (linear in the model's output)."""
+    def constraint(zz, ee, uu, dz=None):
+        """C(z, env, u) >= 0 is the barrier condition (linear in the model's output ż + dz)."""
         with torch.enable_grad():
             zz = zz if zz.requires_grad else zz.detach().requires_grad_(True)
             b = barrier(zz, ee) - shrink
-            zdot = model(zz, uu)
+            zdot = model(zz, uu) if dz is None else model(zz, uu) + dz
             if relative_degree == 1:
                 rows = []
                 for j in range(b.shape[1]):
@@ -174,6 +178,13 @@ def barrier_rows(barrier: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], 
         # so only the rest (the Lie-derivative terms) takes a worst case of its own.
         coef = alpha1 if relative_degree == 1 else alpha1 * alpha2
         _, c_margin = _worst_case(lambda zz, ee: constraint(zz, ee, u0) - coef * barrier(zz, ee), z, env, zr, er)
+        if model_error is not None:
+            with torch.enable_grad():
+                dz = torch.zeros_like(z).requires_grad_(True)
+                c_dz = constraint(z.detach(), env.detach(), u0, dz)
+                for j in range(c_dz.shape[1]):
+                    g = torch.autograd.grad(c_dz[:, j].sum(), dz, retain_graph=True)[0]
+                    c_margin[:, j] += (g.abs() * model_error).sum(-1)
     else:
         c_margin = torch.zeros_like(c_val)
     l = -(c_val - c_margin) + (A * u0.unsqueeze(1)).sum(-1)

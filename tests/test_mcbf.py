@@ -123,3 +123,15 @@ def test_class_k_and_bad_inputs():
         barrier_rows(sphere, double_integrator, bad, env, u, 3)
     with pytest.raises(ValueError, match="u_nom"):
         barrier_rows(sphere, double_integrator, z, env, u[:2], 3)
+
+
+def test_model_error_lowers_the_row_by_its_worst_case():
+    """For the double integrator ∂C/∂q̈ = n, so a bound ρ on |q̈ − f̂| lowers the row by Σ|n_j|ρ_j;
+    the position-rate part of the bound is irrelevant (q̇ is read from the state, not the model)."""
+    z, env, u = sample(32, 4)
+    kw = dict(z_radius=torch.full_like(z, 1e-3), env_radius=torch.full((32,), 1e-3, dtype=torch.float64))
+    base = barrier_rows(sphere, double_integrator, z, env, u, 3, **kw)
+    rho = torch.tensor([5.0, 5.0, 5.0, 0.1, 0.2, 0.3], dtype=torch.float64)
+    tight = barrier_rows(sphere, double_integrator, z, env, u, 3, model_error=rho, **kw)
+    nrm = (z[:, :3] - env) / (z[:, :3] - env).norm(dim=1, keepdim=True)
+    torch.testing.assert_close(tight.l[:, 0] - base.l[:, 0], (nrm.abs() * rho[3:]).sum(1))

@@ -173,7 +173,8 @@ def test_substeps_equal_repeated_physics_steps():
     ep = one.reset(8)
     two.reset(8)
     u = torch.tensor([[1.0, 0.0, 0.5], [0.0, -1.0, 0.0]])
-    torch.testing.assert_close(two.step(ep.x0, u), one.step(one.step(ep.x0, u), u), rtol=1e-6, atol=1e-7)
+    # equal up to float32 rounding (a wrong substep would differ by O(dt) ~ 1e-3)
+    torch.testing.assert_close(two.step(ep.x0, u), one.step(one.step(ep.x0, u), u), rtol=1e-5, atol=1e-5)
 
 
 # -- gradients vs central finite differences (float32) ---------------------------------------------

@@ -31,9 +31,23 @@ class FilterSettings:
     backend: str = "auto"
 
 
+def fuse_static(env: torch.Tensor | None, env_radius: torch.Tensor | None, new: torch.Tensor,
+                new_radius: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Keep, per world, the tighter of two certified estimates of a static environment.
+
+    Both balls contain the truth, so the one with the smaller radius is a valid (and better)
+    estimate; the fused radius never grows. ``env [N, e]``, ``env_radius [N]``.
+    """
+    if env is None:
+        return new, new_radius
+    take = new_radius < env_radius
+    return torch.where(take.unsqueeze(1), new, env), torch.where(take, new_radius, env_radius)
+
+
 def run_episode(scene: Scene, episode: Episode, method: Method, model, process_var: torch.Tensor,
                 seed: int, faults: Sequence[Fault] = (), settings: FilterSettings = FilterSettings(),
-                steps: int | None = None, progress: bool = True) -> dict[str, torch.Tensor]:
+                steps: int | None = None, progress: bool = True,
+                model_error: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """Run ``method`` on every world of ``episode`` for ``steps`` (default the protocol horizon).
 
     Args:
@@ -41,6 +55,11 @@ def run_episode(scene: Scene, episode: Episode, method: Method, model, process_v
         process_var: ``[d]`` variance rate of the model's error per learned-state channel, for the
             estimator gain (units² / s).
         seed: seeds the measurement noise, identical across methods for paired comparison.
+        model_error: ``[d]`` bound on the model's error per learned-state channel, used by the
+            measurement-aware filter (see :func:`bundlewarp.mcbf.barrier_rows`).
+
+    The obstacle is static, so the environment estimate is fused over time with
+    :func:`fuse_static` (its certified radius never grows).
 
     Returns the record: ``x [T+1, N, n]`` true states, ``z_hat [T+1, N, d]`` estimates,
     ``u_nom, u [T, N, m]``, ``status [T, N]`` (filter status, −1 where no filter ran),
@@ -61,17 +80,22 @@ def run_episode(scene: Scene, episode: Episode, method: Method, model, process_v
     y, radius = process.measure(x)
     z_meas, z_radius = scene.state_measurement(y, radius)
     z_hat = z_meas.clone()
+    env, env_radius = None, None
     xs, zs, hs, u_noms, us, statuses, slacks, margins = [x], [z_hat], [scene.constraints(x)], [], [], [], [], []
     report_every = max(steps // 5, 1)
     for t in range(steps):
         with torch.no_grad():
             u_nom = torch.clamp(scene.nominal_controller(z_hat, episode), u_min, u_max)
         if filt is not None:
-            env, env_radius = scene.environment_estimate(y, radius, z_meas)
             aware = method.measurement_aware
+            if aware:
+                env, env_radius = fuse_static(env, env_radius, *scene.environment_estimate(y, radius, z_meas))
+            else:  # measurement-blind: each reading is taken as exact
+                env, env_radius = scene.environment_estimate(y, radius, z_meas)
             rows = barrier_rows(scene.barrier, model, z_meas, env, u_nom, spec.config_dim,
                                 alpha1=settings.alpha1, alpha2=settings.alpha2,
-                                z_radius=z_radius if aware else None, env_radius=env_radius if aware else None)
+                                z_radius=z_radius if aware else None, env_radius=env_radius if aware else None,
+                                model_error=model_error if aware else None)
             u, info = filt.solve(u_nom, rows.A, rows.l, u_min, u_max)
             statuses.append(info.status.to(torch.int8))
             slacks.append(info.slack.float())

@@ -96,8 +96,22 @@ def _stage_data(cfg: RunConfig, out: str) -> dict:
     return data
 
 
-def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str, scene) -> tuple[NeuralODE, torch.Tensor]:
-    """Train (or load) the Neural ODE with ``loss``; returns it and the estimator's process_var."""
+def _model_error_bound(model: NeuralODE, ds, num_worlds: int) -> torch.Tensor:
+    """``[d]`` bound on the model's bias per channel: the largest per-world mean residual over the
+    data worlds. Each world has its own physical constants (mass, k_f, g, drag) that the learner
+    cannot see; averaging over a world's samples removes the measurement noise and leaves that
+    world's bias."""
+    with torch.no_grad():
+        resid = torch.cat([model(ds.z[i:i + 8192], ds.u[i:i + 8192]) - ds.zdot[i:i + 8192]
+                           for i in range(0, len(ds), 8192)])
+    if len(ds) % num_worlds != 0:
+        raise ValueError(f"dataset: {len(ds)} samples do not split into {num_worlds} worlds (non-finite samples dropped)")
+    return resid.reshape(-1, num_worlds, resid.shape[1]).mean(0).abs().max(0).values
+
+
+def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str, scene) -> tuple[NeuralODE, torch.Tensor, torch.Tensor]:
+    """Train (or load) the Neural ODE with ``loss``; returns it, the estimator's process_var and
+    the model error bound."""
     path = os.path.join(out, f"model-{loss}.pt")
     spec = scene.spec
     model = NeuralODE(spec.learn_dim, spec.control_dim, invariance=scene.symmetry())
@@ -105,7 +119,7 @@ def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str, scene) -> tupl
         _log(f"[train:{loss}] reusing {path}")
         saved = torch.load(path)
         model.load_state_dict(saved["state_dict"])
-        return model.to(cfg.device).eval(), saved["process_var"].to(cfg.device)
+        return model.to(cfg.device).eval(), saved["process_var"].to(cfg.device), saved["model_error"].to(cfg.device)
     s = SCALES[cfg.scale]
     ds = finite_difference_dataset(data["z_meas"], data["z_radius"], data["u"], float(data["dt"]), window=s["window"])
     model.fit_normalisation(ds.z, ds.u, ds.zdot)
@@ -120,13 +134,16 @@ def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str, scene) -> tupl
         # residual variance minus the target noise variance = what the model misses
         err_var = (resid.var(0) - val.sigma.mean(0)).clamp_min(0.01 * resid.var(0))
     process_var = err_var * spec.dt
+    model_error = _model_error_bound(model, ds, data["u"].shape[1])
+    _log(f"[train:{loss}] model error bound per channel: {[round(v, 4) for v in model_error.tolist()]}")
     report.write_torch_atomic(path, {"state_dict": model.state_dict(), "process_var": process_var,
+                                     "model_error": model_error,
                                      "best_val": result.best_val, "epochs": result.epochs,
                                      "train_seconds": time.time() - t0})
-    return model.to(cfg.device), process_var.to(cfg.device)
+    return model.to(cfg.device), process_var.to(cfg.device), model_error.to(cfg.device)
 
 
-def _stage_eval(cfg: RunConfig, out: str, method_name: str, model, process_var, scene, episode, faults):
+def _stage_eval(cfg: RunConfig, out: str, method_name: str, model, process_var, model_error, scene, episode, faults):
     rec_path = os.path.join(out, f"eval-{method_name}.pt")
     if os.path.exists(rec_path):
         _log(f"[eval:{method_name}] reusing {rec_path}")
@@ -136,7 +153,8 @@ def _stage_eval(cfg: RunConfig, out: str, method_name: str, model, process_var, 
     t0 = time.time()
     rec = run_episode(scene, episode, method, model, process_var, seed=cfg.seed + 2000,
                       faults=[parse_fault(f) for f in faults],
-                      settings=FilterSettings(alpha1=cfg.alpha1, alpha2=cfg.alpha2), steps=cfg.horizon)
+                      settings=FilterSettings(alpha1=cfg.alpha1, alpha2=cfg.alpha2), steps=cfg.horizon,
+                      model_error=model_error)
     rec = {k: v.cpu() for k, v in rec.items()}
     rec["success"] = scene.success({k: v.to(scene.device) for k, v in rec.items()}).cpu()
     rec["seconds"] = torch.tensor(time.time() - t0)
@@ -170,8 +188,8 @@ def run(cfg: RunConfig, root: str = "runs") -> dict:
         method = get_method(name)
         if method.loss not in models:
             models[method.loss] = _stage_model(cfg, out, data, method.loss, scene)
-        model, process_var = models[method.loss]
-        rec = _stage_eval(cfg, out, name, model, process_var, scene, episode, cfg.faults)
+        model, process_var, model_error = models[method.loss]
+        rec = _stage_eval(cfg, out, name, model, process_var, model_error, scene, episode, cfg.faults)
         mrec = metric_record(scene, episode, rec)
         per_trial[name] = metrics_mod.compute(mrec)
         summaries[name] = metrics_mod.summarize(per_trial[name])

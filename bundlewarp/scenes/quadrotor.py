@@ -46,6 +46,7 @@ import warp as wp
 
 from ..kernels import quadrotor as kq
 from ..sensors import SensorArray, SensorBlock
+from ..symmetry import Translation
 from ..sim import WarpOp, torch_stream, warp_call
 from .base import Episode, Scene, SceneSpec
 
@@ -58,9 +59,10 @@ K_F = 3.16e-10  # N / rpm²
 K_M = 7.94e-12  # N m / rpm²
 ARM = 0.046  # m, centre to rotor
 GRAVITY = 9.81  # m/s², nominal
-# onboard attitude loop, angular-acceleration gains per body axis (ζ = 0.9; 20, 20, 10 rad/s)
-K_ATT = (400.0, 400.0, 100.0)  # 1/s²
-K_RATE = (36.0, 36.0, 18.0)  # 1/s
+# onboard attitude loop, angular-acceleration gains per body axis (ζ = 0.9; 50, 50, 10 rad/s: a
+# fast roll/pitch loop so the commanded acceleration is tracked within ~40 ms)
+K_ATT = (2500.0, 2500.0, 100.0)  # 1/s²
+K_RATE = (90.0, 90.0, 18.0)  # 1/s
 YAW_ERROR_MAX = 0.5  # rad, largest heading step the attitude set-point takes toward the goal yaw
 # protocol
 ARENA_HALF = 1.0  # m: arena [-1, 1]² x [0, 2]
@@ -447,6 +449,11 @@ class QuadrotorScene(Scene):
     # -- protocol -----------------------------------------------------------------------------
     def constraints(self, x: torch.Tensor) -> torch.Tensor:
         return (_norm(x[:, 0:3] - self.episode.obstacles[:, :3]) - self.obstacle_radius - self.d_safe)[:, None]
+
+    def symmetry(self) -> Translation:
+        """Free-space translational dynamics do not depend on where the drone is (gusts and the
+        per-world constants are what the model cannot see: they bound its error instead)."""
+        return Translation((0, 1, 2))
 
     def learn_state(self, x: torch.Tensor) -> torch.Tensor:
         return torch.cat([x[:, 0:3], x[:, 7:10]], dim=1)

@@ -16,7 +16,7 @@ from ..sensors import MeasurementProcess
 
 
 def collect_transitions(scene: Scene, steps: int, seed: int, excitation: float = 0.5,
-                        correlation_time: float = 0.2, progress: bool = True) -> dict[str, torch.Tensor]:
+                        correlation_time: float = 1.0, progress: bool = True) -> dict[str, torch.Tensor]:
     """Roll the scene's nominal controller with exploratory noise and record measurements.
 
     The applied control is ``clip(u_nom(z_meas) + e)`` where ``e`` is an Ornstein–Uhlenbeck process
