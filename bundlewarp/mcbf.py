@@ -166,12 +166,15 @@ def barrier_rows(barrier: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], 
                 rows.append((gpsi * kin).sum(-1) + alpha2 * psi1)
             return torch.stack(rows, dim=1)
 
-    # Affine in u: C(u) ≈ C(u0) + (∂C/∂u)(u − u0).
+    # Affine in u: C(u) ≈ C(u0) + (∂C/∂u)(u − u0). The same pass gives ∂C/∂ż for the model-error
+    # term (C is linear in the model's output, so it is read at ż + dz with dz = 0).
     with torch.enable_grad():
         uu = u0.clone().requires_grad_(True)
-        c_val = constraint(z.detach(), env.detach(), uu)
-        A = torch.stack([torch.autograd.grad(c_val[:, j].sum(), uu, retain_graph=True)[0]
-                         for j in range(c_val.shape[1])], dim=1)
+        dz = torch.zeros_like(z).requires_grad_(True)
+        c_val = constraint(z.detach(), env.detach(), uu, dz)
+        grads = [torch.autograd.grad(c_val[:, j].sum(), (uu, dz), retain_graph=True)
+                 for j in range(c_val.shape[1])]
+    A = torch.stack([g[0] for g in grads], dim=1)
     c_val = c_val.detach()
     if robust:
         # C = coef·b + rest(z, env): the b term is already a certified lower bound (b ≤ b0_true),
@@ -179,12 +182,7 @@ def barrier_rows(barrier: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], 
         coef = alpha1 if relative_degree == 1 else alpha1 * alpha2
         _, c_margin = _worst_case(lambda zz, ee: constraint(zz, ee, u0) - coef * barrier(zz, ee), z, env, zr, er)
         if model_error is not None:
-            with torch.enable_grad():
-                dz = torch.zeros_like(z).requires_grad_(True)
-                c_dz = constraint(z.detach(), env.detach(), u0, dz)
-                for j in range(c_dz.shape[1]):
-                    g = torch.autograd.grad(c_dz[:, j].sum(), dz, retain_graph=True)[0]
-                    c_margin[:, j] += (g.abs() * model_error).sum(-1)
+            c_margin = c_margin + torch.stack([(g[1].abs() * model_error).sum(-1) for g in grads], dim=1)
     else:
         c_margin = torch.zeros_like(c_val)
     l = -(c_val - c_margin) + (A * u0.unsqueeze(1)).sum(-1)

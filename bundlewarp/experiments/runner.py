@@ -101,11 +101,11 @@ def _model_error_bound(model: NeuralODE, ds, num_worlds: int) -> torch.Tensor:
     data worlds. Each world has its own physical constants (mass, k_f, g, drag) that the learner
     cannot see; averaging over a world's samples removes the measurement noise and leaves that
     world's bias."""
+    if len(ds) % num_worlds != 0:
+        raise ValueError(f"dataset: {len(ds)} samples do not split into {num_worlds} worlds (non-finite samples dropped)")
     with torch.no_grad():
         resid = torch.cat([model(ds.z[i:i + 8192], ds.u[i:i + 8192]) - ds.zdot[i:i + 8192]
                            for i in range(0, len(ds), 8192)])
-    if len(ds) % num_worlds != 0:
-        raise ValueError(f"dataset: {len(ds)} samples do not split into {num_worlds} worlds (non-finite samples dropped)")
     return resid.reshape(-1, num_worlds, resid.shape[1]).mean(0).abs().max(0).values
 
 
