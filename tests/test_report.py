@@ -162,3 +162,20 @@ def test_plot_without_matplotlib_says_how_to_install(tmp_path, monkeypatch):
     pos, goal, centre, radius, start = scene_batch()
     with pytest.raises(ImportError, match=r"bundlewarp\[plot\]"):
         report.plot_trajectories(tmp_path / "x.png", pos, goal, centre, radius, start)
+
+
+def test_margin_plot_draws_every_method_and_rejects_bad_input(tmp_path):
+    from PIL import Image
+
+    t = torch.linspace(0, 1, 50)[:, None]
+    margins = {"none": 0.2 - t * torch.ones(1, 5), "mcbf": 0.2 - 0.1 * t * torch.ones(1, 5)}
+    path = tmp_path / "margins.png"
+    report.plot_margins(path, margins, dt=0.02, title="two methods")
+    image = Image.open(path).convert("L")
+    assert image.size[1] > 500  # two panels stacked
+    lo, hi = image.getextrema()
+    assert hi - lo > 200
+    with pytest.raises(ValueError, match="dt"):
+        report.plot_margins(tmp_path / "x.png", margins, dt=0.0)
+    with pytest.raises(ValueError, match="margins"):
+        report.plot_margins(tmp_path / "x.png", {"none": torch.zeros(3)}, dt=0.1)

@@ -22,7 +22,7 @@ def test_run_writes_results_and_resumes(tmp_path, capsys):
         assert name in table
     (run_dir,) = [os.path.join(out, d) for d in os.listdir(out)]
     for f in ("config.json", "data.pt", "model-bundle.pt", "eval-none.pt", "eval-cbf.pt", "eval-mcbf.pt",
-              "metrics.json", "metrics.csv", "trials.csv", "trajectories.npz", "trajectories.png"):
+              "metrics.json", "metrics.csv", "trials.csv", "trajectories.npz", "trajectories.png", "margins.png"):
         assert os.path.getsize(os.path.join(run_dir, f)) > 0, f
     summary = json.load(open(os.path.join(run_dir, "metrics.json")))
     assert set(summary) == {"none", "cbf", "mcbf"}
@@ -50,3 +50,19 @@ def test_bad_input_is_named(capsys):
         RunConfig(scene="quadrotor", trials=0).validate()
     with pytest.raises(ValueError, match="scale"):
         RunConfig(scene="quadrotor", scale="huge").validate()
+
+
+def test_scene_run_scales_override_the_defaults(monkeypatch):
+    from bundlewarp.scenes.quadrotor import QuadrotorScene
+
+    monkeypatch.setattr(QuadrotorScene, "RUN_SCALES", {"quick": {"data_steps": 7, "horizon": 11,
+                                                                 "scene_params": {"substeps": 2}}})
+    quick = RunConfig(scene="quadrotor", scale="quick").sizes()
+    assert quick["data_steps"] == 7 and quick["horizon"] == 11 and quick["scene_params"] == {"substeps": 2}
+    assert quick["data_worlds"] == 16  # not overridden: the runner's default
+    own = RunConfig(scene="quadrotor", scale="quick", horizon=5, scene_params={"substeps": 4}).sizes()
+    assert own["horizon"] == 5 and own["scene_params"] == {"substeps": 4}  # the config's own win
+    assert RunConfig(scene="quadrotor", scale="paper").sizes()["horizon"] is None
+    monkeypatch.setattr(QuadrotorScene, "RUN_SCALES", {"quick": {"epochs": 3}})
+    with pytest.raises(ValueError, match="unknown keys"):
+        RunConfig(scene="quadrotor", scale="quick").sizes()

@@ -92,7 +92,7 @@ def run_episode(scene: Scene, episode: Episode, method: Method, model, process_v
                 env, env_radius = fuse_static(env, env_radius, *scene.environment_estimate(y, radius, z_meas))
             else:  # measurement-blind: each reading is taken as exact
                 env, env_radius = scene.environment_estimate(y, radius, z_meas)
-            rows = barrier_rows(scene.barrier, model, z_meas, env, u_nom, spec.config_dim,
+            rows = barrier_rows(scene.barrier, model, z_meas, env, u_nom, spec.config_dim, spec.relative_degree,
                                 alpha1=settings.alpha1, alpha2=settings.alpha2,
                                 z_radius=z_radius if aware else None, env_radius=env_radius if aware else None,
                                 model_error=model_error if aware else None)

@@ -210,3 +210,43 @@ def plot_trajectories(path_png: str | os.PathLike, pos: Mapping[str, torch.Tenso
     fig.legend(handles=handles, loc="outside lower center", ncols=len(handles), frameon=False)
     fig.suptitle(title or f"Trajectories (first {shown} of {n} trials; one colour per trial)")
     write_atomic(path_png, lambda f: fig.savefig(f, format="png", dpi=110), binary=True)
+
+
+def plot_margins(path_png: str | os.PathLike, margins: Mapping[str, torch.Tensor], dt: float,
+                 max_trials: int = 12, title: str | None = None) -> None:
+    """Plot the true safety margin over time to a PNG, one panel per method.
+
+    margins: ``{method: [T+1, N]}`` smallest constraint margin per step (m, rad, °C, ... — the
+    scene's unit), safe when ``>= 0``; dt: seconds per step. The first ``max_trials`` trials are
+    drawn thin, the minimum over all trials thick, the boundary ``h = 0`` dashed.
+    """
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+    except ImportError as err:
+        raise ImportError("plot_margins needs matplotlib: pip install 'bundlewarp[plot]'") from err
+    if not isinstance(margins, Mapping) or not margins:
+        raise ValueError("margins: expected a non-empty dict method -> [T+1, N] tensor")
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt: got {dt!r}; accepted: a finite number > 0 (s)")
+    series = {}
+    for method, h in margins.items():
+        if not isinstance(h, torch.Tensor) or h.ndim != 2:
+            raise ValueError(f"margins[{method!r}]: got {tuple(getattr(h, 'shape', ()))}; accepted: [T+1, N]")
+        series[method] = h.detach().cpu().double().numpy()
+    fig = Figure(figsize=(10, 2.8 * len(series)), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(len(series), 1, squeeze=False)[:, 0]
+    for ax, (method, h) in zip(axes, series.items()):
+        t = dt * torch.arange(h.shape[0]).numpy()
+        ax.plot(t, h[:, :max_trials], linewidth=0.8, alpha=0.6)
+        ax.plot(t, h.min(axis=1), color="k", linewidth=1.8, label="min over trials")
+        ax.axhline(0.0, color="r", linestyle="--", linewidth=1.0, label="h = 0 (boundary)")
+        ax.set_title(f"{method}: true margin h(x(t)), {h.shape[1]} trials")
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel("h")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="upper right", frameon=False)
+    if title:
+        fig.suptitle(title)
+    write_atomic(path_png, lambda f: fig.savefig(f, format="png", dpi=110), binary=True)

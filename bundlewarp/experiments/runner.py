@@ -22,7 +22,7 @@ import torch
 
 from .. import metrics as metrics_mod
 from ..dynamics import NeuralODE
-from ..scenes import make
+from ..scenes import make, scene_class
 from ..sensors import parse_fault
 from ..training.data import finite_difference_dataset
 from ..training.collect import collect_transitions
@@ -31,7 +31,9 @@ from . import report
 from .episode import FilterSettings, run_episode
 from .methods import get_method
 
-#: Data and training sizes per scale. The protocol (trials, horizon, noise) is the paper's at both.
+#: Data and training sizes per scale. The protocol (trials, horizon, noise) is the paper's at both
+#: unless a scene's ``RUN_SCALES`` overrides these keys, its ``horizon`` (steps per trial) or its
+#: ``scene_params`` (constructor arguments, e.g. a coarser particle spacing) for that scale.
 SCALES = {
     "quick": {"data_worlds": 16, "data_steps": 300, "max_epochs": 4, "patience": 20, "window": 10},
     "paper": {"data_worlds": 128, "data_steps": 1500, "max_epochs": 60, "patience": 20, "window": 10},
@@ -57,6 +59,7 @@ class RunConfig:
     def validate(self) -> None:
         if self.scale not in SCALES:
             raise ValueError(f"scale: got {self.scale!r}; accepted: {sorted(SCALES)}")
+        scene_class(self.scene)
         if self.trials < 1:
             raise ValueError(f"trials: got {self.trials}; accepted: >= 1")
         if not self.methods:
@@ -69,6 +72,19 @@ class RunConfig:
             raise ValueError(f"horizon: got {self.horizon}; accepted: >= 1 steps")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise ValueError(f"device: {self.device!r} asked but CUDA is not available; accepted: cpu")
+
+    def sizes(self) -> dict:
+        """The scale's sizes for this scene: the runner's defaults, the scene's ``RUN_SCALES``
+        overrides, ``scene_params`` merged (the config's own win), ``horizon`` (``None``: the
+        scene's protocol horizon; the config's own wins)."""
+        own = scene_class(self.scene).RUN_SCALES.get(self.scale, {})
+        unknown = set(own) - set(SCALES[self.scale]) - {"horizon", "scene_params"}
+        if unknown:
+            raise ValueError(f"RUN_SCALES[{self.scale!r}] of scene {self.scene!r}: unknown keys {sorted(unknown)}")
+        sizes = {**SCALES[self.scale], **own}
+        sizes["scene_params"] = {**own.get("scene_params", {}), **self.scene_params}
+        sizes["horizon"] = self.horizon if self.horizon is not None else own.get("horizon")
+        return sizes
 
     def run_id(self) -> str:
         """Stable name of the run folder: scene, scale, seed and a digest of the rest (not the
@@ -88,9 +104,9 @@ def _stage_data(cfg: RunConfig, out: str) -> dict:
     if os.path.exists(path):
         _log(f"[data] reusing {path}")
         return torch.load(path)
-    s = SCALES[cfg.scale]
+    s = cfg.sizes()
     _log(f"[data] collecting {s['data_worlds']} worlds x {s['data_steps']} steps")
-    scene = make(cfg.scene, s["data_worlds"], cfg.device, seed=cfg.seed + 1000, **cfg.scene_params)
+    scene = make(cfg.scene, s["data_worlds"], cfg.device, seed=cfg.seed + 1000, **s["scene_params"])
     data = {k: v.cpu() for k, v in collect_transitions(scene, s["data_steps"], seed=cfg.seed + 1000).items()}
     report.write_torch_atomic(path, data)
     return data
@@ -120,7 +136,7 @@ def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str, scene) -> tupl
         saved = torch.load(path)
         model.load_state_dict(saved["state_dict"])
         return model.to(cfg.device).eval(), saved["process_var"].to(cfg.device), saved["model_error"].to(cfg.device)
-    s = SCALES[cfg.scale]
+    s = cfg.sizes()
     ds = finite_difference_dataset(data["z_meas"], data["z_radius"], data["u"], float(data["dt"]), window=s["window"])
     model.fit_normalisation(ds.z, ds.u, ds.zdot)
     tc = TrainConfig(max_epochs=s["max_epochs"], patience=s["patience"], loss=loss)
@@ -153,7 +169,7 @@ def _stage_eval(cfg: RunConfig, out: str, method_name: str, model, process_var, 
     t0 = time.time()
     rec = run_episode(scene, episode, method, model, process_var, seed=cfg.seed + 2000,
                       faults=[parse_fault(f) for f in faults],
-                      settings=FilterSettings(alpha1=cfg.alpha1, alpha2=cfg.alpha2), steps=cfg.horizon,
+                      settings=FilterSettings(alpha1=cfg.alpha1, alpha2=cfg.alpha2), steps=cfg.sizes()["horizon"],
                       model_error=model_error)
     rec = {k: v.cpu() for k, v in rec.items()}
     rec["success"] = scene.success({k: v.to(scene.device) for k, v in rec.items()}).cpu()
@@ -166,10 +182,25 @@ def metric_record(scene, episode, rec: dict) -> dict:
     """The metrics' view of a rollout record."""
     spec = scene.spec
     x = rec["x"]
-    return {"pos": scene.position(x.reshape(-1, x.shape[-1]).to(scene.device)).reshape(x.shape[0], x.shape[1], -1).cpu(),
-            "goal": episode.goal[:, :3].cpu(), "h": rec["h"], "u": rec["u"],
+    pos = scene.position(x.reshape(-1, x.shape[-1]).to(scene.device)).reshape(x.shape[0], x.shape[1], -1).cpu()
+    return {"pos": pos, "goal": episode.goal[:, :pos.shape[-1]].cpu(), "h": rec["h"], "u": rec["u"],
             "u_min": torch.tensor(spec.control_min), "u_max": torch.tensor(spec.control_max),
             "success": rec["success"], "goal_tolerance": spec.goal_tolerance, "dt": spec.dt}
+
+
+def _plots(cfg: RunConfig, out: str, scene, episode, pos: dict, margins: dict) -> None:
+    """``margins.png`` for every scene; ``trajectories.png`` where the scene has spatial obstacles."""
+    title = f"{cfg.scene}: {cfg.trials} trials, seed {cfg.seed}"
+    try:
+        report.plot_margins(os.path.join(out, "margins.png"), margins, scene.spec.dt, title=title)
+        spheres = scene.obstacle_spheres(episode)
+        first = pos[cfg.methods[0]]
+        if spheres is not None and first.shape[-1] == 3:
+            report.plot_trajectories(os.path.join(out, "trajectories.png"), pos, episode.goal[:, :3].cpu(),
+                                     spheres[0].cpu(), spheres[1].cpu(), first[0],
+                                     margin=float(getattr(scene, "d_safe", 0.0)), title=title)
+    except ImportError as err:
+        _log(f"[plot] skipped: {err}")
 
 
 def run(cfg: RunConfig, root: str = "runs") -> dict:
@@ -180,10 +211,10 @@ def run(cfg: RunConfig, root: str = "runs") -> dict:
     report.write_json_atomic(os.path.join(out, "config.json"), dataclasses.asdict(cfg))
     _log(f"run folder: {out}")
     data = _stage_data(cfg, out)
-    scene = make(cfg.scene, cfg.trials, cfg.device, seed=cfg.seed, **cfg.scene_params)
+    scene = make(cfg.scene, cfg.trials, cfg.device, seed=cfg.seed, **cfg.sizes()["scene_params"])
     episode = scene.reset(cfg.seed)
     models = {}
-    summaries, per_trial, pos = {}, {}, {}
+    summaries, per_trial, pos, margins = {}, {}, {}, {}
     for name in cfg.methods:
         method = get_method(name)
         if method.loss not in models:
@@ -199,20 +230,15 @@ def run(cfg: RunConfig, root: str = "runs") -> dict:
                                                   "n": int(rec["status"].numel())}
         summaries[name]["seconds"] = {"mean": float(rec["seconds"]), "std": 0.0, "n": 1}
         pos[name] = mrec["pos"]
+        margins[name] = rec["h"].amin(-1)
     report.write_json_atomic(os.path.join(out, "metrics.json"), summaries)
     report.write_csv_atomic(os.path.join(out, "metrics.csv"), summaries)
     report.write_trials_csv_atomic(os.path.join(out, "trials.csv"), per_trial)
     report.write_npz_atomic(os.path.join(out, "trajectories.npz"),
                             {**{f"pos_{k}": v.numpy() for k, v in pos.items()},
+                             **{f"margin_{k}": v.numpy() for k, v in margins.items()},
                              "goal": episode.goal.cpu().numpy(), "obstacles": episode.obstacles.cpu().numpy()})
-    obstacles = episode.obstacles.cpu()
-    try:
-        report.plot_trajectories(os.path.join(out, "trajectories.png"), pos, episode.goal[:, :3].cpu(),
-                                 obstacles[:, :3], obstacles[:, 3], pos[cfg.methods[0]][0],
-                                 margin=float(getattr(scene, "safety_margin", 0.0)),
-                                 title=f"{cfg.scene}: {cfg.trials} trials, seed {cfg.seed}")
-    except ImportError as err:
-        _log(f"[plot] skipped: {err}")
+    _plots(cfg, out, scene, episode, pos, margins)
     table = report.format_table({k: {m: v[m] for m in metrics_mod.METRICS} for k, v in summaries.items()})
     print(table)
     return summaries

@@ -18,6 +18,8 @@ class SceneSpec:
     control_min / control_max: per-channel input bounds (SI units), length ``control_dim``.
     learn_dim: size of ``learn_state(x)``, laid out ``[q, q̇]`` (configuration, then its rate),
     so a learned model's output ``ż`` holds the configuration acceleration in ``[config_dim:]``.
+    relative_degree: of the constraints in the control, 1 (the barrier may depend on all of z,
+    ``config_dim == learn_dim``) or 2 (``z = [q, q̇]``, the barrier depends on q only).
     """
 
     name: str
@@ -32,6 +34,7 @@ class SceneSpec:
     control_max: tuple[float, ...]
     constraint_names: tuple[str, ...]
     goal_tolerance: float  # metres: the goal ball used by success and GRS
+    relative_degree: int = 2
 
 
 @dataclass
@@ -56,6 +59,9 @@ class Scene:
 
     spec: SceneSpec
     sensors: SensorArray
+    #: Per-scale overrides of the runner's data, training and protocol sizes
+    #: (``bundlewarp.experiments.runner.SCALES`` keys, plus ``horizon`` and ``scene_params``).
+    RUN_SCALES: dict[str, dict] = {}
     num_worlds: int
     device: torch.device
 
@@ -79,8 +85,14 @@ class Scene:
         return None
 
     def position(self, x: torch.Tensor) -> torch.Tensor:
-        """The position the protocol's goal and path length refer to, ``[N, 3]`` metres."""
+        """What the protocol's goal and path length refer to, ``[N, p]`` (a position in metres for
+        the robots); ``Episode.goal[:, :p]`` is its goal."""
         raise NotImplementedError
+
+    def obstacle_spheres(self, episode: Episode) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Obstacles to draw in the trajectory plot as ``(centres [N, 3], radii [N])`` metres, or
+        ``None`` when the scene has no spatial obstacle (no plot)."""
+        return None
 
     def nominal_controller(self, z_hat: torch.Tensor, episode: Episode) -> torch.Tensor:
         """``u_nom [N, m]`` from the estimated learned state (never the true state)."""

@@ -450,6 +450,9 @@ class QuadrotorScene(Scene):
     def constraints(self, x: torch.Tensor) -> torch.Tensor:
         return (_norm(x[:, 0:3] - self.episode.obstacles[:, :3]) - self.obstacle_radius - self.d_safe)[:, None]
 
+    def obstacle_spheres(self, episode: Episode) -> tuple[torch.Tensor, torch.Tensor]:
+        return episode.obstacles[:, :3], episode.obstacles[:, 3]
+
     def symmetry(self) -> Translation:
         """Free-space translational dynamics do not depend on where the drone is (gusts and the
         per-world constants are what the model cannot see: they bound its error instead)."""
