@@ -27,6 +27,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--device", default="cpu", help="cpu or cuda")
     r.add_argument("--fault", action="append", default=[], help="e.g. gaussian:0.01, bias:0.02, drift:0.005, delay:0.05, failure:1.0")
     r.add_argument("--horizon", type=int, default=None, help="steps per trial (default: the protocol's)")
+    r.add_argument("--model", default="affine", choices=("affine", "general"),
+                   help="Neural ODE form: a(z) + B(z) u (affine: exact QP rows) or a general f(z, u)")
     r.add_argument("--out", default="runs", help="folder for run results")
     sub.add_parser("list", help="list scenes and methods")
     return p
@@ -41,7 +43,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     methods = tuple(x for item in (args.method or ["none,cbf,mcbf"]) for x in item.split(",") if x)
     cfg = RunConfig(scene=args.scene, methods=methods, trials=args.trials, seed=args.seed, scale=args.scale,
-                    device=args.device, faults=tuple(args.fault), horizon=args.horizon)
+                    device=args.device, faults=tuple(args.fault), horizon=args.horizon,
+                    control_affine=args.model == "affine")
     try:
         if args.scene not in REGISTRY:
             raise ValueError(f"scene: unknown scene {args.scene!r}; accepted: {sorted(REGISTRY)}")

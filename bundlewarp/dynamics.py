@@ -8,6 +8,11 @@ prior with learnable parameters (the MLP then learns the residual):
     f̂(x, u) = to_world(x, μ_out + σ_out ⊙ MLP((z − μ_in) / σ_in)) + prior(x, u),
     z = [invariant(x), u].
 
+With ``control_affine=True`` the MLP sees only the state features and outputs a drift and an input
+matrix, ``MLP(s) = [a(s), B(s)]`` with ``f̂ = to_world(x, μ_out + σ_out ⊙ (a + B ũ))``, ``ũ`` the
+normalised control: exactly affine in ``u``, the structure a CBF quadratic program assumes (its
+affine rows are then exact for the model, not a linearisation at the nominal control).
+
 Integrators hold ``u`` constant over a step (zero-order hold) and are chosen by name from
 :data:`INTEGRATORS`. Everything is differentiable with ``torch.autograd``.
 """
@@ -99,13 +104,15 @@ class NeuralODE(nn.Module):
         when the prior is too).
     prior: an ``nn.Module`` with ``forward(x, u) -> [N, n]`` whose output is added to the
         neural residual; its parameters are trained with the MLP.
+    control_affine: the affine-in-u form ``a(x) + B(x) u`` (see the module docstring).
 
     The normalisation buffers ``in_mean, in_std [k + m]`` and ``out_mean, out_std [n]`` start at
     0 and 1; :meth:`fit_normalisation` sets them from data. They live in the ``state_dict``.
     """
 
     def __init__(self, state_dim: int, control_dim: int, hidden: Sequence[int] = (128, 64, 32),
-                 invariance: GroupAction | None = None, prior: nn.Module | None = None):
+                 invariance: GroupAction | None = None, prior: nn.Module | None = None,
+                 control_affine: bool = False):
         super().__init__()
         if int(state_dim) < 1:
             raise ValueError(f"state_dim: expected >= 1, got {state_dim}")
@@ -116,13 +123,14 @@ class NeuralODE(nn.Module):
             raise ValueError(f"hidden: expected one or more widths >= 1, got {hidden}")
         self.state_dim, self.control_dim = int(state_dim), int(control_dim)
         self.invariance = invariance
+        self.control_affine = bool(control_affine)
         feat = invariance.invariant_dim(self.state_dim) if invariance is not None else self.state_dim
         layers: list[nn.Module] = []
-        width = feat + self.control_dim
+        width = feat if self.control_affine else feat + self.control_dim
         for h in hidden:
             layers += [nn.Linear(width, h), nn.LayerNorm(h), nn.ReLU()]
             width = h
-        layers.append(nn.Linear(width, self.state_dim))
+        layers.append(nn.Linear(width, self.state_dim * (1 + self.control_dim) if self.control_affine else self.state_dim))
         self.net = nn.Sequential(*layers)
         self.prior = prior
         self.register_buffer("in_mean", torch.zeros(feat + self.control_dim))
@@ -162,7 +170,15 @@ class NeuralODE(nn.Module):
     def _f(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """The vector field without input checks (safe under ``torch.func`` transforms)."""
         z = (self._features(x, u) - self.in_mean) / self.in_std
-        w = self.net(z) * self.out_std + self.out_mean
+        if self.control_affine:
+            k = z.shape[-1] - self.control_dim
+            out = self.net(z[..., :k])
+            drift, gain = out[..., :self.state_dim], out[..., self.state_dim:]
+            gain = gain.reshape(*gain.shape[:-1], self.state_dim, self.control_dim)
+            w = drift + (gain @ z[..., k:, None])[..., 0]
+        else:
+            w = self.net(z)
+        w = w * self.out_std + self.out_mean
         if self.invariance is not None:
             w = self.invariance.to_world(x, w)
         if self.prior is not None:
@@ -241,4 +257,5 @@ class NeuralODE(nn.Module):
         return self._jacobian(x, u, 0, create_graph)
 
     def extra_repr(self) -> str:
-        return f"state_dim={self.state_dim}, control_dim={self.control_dim}, invariance={self.invariance!r}"
+        return (f"state_dim={self.state_dim}, control_dim={self.control_dim}, invariance={self.invariance!r}, "
+                f"control_affine={self.control_affine}")

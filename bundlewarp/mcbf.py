@@ -68,6 +68,25 @@ class BarrierRows:
     margin: torch.Tensor  # [N, c] total measurement margin subtracted from the final constraint
 
 
+def _row_grads(val: torch.Tensor, inputs: tuple[torch.Tensor, ...], create_graph: bool = False
+               ) -> tuple[torch.Tensor, ...]:
+    """Gradients of every row of ``val [N, c]`` (each row summed over worlds) with respect to
+    each of ``inputs``: ``[c, N, ·]`` per input (zeros where unused). Up to two rows take one
+    backward pass each; more rows take one batched (vmapped) pass, which costs a fixed overhead
+    but grows slowly with c."""
+    c = val.shape[1]
+    if c <= 2:
+        per_row = [torch.autograd.grad(val[:, j].sum(), inputs, retain_graph=True, create_graph=create_graph,
+                                       allow_unused=True) for j in range(c)]
+        return tuple(torch.stack([torch.zeros_like(x) if g[i] is None else g[i] for g in per_row])
+                     for i, x in enumerate(inputs))
+    eye = torch.eye(c, dtype=val.dtype, device=val.device)[:, None, :].expand(c, val.shape[0], c)
+    grads = torch.autograd.grad(val, inputs, grad_outputs=eye, is_grads_batched=True, retain_graph=True,
+                                create_graph=create_graph, allow_unused=True)
+    return tuple(torch.zeros(c, *x.shape, dtype=x.dtype, device=x.device) if g is None else g
+                 for g, x in zip(grads, inputs))
+
+
 def _worst_case(fn: Callable, z: torch.Tensor, env: torch.Tensor, z_radius: torch.Tensor, env_radius: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
     """First-order worst case of ``fn(z, env) -> [N, c]`` over the fiber (box on z, ball on env).
@@ -77,26 +96,21 @@ def _worst_case(fn: Callable, z: torch.Tensor, env: torch.Tensor, z_radius: torc
     """
 
     def bound_at(zz, ee):
-        """Per row: (value, first-order margin, ∂/∂z, ∂/∂env) at (zz, ee)."""
+        """Per row: (value, first-order margin, ∂/∂z, ∂/∂env) at (zz, ee); ``[c, N, ·]`` stacked."""
         with torch.enable_grad():
             zz = zz.detach().requires_grad_(True)
             ee = ee.detach().requires_grad_(True)
             val = fn(zz, ee)
-            out = []
-            for j in range(val.shape[1]):
-                gz, ge = torch.autograd.grad(val[:, j].sum(), (zz, ee), retain_graph=True, allow_unused=True)
-                gz = torch.zeros_like(zz) if gz is None else gz
-                ge = torch.zeros_like(ee) if ge is None else ge
-                out.append(((gz.abs() * z_radius).sum(-1) + ge.norm(dim=-1) * env_radius, gz, ge))
-        return val.detach(), out
+            gz, ge = _row_grads(val, (zz, ee))
+        return val.detach(), ((gz.abs() * z_radius).sum(-1) + ge.norm(dim=-1) * env_radius, gz, ge)
 
-    val, rows = bound_at(z, env)
-    margins = []
-    for j, (m0, gz, ge) in enumerate(rows):
-        z_worst = z - torch.sign(gz) * z_radius
-        env_worst = env - ge / ge.norm(dim=-1, keepdim=True).clamp_min(1e-12) * env_radius.unsqueeze(-1)
-        margins.append(torch.maximum(m0, bound_at(z_worst, env_worst)[1][j][0]))
-    return val, torch.stack(margins, dim=1)
+    val, (m0, gz, ge) = bound_at(z, env)
+    z_worst = z - torch.sign(gz) * z_radius                                     # [c, N, d]
+    env_worst = env - ge / ge.norm(dim=-1, keepdim=True).clamp_min(1e-12) * env_radius.unsqueeze(-1)
+    # each row's margin again at that row's own worst point (the functions may hold per-world
+    # data, so the worst points are evaluated one row at a time, all worlds together)
+    m1 = torch.stack([bound_at(z_worst[j], env_worst[j])[1][0][j] for j in range(val.shape[1])])
+    return val, torch.maximum(m0, m1).T
 
 
 def barrier_rows(barrier: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], model: Callable,
@@ -150,21 +164,14 @@ def barrier_rows(barrier: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], 
             zz = zz if zz.requires_grad else zz.detach().requires_grad_(True)
             b = barrier(zz, ee) - shrink
             zdot = model(zz, uu) if dz is None else model(zz, uu) + dz
+            gb = _row_grads(b, (zz,), create_graph=True)[0]                       # [c, N, d]
             if relative_degree == 1:
-                rows = []
-                for j in range(b.shape[1]):
-                    g = torch.autograd.grad(b[:, j].sum(), zz, create_graph=True)[0]
-                    rows.append((g * zdot).sum(-1) + alpha1 * b[:, j])
-                return torch.stack(rows, dim=1)
+                return ((gb * zdot).sum(-1) + alpha1 * b.T).T
             qd = zz[:, config_dim:]
             kin = torch.cat([qd, zdot[:, config_dim:]], dim=1)  # [q̇, q̈]
-            rows = []
-            for j in range(b.shape[1]):
-                gq = torch.autograd.grad(b[:, j].sum(), zz, create_graph=True)[0][:, :config_dim]
-                psi1 = (gq * qd).sum(-1) + alpha1 * b[:, j]
-                gpsi = torch.autograd.grad(psi1.sum(), zz, create_graph=True)[0]
-                rows.append((gpsi * kin).sum(-1) + alpha2 * psi1)
-            return torch.stack(rows, dim=1)
+            psi1 = (gb[..., :config_dim] * qd).sum(-1).T + alpha1 * b            # [N, c]
+            gpsi = _row_grads(psi1, (zz,), create_graph=True)[0]
+            return ((gpsi * kin).sum(-1) + alpha2 * psi1.T).T
 
     # Affine in u: C(u) ≈ C(u0) + (∂C/∂u)(u − u0). The same pass gives ∂C/∂ż for the model-error
     # term (C is linear in the model's output, so it is read at ż + dz with dz = 0).
@@ -172,9 +179,8 @@ def barrier_rows(barrier: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], 
         uu = u0.clone().requires_grad_(True)
         dz = torch.zeros_like(z).requires_grad_(True)
         c_val = constraint(z.detach(), env.detach(), uu, dz)
-        grads = [torch.autograd.grad(c_val[:, j].sum(), (uu, dz), retain_graph=True)
-                 for j in range(c_val.shape[1])]
-    A = torch.stack([g[0] for g in grads], dim=1)
+        g_u, g_dz = _row_grads(c_val, (uu, dz))                                    # [c, N, ·]
+    A = g_u.transpose(0, 1)
     c_val = c_val.detach()
     if robust:
         # C = coef·b + rest(z, env): the b term is already a certified lower bound (b ≤ b0_true),
@@ -182,7 +188,7 @@ def barrier_rows(barrier: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], 
         coef = alpha1 if relative_degree == 1 else alpha1 * alpha2
         _, c_margin = _worst_case(lambda zz, ee: constraint(zz, ee, u0) - coef * barrier(zz, ee), z, env, zr, er)
         if model_error is not None:
-            c_margin = c_margin + torch.stack([(g[1].abs() * model_error).sum(-1) for g in grads], dim=1)
+            c_margin = c_margin + (g_dz.abs() * model_error).sum(-1).T
     else:
         c_margin = torch.zeros_like(c_val)
     l = -(c_val - c_margin) + (A * u0.unsqueeze(1)).sum(-1)

@@ -12,6 +12,25 @@ block carries that block's radius, and the bound is on the block's Euclidean nor
 (:class:`Gaussian`, :class:`Bias`, :class:`DriftingBias`, :class:`Delay`, :class:`Failure`), each
 with per-world state and seeded randomness. Faults may push a measurement outside its fiber: that
 is what they are for.
+
+A sensor array may override :meth:`SensorArray.nominal_noise` (e.g. clipped Gaussian noise plus a
+drift, the process scenes) and :meth:`SensorArray.nominal_scale`.
+
+**The fault suite** (the paper's uncertainty table; :func:`parse_fault`, ``--fault`` on the CLI) is
+defined relative to each sensor so that a number means the same on every scene. The unit is the
+channel's *nominal scale* ``s_k``: the controller-usable radius bound of the first nominal reading,
+``nominal_scale(y_0)`` (default ``block_radius_bound(y_0)`` per component: for a clipped Gaussian
+sensor ``3σ``). Channels with ``s_k = 0`` (exact channels: a clock, the IMU attitude) are untouched.
+
+- ``gaussian:a``  extra white noise, σ = a·s_k;
+- ``bias:a``      constant offset a·s_k;
+- ``drift:a``     offset growing linearly from 0 to a·s_k at the end of the horizon
+  (rate a·s_k / duration; ``duration`` from the :class:`MeasurementProcess`, else the sensor
+  array's ``duration`` attribute);
+- ``delay:d``     transport delay of d seconds: the freshest frame taken at least d ago, i.e.
+  ``ceil(d/dt)`` whole sampling periods (exact in steps);
+- ``failure:t[:mode]`` from t seconds on, every sensed channel fails: ``stuck`` (default) holds
+  the last good reading, ``zero`` reads 0, ``max`` saturates at the last good reading + 10·s_k.
 """
 
 from __future__ import annotations
@@ -84,6 +103,20 @@ class SensorArray:
         ``y`` lies in the fiber of ``x``. This is what a controller may use."""
         raise NotImplementedError
 
+    #: Seconds of the protocol horizon, the time unit of the relative ``drift`` fault (a scene
+    #: sets it; ``None``: the :class:`MeasurementProcess` must be given ``duration``).
+    duration: float | None = None
+
+    def nominal_noise(self, x: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """The sensor's own noise ``v [N, k]`` at the true state, inside the fiber
+        (``‖v_b‖ ≤ δ_b(x)``). Default: uniform in each block's ball (:func:`ball_noise`)."""
+        return ball_noise(self, self.block_radius(x), generator)
+
+    def nominal_scale(self, y: torch.Tensor) -> torch.Tensor:
+        """Per-component unit ``[N, k]`` of the relative faults, from the first nominal reading:
+        the controller-usable radius bound, ``expand(block_radius_bound(y))``."""
+        return self.expand(self.block_radius_bound(y))
+
     # -- derived ------------------------------------------------------------------------------
     def block_slice(self, name: str) -> slice:
         """Slice of ``y`` holding the block called ``name``."""
@@ -129,10 +162,19 @@ def ball_noise(sensors: SensorArray, radius_blocks: torch.Tensor, generator: tor
 
 
 class Fault:
-    """A measurement fault: ``apply(y, t) -> y`` at step time ``t`` seconds, per-world state."""
+    """A measurement fault: ``apply(y, t) -> y`` at step time ``t`` seconds, per-world state.
+
+    ``relative=True`` (the CLI suite): amplitudes are in units of each channel's nominal scale,
+    fixed by :meth:`calibrate` on the first measurement (see the module docstring)."""
+
+    relative: bool = False
 
     def reset(self, num_worlds: int, dim: int, dt: float, device, generator: torch.Generator) -> None:
         self.num_worlds, self.dim, self.dt, self.device, self.generator = num_worlds, dim, dt, device, generator
+
+    def calibrate(self, scale: torch.Tensor, duration: float | None) -> None:
+        """Called once per episode before the first :meth:`apply` with the nominal scale
+        ``[N, k]`` and the horizon ``duration`` (s, or ``None``). Absolute faults ignore it."""
 
     def apply(self, y: torch.Tensor, t: float) -> torch.Tensor:
         raise NotImplementedError
@@ -153,64 +195,87 @@ def _channels(which, dim: int, param: str) -> torch.Tensor:
 
 class Gaussian(Fault):
     """Additive white Gaussian noise with standard deviation ``sigma`` (measurement units, scalar
-    or ``[k]``), on the channels ``which`` (default all)."""
+    or ``[k]``; with ``relative=True`` in nominal scales), on the channels ``which`` (default all)."""
 
-    def __init__(self, sigma, which=None):
+    def __init__(self, sigma, which=None, relative: bool = False):
         self.sigma = torch.as_tensor(sigma, dtype=torch.float32)
         if not torch.isfinite(self.sigma).all() or (self.sigma < 0).any():
             raise ValueError(f"sigma: got {sigma}; accepted: finite values >= 0")
-        self.which = which
+        self.which, self.relative = which, bool(relative)
 
     def reset(self, num_worlds, dim, dt, device, generator):
         super().reset(num_worlds, dim, dt, device, generator)
         self.mask = _channels(self.which, dim, "which").to(device)
+        self.amplitude = self.sigma.to(device) * self.mask
+
+    def calibrate(self, scale, duration):
+        if self.relative:
+            self.amplitude = self.sigma.to(scale.device) * scale * self.mask
 
     def apply(self, y, t):
         noise = torch.randn(y.shape, generator=self.generator, device=y.device, dtype=y.dtype)
-        return y + noise * self.sigma.to(y.device, y.dtype) * self.mask
+        return y + noise * self.amplitude.to(y.dtype)
 
 
 class Bias(Fault):
-    """Constant offset ``bias`` (scalar or ``[k]``) on the channels ``which`` (default all)."""
+    """Constant offset ``bias`` (scalar or ``[k]``; with ``relative=True`` in nominal scales) on
+    the channels ``which`` (default all)."""
 
-    def __init__(self, bias, which=None):
+    def __init__(self, bias, which=None, relative: bool = False):
         self.bias = torch.as_tensor(bias, dtype=torch.float32)
         if not torch.isfinite(self.bias).all():
             raise ValueError(f"bias: got {bias}; accepted: finite values")
-        self.which = which
+        self.which, self.relative = which, bool(relative)
 
     def reset(self, num_worlds, dim, dt, device, generator):
         super().reset(num_worlds, dim, dt, device, generator)
         self.mask = _channels(self.which, dim, "which").to(device)
+        self.offset = self.bias.to(device) * self.mask
+
+    def calibrate(self, scale, duration):
+        if self.relative:
+            self.offset = self.bias.to(scale.device) * scale * self.mask
 
     def apply(self, y, t):
-        return y + self.bias.to(y.device, y.dtype) * self.mask
+        return y + self.offset.to(y.dtype)
 
 
 class DriftingBias(Fault):
-    """Offset growing linearly in time, ``d(t) = rate · t`` (units per second), from ``start`` s."""
+    """Offset growing linearly in time, ``d(t) = rate · t`` (units per second), from ``start`` s.
 
-    def __init__(self, rate, which=None, start: float = 0.0):
+    ``relative=True``: ``rate`` is the offset reached at the end of the horizon, in nominal
+    scales, so the rate is ``rate · s_k / duration`` (``duration`` in seconds, from
+    :meth:`calibrate`)."""
+
+    def __init__(self, rate, which=None, start: float = 0.0, relative: bool = False):
         self.rate = torch.as_tensor(rate, dtype=torch.float32)
         if not torch.isfinite(self.rate).all():
             raise ValueError(f"rate: got {rate}; accepted: finite values")
         if not (start >= 0.0):
             raise ValueError(f"start: got {start}; accepted: >= 0 seconds")
-        self.which, self.start = which, float(start)
+        self.which, self.start, self.relative = which, float(start), bool(relative)
 
     def reset(self, num_worlds, dim, dt, device, generator):
         super().reset(num_worlds, dim, dt, device, generator)
         self.mask = _channels(self.which, dim, "which").to(device)
+        self.slope = self.rate.to(device) * self.mask
+
+    def calibrate(self, scale, duration):
+        if self.relative:
+            if duration is None or not (duration > 0.0 and math.isfinite(duration)):
+                raise ValueError(f"duration: got {duration!r}; accepted: the horizon in seconds (> 0), given to "
+                                 "MeasurementProcess(duration=...) or set as the sensor array's `duration`")
+            self.slope = self.rate.to(scale.device) * scale * self.mask / float(duration)
 
     def apply(self, y, t):
-        return y + self.rate.to(y.device, y.dtype) * max(t - self.start, 0.0) * self.mask
+        return y + self.slope.to(y.dtype) * max(t - self.start, 0.0)
 
 
 class Delay(Fault):
-    """Pure transport delay of ``seconds``, rounded to whole steps: ``y(t) -> y(t − d·dt)``.
-
-    Until ``d`` steps have passed the first measurement is repeated (the sensor's first frame).
-    """
+    """Pure transport delay of ``seconds``: at step time ``t`` the controller gets the freshest
+    frame taken at least ``seconds`` ago, ``y(t − d·dt)`` with ``d = ceil(seconds / dt)`` whole
+    steps (a multiple of dt within 1e-6 relative counts as exact: 0.05 s at dt 0.01 s is 5 steps,
+    at dt 0.02 s it is 3). Until ``d`` steps have passed the first frame is repeated."""
 
     def __init__(self, seconds: float):
         if not (seconds >= 0.0 and math.isfinite(seconds)):
@@ -219,7 +284,7 @@ class Delay(Fault):
 
     def reset(self, num_worlds, dim, dt, device, generator):
         super().reset(num_worlds, dim, dt, device, generator)
-        self.steps = int(round(self.seconds / dt))
+        self.steps = int(math.ceil(self.seconds / dt - 1e-6))
         self.buffer = None  # [steps + 1, N, k] ring, filled on the first apply
         self.head = 0
 
@@ -237,17 +302,23 @@ class Delay(Fault):
 class Failure(Fault):
     """Sensor failure: from time ``when`` (seconds; scalar or per-world ``[N]``) the channels
     ``which`` fail. ``mode``: ``"stuck"`` holds the last good value, ``"zero"`` reads 0,
-    ``"max"`` reads ``value`` (a saturated sensor)."""
+    ``"max"`` reads ``value`` (a saturated sensor).
+
+    ``relative=True`` (the CLI suite): ``which`` is ignored and the sensed channels fail (nominal
+    scale > 0; exact channels keep working), and ``"max"`` reads the last good value plus
+    ``value`` nominal scales."""
 
     MODES = ("stuck", "zero", "max")
 
-    def __init__(self, which=None, when=0.0, mode: str = "stuck", value: float = 0.0):
+    def __init__(self, which=None, when=0.0, mode: str = "stuck", value: float = 0.0, relative: bool = False):
         if mode not in self.MODES:
             raise ValueError(f"mode: got {mode!r}; accepted: {self.MODES}")
         w = torch.as_tensor(when, dtype=torch.float32)
         if not torch.isfinite(w).all() or (w < 0).any():
             raise ValueError(f"when: got {when}; accepted: finite seconds >= 0")
-        self.which, self.when, self.mode, self.value = which, w, mode, float(value)
+        if not math.isfinite(value):
+            raise ValueError(f"value: got {value}; accepted: finite")
+        self.which, self.when, self.mode, self.value, self.relative = which, w, mode, float(value), bool(relative)
 
     def reset(self, num_worlds, dim, dt, device, generator):
         super().reset(num_worlds, dim, dt, device, generator)
@@ -257,6 +328,12 @@ class Failure(Fault):
             raise ValueError(f"when: per-world length {when.numel()}; accepted: {num_worlds} (num_worlds)")
         self.when_w = when.expand(num_worlds).clone()
         self.held = None
+        self.saturation = None
+
+    def calibrate(self, scale, duration):
+        if self.relative:
+            self.mask = scale > 0  # [N, k]: sensed channels
+            self.saturation = self.value * scale
 
     def apply(self, y, t):
         failed = (t >= self.when_w).unsqueeze(1) & self.mask  # [N, k]
@@ -266,6 +343,8 @@ class Failure(Fault):
             fill = self.held
         elif self.mode == "zero":
             fill = torch.zeros_like(y)
+        elif self.saturation is not None:
+            fill = self.held + self.saturation.to(y.dtype)
         else:
             fill = torch.full_like(y, self.value)
         out = torch.where(failed, fill, y)
@@ -274,19 +353,28 @@ class Failure(Fault):
 
 
 def parse_fault(text: str) -> Fault:
-    """Parse a CLI fault spec ``name:value`` (``gaussian:0.1``, ``bias:0.2``, ``drift:0.01``,
-    ``delay:0.05``, ``failure:2.0``) into a :class:`Fault` acting on every channel."""
-    name, _, value = text.partition(":")
+    """Parse a CLI fault spec into a *relative* :class:`Fault` (units in the module docstring):
+    ``gaussian:A``, ``bias:A``, ``drift:A`` (nominal scales), ``delay:SECONDS``,
+    ``failure:SECONDS[:stuck|zero|max]``."""
+    name, _, rest = text.partition(":")
+    value, _, mode = rest.partition(":")
     kinds = {"gaussian": Gaussian, "bias": Bias, "drift": DriftingBias, "delay": Delay}
+    accepted = sorted([*kinds, "failure"])
+    if name not in kinds and name != "failure":
+        raise ValueError(f"fault: unknown kind {name!r}; accepted: {accepted}")
     try:
         v = float(value)
     except ValueError:
         raise ValueError(f"fault: {text!r} needs a number after ':'; e.g. gaussian:0.1") from None
-    if name in kinds:
-        return kinds[name](v)
+    if not math.isfinite(v):
+        raise ValueError(f"fault: {text!r} needs a finite number")
+    if mode and name != "failure":
+        raise ValueError(f"fault: {text!r}: only failure takes a mode (failure:SECONDS:stuck|zero|max)")
     if name == "failure":
-        return Failure(when=v, mode="stuck")
-    raise ValueError(f"fault: unknown kind {name!r}; accepted: {sorted([*kinds, 'failure'])}")
+        return Failure(when=v, mode=mode or "stuck", value=10.0, relative=True)
+    if name == "delay":
+        return Delay(v)
+    return kinds[name](v, relative=True)
 
 
 class MeasurementProcess:
@@ -296,17 +384,26 @@ class MeasurementProcess:
         sensors: the scene's :class:`SensorArray`.
         faults: applied in order after the nominal in-fiber noise.
         num_worlds: N. dt: seconds per :meth:`measure` call. seed: seeds all randomness.
-        nominal_noise: draw the in-fiber noise (``False``: clean ``h(x)`` before faults).
+        nominal_noise: draw the sensor's own noise (``SensorArray.nominal_noise``; ``False``:
+            clean ``h(x)`` before faults).
+        duration: horizon in seconds, the time unit of relative drift (default the sensor
+            array's ``duration``).
+
+    Relative faults are calibrated on the first :meth:`measure` after a reset with
+    ``sensors.nominal_scale`` of that step's nominal reading.
     """
 
     def __init__(self, sensors: SensorArray, num_worlds: int, dt: float, seed: int, device="cpu",
-                 faults: Sequence[Fault] = (), nominal_noise: bool = True):
+                 faults: Sequence[Fault] = (), nominal_noise: bool = True, duration: float | None = None):
         if num_worlds < 1:
             raise ValueError(f"num_worlds: got {num_worlds}; accepted: >= 1")
         if not (dt > 0.0):
             raise ValueError(f"dt: got {dt}; accepted: > 0 seconds")
+        if duration is not None and not (duration > 0.0 and math.isfinite(duration)):
+            raise ValueError(f"duration: got {duration}; accepted: None or finite seconds > 0")
         self.sensors, self.num_worlds, self.dt, self.device = sensors, num_worlds, float(dt), torch.device(device)
         self.faults, self.nominal_noise, self.seed = list(faults), nominal_noise, int(seed)
+        self.duration = duration if duration is not None else getattr(sensors, "duration", None)
         self.reset()
 
     def reset(self, seed: int | None = None) -> None:
@@ -315,6 +412,7 @@ class MeasurementProcess:
             self.seed = int(seed)
         self.generator = torch.Generator(device=self.device).manual_seed(self.seed)
         self.step_count = 0
+        self.calibrated = False
         for f in self.faults:
             f.reset(self.num_worlds, self.sensors.dim, self.dt, self.device, self.generator)
 
@@ -327,9 +425,13 @@ class MeasurementProcess:
         (:meth:`SensorArray.block_radius_bound`). Controllers read these two, never x."""
         with torch.no_grad():
             y = self.sensors.h(x)
-            rb = self.sensors.block_radius(x)
             if self.nominal_noise:
-                y = y + ball_noise(self.sensors, rb, self.generator)
+                y = y + self.sensors.nominal_noise(x, self.generator)
+            if not self.calibrated:
+                scale = self.sensors.nominal_scale(y)
+                for f in self.faults:
+                    f.calibrate(scale, self.duration)
+                self.calibrated = True
             t = self.time
             for f in self.faults:
                 y = f.apply(y, t)

@@ -202,3 +202,28 @@ def test_bad_inputs_raise():
         NeuralODE(0, 2)
     with pytest.raises(ValueError, match="A: expected shape"):
         LinearPrior(2, 1, A=torch.zeros(3, 3))
+
+
+@pytest.mark.parametrize("invariance", [None, "planar"])
+def test_control_affine_model_is_exactly_affine_in_u_and_equivariant(invariance):
+    from bundlewarp.symmetry import PlanarSE2
+
+    torch.manual_seed(3)
+    inv = PlanarSE2((0, 1), 2, vector_index=((3, 4),)) if invariance else None
+    model = NeuralODE(6, 3, hidden=(16, 8), invariance=inv, control_affine=True).double()
+    x = torch.randn(64, 6, generator=_gen(1), dtype=torch.float64)
+    u = torch.randn(64, 3, generator=_gen(2), dtype=torch.float64)
+    model.fit_normalisation(x, u, torch.randn(64, 6, generator=_gen(3), dtype=torch.float64))
+    assert model.net[0].in_features == (inv.invariant_dim(6) if inv else 6)  # the MLP never sees u
+    J = model.control_jacobian(x, u)
+    J_other = model.control_jacobian(x, 3.0 * u + 1.0)
+    torch.testing.assert_close(J, J_other, rtol=1e-12, atol=1e-12)  # ∂f/∂u does not depend on u
+    du = torch.randn(64, 3, generator=_gen(4), dtype=torch.float64)
+    # f(x, u + du) = f(x, u) + J du exactly (not to first order)
+    torch.testing.assert_close(model(x, u + 5.0 * du), model(x, u) + 5.0 * (J @ du[..., None])[..., 0],
+                               rtol=1e-10, atol=1e-10)
+    assert J.abs().max() > 1e-3  # the input matrix is not trivially zero
+    if inv:
+        g = inv.sample(64, _gen(5))
+        torch.testing.assert_close(model(inv.act(g, x), u), inv.act_tangent(g, x, model(x, u)),
+                                   rtol=1e-9, atol=1e-9)

@@ -72,7 +72,8 @@ def run_episode(scene: Scene, episode: Episode, method: Method, model, process_v
     n = scene.num_worlds
     u_min = torch.tensor(spec.control_min, device=dev)
     u_max = torch.tensor(spec.control_max, device=dev)
-    process = MeasurementProcess(scene.sensors, n, spec.dt, seed=seed, device=dev, faults=faults)
+    process = MeasurementProcess(scene.sensors, n, spec.dt, seed=seed, device=dev, faults=faults,
+                                 duration=steps * spec.dt)
     estimator = ConnectionEstimator(model, spec.dt, process_var=process_var)
     filt = SafetyFilter(backend=settings.backend) if method.filter else None
 

@@ -35,8 +35,10 @@ from .methods import get_method
 #: unless a scene's ``RUN_SCALES`` overrides these keys, its ``horizon`` (steps per trial) or its
 #: ``scene_params`` (constructor arguments, e.g. a coarser particle spacing) for that scale.
 SCALES = {
-    "quick": {"data_worlds": 16, "data_steps": 300, "max_epochs": 4, "patience": 20, "window": 10},
-    "paper": {"data_worlds": 128, "data_steps": 1500, "max_epochs": 60, "patience": 20, "window": 10},
+    "quick": {"data_worlds": 16, "data_steps": 300, "max_epochs": 4, "patience": 20, "window": 10,
+              "data_feedback": 1.0, "correlation_time": 1.0},
+    "paper": {"data_worlds": 128, "data_steps": 1500, "max_epochs": 60, "patience": 20, "window": 10,
+              "data_feedback": 1.0, "correlation_time": 1.0},
 }
 
 
@@ -52,8 +54,9 @@ class RunConfig:
     device: str = "cpu"
     faults: tuple[str, ...] = ()
     horizon: int | None = None
-    alpha1: float = 4.0
-    alpha2: float = 4.0
+    alpha1: float | None = None
+    alpha2: float | None = None
+    control_affine: bool = True
     scene_params: dict = field(default_factory=dict)
 
     def validate(self) -> None:
@@ -86,6 +89,13 @@ class RunConfig:
         sizes["horizon"] = self.horizon if self.horizon is not None else own.get("horizon")
         return sizes
 
+    def gains(self) -> tuple[float, float]:
+        """HOCBF gains (1/s): the config's own, else the scene's ``CBF_GAINS``, else 4."""
+        own = scene_class(self.scene).CBF_GAINS
+        a1 = self.alpha1 if self.alpha1 is not None else own.get("alpha1", 4.0)
+        a2 = self.alpha2 if self.alpha2 is not None else own.get("alpha2", 4.0)
+        return float(a1), float(a2)
+
     def run_id(self) -> str:
         """Stable name of the run folder: scene, scale, seed and a digest of the rest (not the
         method list, so adding a method reuses the data and models)."""
@@ -107,7 +117,9 @@ def _stage_data(cfg: RunConfig, out: str) -> dict:
     s = cfg.sizes()
     _log(f"[data] collecting {s['data_worlds']} worlds x {s['data_steps']} steps")
     scene = make(cfg.scene, s["data_worlds"], cfg.device, seed=cfg.seed + 1000, **s["scene_params"])
-    data = {k: v.cpu() for k, v in collect_transitions(scene, s["data_steps"], seed=cfg.seed + 1000).items()}
+    data = {k: v.cpu() for k, v in collect_transitions(scene, s["data_steps"], seed=cfg.seed + 1000,
+                                                         feedback=s["data_feedback"],
+                                                         correlation_time=s["correlation_time"]).items()}
     report.write_torch_atomic(path, data)
     return data
 
@@ -130,7 +142,7 @@ def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str, scene) -> tupl
     the model error bound."""
     path = os.path.join(out, f"model-{loss}.pt")
     spec = scene.spec
-    model = NeuralODE(spec.learn_dim, spec.control_dim, invariance=scene.symmetry())
+    model = NeuralODE(spec.learn_dim, spec.control_dim, invariance=scene.symmetry(), control_affine=cfg.control_affine)
     if os.path.exists(path):
         _log(f"[train:{loss}] reusing {path}")
         saved = torch.load(path)
@@ -169,7 +181,7 @@ def _stage_eval(cfg: RunConfig, out: str, method_name: str, model, process_var, 
     t0 = time.time()
     rec = run_episode(scene, episode, method, model, process_var, seed=cfg.seed + 2000,
                       faults=[parse_fault(f) for f in faults],
-                      settings=FilterSettings(alpha1=cfg.alpha1, alpha2=cfg.alpha2), steps=cfg.sizes()["horizon"],
+                      settings=FilterSettings(*cfg.gains()), steps=cfg.sizes()["horizon"],
                       model_error=model_error)
     rec = {k: v.cpu() for k, v in rec.items()}
     rec["success"] = scene.success({k: v.to(scene.device) for k, v in rec.items()}).cpu()

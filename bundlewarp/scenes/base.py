@@ -62,6 +62,9 @@ class Scene:
     #: Per-scale overrides of the runner's data, training and protocol sizes
     #: (``bundlewarp.experiments.runner.SCALES`` keys, plus ``horizon`` and ``scene_params``).
     RUN_SCALES: dict[str, dict] = {}
+    #: Default HOCBF gains ``{"alpha1": .., "alpha2": ..}`` (1/s) on the scene's time scale; the
+    #: runner uses them unless the run sets its own (empty: the runner's 4 1/s).
+    CBF_GAINS: dict[str, float] = {}
     num_worlds: int
     device: torch.device
 

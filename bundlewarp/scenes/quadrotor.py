@@ -177,7 +177,14 @@ class QuadrotorScene(Scene):
         gravity_range [m/s²], drag_range [N s/m], gamma_range (depth noise ratios): uniform ranges.
         accel_limit: control bounds ±a per axis [m/s²] (default (4, 4, 4); a_z < 0.8 g).
         omega_max: rotor speed limit [rpm] (default 22 000).
+
+    Training data are flown with the nominal controller at 0.2 of its strength plus the
+    exploratory noise (``RUN_SCALES``): the onboard attitude loop lags the commanded acceleration
+    by ~30 ms, and under the full-strength PD (k_d = 9 1/s) a static model of the recorded data
+    would see only ~0.75 of the true input gain; at 0.2 the least-squares gain is ~0.9.
     """
+
+    RUN_SCALES = {"quick": {"data_feedback": 0.2}, "paper": {"data_feedback": 0.2}}
 
     def __init__(self, num_worlds: int, device="cpu", seed: int = 0, dt: float = 2e-3, substeps: int = 1,
                  horizon: int = 2000, gust_max: float = 0.2, mass_spread: float = 0.05, k_f_spread: float = 0.05,

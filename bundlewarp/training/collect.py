@@ -16,13 +16,18 @@ from ..sensors import MeasurementProcess
 
 
 def collect_transitions(scene: Scene, steps: int, seed: int, excitation: float = 0.5,
-                        correlation_time: float = 1.0, progress: bool = True) -> dict[str, torch.Tensor]:
+                        correlation_time: float = 1.0, feedback: float = 1.0,
+                        progress: bool = True) -> dict[str, torch.Tensor]:
     """Roll the scene's nominal controller with exploratory noise and record measurements.
 
-    The applied control is ``clip(u_nom(z_meas) + e)`` where ``e`` is an Ornstein–Uhlenbeck process
+    The applied control is ``clip(feedback · u_nom(z_meas) + e)`` where ``e`` is an Ornstein–Uhlenbeck process
     per channel with stationary standard deviation ``excitation × (u_max − u_min) / 2`` and
     correlation time ``correlation_time`` seconds, so the data cover the input range, not only the
-    nominal controller's manifold. The world count is the scene's ``num_worlds``.
+    nominal controller's manifold. ``feedback`` in [0, 1] weakens the nominal controller: under
+    strong state feedback the control is nearly a function of the state, and a plant with lag then
+    looks, to a static model, as if its input gain were smaller than it is (the fit splits the
+    response between u and the state); weaker feedback keeps the input identifiable. The world
+    count is the scene's ``num_worlds``.
 
     Returns ``{"z_meas": [T+1, N, d], "z_radius": [T+1, N, d], "u": [T, N, m]}`` (float32, scene
     device) and ``"dt"`` (a 0-d tensor, seconds).
@@ -31,11 +36,13 @@ def collect_transitions(scene: Scene, steps: int, seed: int, excitation: float =
         raise ValueError(f"steps: got {steps}; accepted: >= 2")
     if not (0.0 <= excitation <= 2.0):
         raise ValueError(f"excitation: got {excitation}; accepted: 0..2 (fraction of the half input range)")
+    if not (0.0 <= feedback <= 1.0):
+        raise ValueError(f"feedback: got {feedback}; accepted: 0..1 (weight of the nominal controller)")
     if not (correlation_time > 0.0):
         raise ValueError(f"correlation_time: got {correlation_time}; accepted: > 0 seconds")
     spec, dev, n = scene.spec, scene.device, scene.num_worlds
     episode = scene.reset(seed)
-    process = MeasurementProcess(scene.sensors, n, spec.dt, seed=seed + 1, device=dev)
+    process = MeasurementProcess(scene.sensors, n, spec.dt, seed=seed + 1, device=dev, duration=steps * spec.dt)
     u_min = torch.tensor(spec.control_min, device=dev)
     u_max = torch.tensor(spec.control_max, device=dev)
     sigma = excitation * (u_max - u_min) / 2.0
@@ -50,7 +57,7 @@ def collect_transitions(scene: Scene, steps: int, seed: int, excitation: float =
     report_every = max(steps // 10, 1)
     with torch.no_grad():
         for t in range(steps):
-            u = torch.clamp(scene.nominal_controller(z, episode) + noise, u_min, u_max)
+            u = torch.clamp(feedback * scene.nominal_controller(z, episode) + noise, u_min, u_max)
             x = scene.step(x, u)
             y, radius = process.measure(x)
             z, zr = scene.state_measurement(y, radius)
