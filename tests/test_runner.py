@@ -28,7 +28,8 @@ def test_run_writes_results_and_resumes(tmp_path, capsys):
     assert set(summary) == {"none", "cbf", "mcbf"}
     assert 0.0 <= summary["mcbf"]["CSR"]["mean"] <= 100.0
     rec = torch.load(os.path.join(run_dir, "eval-mcbf.pt"))
-    assert rec["x"].shape == (41, 3, 13) and rec["u"].shape == (40, 3, 3)
+    assert rec["pos"].shape == (41, 3, 3) and rec["z"].shape == (41, 3, 6) and rec["u"].shape == (40, 3, 3)
+    assert "x" not in rec  # the full true state is not stored
     assert (rec["status"] >= 0).all()  # the filter ran and reported a status every step
     stamps = {f: os.path.getmtime(os.path.join(run_dir, f)) for f in ("data.pt", "model-bundle.pt", "eval-mcbf.pt")}
     # a second identical command reuses every stage and reports the same numbers

@@ -3,7 +3,8 @@ metrics, table, files. Every stage writes its result atomically under ``runs/<id
 skipped when that result is already there, so an interrupted run resumes where it stopped.
 
 Files: ``config.json``; ``data.pt`` (measured training trajectories); ``model-<loss>.pt`` and
-``train-<loss>/`` (trainer checkpoints); ``eval-<method>.pt`` (rollout record) and
+``train-<loss>/`` (trainer checkpoints); ``eval-<method>.pt`` (rollout record: true positions ``pos``, learned states ``z`` and margins
+``h`` per step, estimates, controls, filter status) and
 ``eval-<method>.json`` (per-trial metrics); ``metrics.json``, ``metrics.csv``, ``trials.csv``,
 ``trajectories.npz``, ``trajectories.png``.
 """
@@ -183,8 +184,12 @@ def _stage_eval(cfg: RunConfig, out: str, method_name: str, model, process_var, 
                       faults=[parse_fault(f) for f in faults],
                       settings=FilterSettings(*cfg.gains()), steps=cfg.sizes()["horizon"],
                       model_error=model_error)
-    rec = {k: v.cpu() for k, v in rec.items()}
-    rec["success"] = scene.success({k: v.to(scene.device) for k, v in rec.items()}).cpu()
+    rec["success"] = scene.success(rec)
+    # keep what the metrics and plots read, not the full true state (a soft body's particles)
+    x = rec.pop("x")
+    rec["pos"] = torch.stack([scene.position(xt) for xt in x])
+    rec["z"] = torch.stack([scene.learn_state(xt) for xt in x])
+    rec = {k: v.detach().cpu() for k, v in rec.items()}
     rec["seconds"] = torch.tensor(time.time() - t0)
     report.write_torch_atomic(rec_path, rec)
     return rec
@@ -193,8 +198,7 @@ def _stage_eval(cfg: RunConfig, out: str, method_name: str, model, process_var, 
 def metric_record(scene, episode, rec: dict) -> dict:
     """The metrics' view of a rollout record."""
     spec = scene.spec
-    x = rec["x"]
-    pos = scene.position(x.reshape(-1, x.shape[-1]).to(scene.device)).reshape(x.shape[0], x.shape[1], -1).cpu()
+    pos = rec["pos"]
     return {"pos": pos, "goal": episode.goal[:, :pos.shape[-1]].cpu(), "h": rec["h"], "u": rec["u"],
             "u_min": torch.tensor(spec.control_min), "u_max": torch.tensor(spec.control_max),
             "success": rec["success"], "goal_tolerance": spec.goal_tolerance, "dt": spec.dt}

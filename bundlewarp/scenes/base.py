@@ -53,6 +53,17 @@ class Episode:
     seed: int = 0
 
 
+def parse_device(device) -> torch.device:
+    """``device`` as a ``torch.device``; only CPU and CUDA are accepted."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        dev = None
+    if dev is None or dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"device: got {device!r}; accepted: 'cpu' or 'cuda[:k]'")
+    return dev
+
+
 class Scene:
     """Base class. A scene holds its constants and the current episode's per-world parameters;
     ``step(x, u)`` is a pure function of its arguments and those parameters."""
@@ -68,8 +79,32 @@ class Scene:
     num_worlds: int
     device: torch.device
 
+    #: Per-world parameters an episode must carry, name -> trailing shape (``[N, *shape]``).
+    PARAM_SHAPES: dict[str, tuple[int, ...]] = {}
+
     def reset(self, seed: int) -> Episode:
         raise NotImplementedError
+
+    # -- input checks shared by the scenes -----------------------------------------------------
+    def check_tensor(self, name: str, t, width: int) -> None:
+        """Raise unless ``t`` is a finite float32 ``[N, width]`` tensor on the scene's device."""
+        n = self.num_worlds
+        if not isinstance(t, torch.Tensor) or t.shape != (n, width):
+            raise ValueError(f"{name}: got shape {tuple(getattr(t, 'shape', ()))}; accepted: ({n}, {width})")
+        if t.dtype != torch.float32 or t.device != self.device:
+            raise ValueError(f"{name}: got {t.dtype} on {t.device}; accepted: torch.float32 on {self.device}")
+        if not torch.isfinite(t).all():
+            raise ValueError(f"{name}: contains NaN or inf")
+
+    def check_params(self, params: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Validate an episode's parameters against ``PARAM_SHAPES``; returns detached copies."""
+        n = self.num_worlds
+        for k, shape in self.PARAM_SHAPES.items():
+            t = params.get(k)
+            if not isinstance(t, torch.Tensor) or t.shape != (n, *shape) or t.device != self.device \
+                    or t.dtype != torch.float32 or not torch.isfinite(t).all():
+                raise ValueError(f"params[{k!r}]: need a finite float32 tensor {(n, *shape)} on {self.device}")
+        return {k: params[k].detach().clone() for k in self.PARAM_SHAPES}
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError

@@ -48,7 +48,7 @@ from ..kernels import quadrotor as kq
 from ..sensors import SensorArray, SensorBlock
 from ..symmetry import Translation
 from ..sim import WarpOp, torch_stream, warp_call
-from .base import Episode, Scene, SceneSpec
+from .base import Episode, Scene, SceneSpec, parse_device
 
 __all__ = ["QuadrotorScene", "QuadrotorSensors", "quat_rotate", "yaw_quat"]
 
@@ -214,12 +214,7 @@ class QuadrotorScene(Scene):
             raise ValueError(f"accel_limit: got {accel_limit!r}; accepted: 3 values > 0 with a_z < {0.8 * GRAVITY}")
         if not (0.0 < omega_max < math.inf):
             raise ValueError(f"omega_max: got {omega_max!r}; accepted: finite rpm > 0")
-        try:
-            self.device = torch.device(device)
-        except (RuntimeError, TypeError):
-            self.device = None
-        if self.device is None or self.device.type not in ("cpu", "cuda"):
-            raise ValueError(f"device: got {device!r}; accepted: 'cpu' or 'cuda[:k]'")
+        self.device = parse_device(device)
         self.num_worlds = num_worlds
         self.substeps, self.physics_dt = substeps, float(dt) / substeps
         self.gust_max, self.mass_spread, self.k_f_spread = float(gust_max), float(mass_spread), float(k_f_spread)
@@ -322,17 +317,13 @@ class QuadrotorScene(Scene):
     def set_episode(self, episode: Episode) -> None:
         """Install an episode's per-world parameters (e.g. after editing ``episode.params``)."""
         n, p = self.num_worlds, episode.params
-        for k, shape in self.PARAM_SHAPES.items():
-            t = p.get(k)
-            if not isinstance(t, torch.Tensor) or t.shape != (n, *shape) or t.device != self.device \
-                    or t.dtype != torch.float32 or not torch.isfinite(t).all():
-                raise ValueError(f"params[{k!r}]: need a finite float32 tensor {(n, *shape)} on {self.device}")
+        params = self.check_params(p)  # later edits of episode.params need set_episode
         if any((p[k] <= 0).any() for k in ("mass", "inertia", "k_f", "gust_radius")):
             raise ValueError("params: mass, inertia, k_f and gust_radius must be > 0")
         if episode.obstacles.shape != (n, 4) or episode.goal.shape != (n, 4):
             raise ValueError(f"episode: obstacles and goal need shape ({n}, 4)")
         self.episode = episode
-        self.params = {k: p[k].detach().clone() for k in self.PARAM_SHAPES}  # later edits need set_episode
+        self.params = params
         m = self.model
         inertia = torch.diag_embed(self.params["inertia"])
         grav = torch.zeros(m.gravity.shape[0], 3, device=self.device)
@@ -411,17 +402,8 @@ class QuadrotorScene(Scene):
         self._controller(s, ins[1], outs[0])
 
     # -- dynamics -----------------------------------------------------------------------------
-    def _check(self, name: str, t, width: int) -> None:
-        n = self.num_worlds
-        if not isinstance(t, torch.Tensor) or t.shape != (n, width):
-            raise ValueError(f"{name}: got shape {tuple(getattr(t, 'shape', ()))}; accepted: ({n}, {width})")
-        if t.dtype != torch.float32 or t.device != self.device:
-            raise ValueError(f"{name}: got {t.dtype} on {t.device}; accepted: torch.float32 on {self.device}")
-        if not torch.isfinite(t).all():
-            raise ValueError(f"{name}: contains NaN or inf")
-
     def _check_state(self, x) -> None:
-        self._check("x", x, 13)
+        self.check_tensor("x", x, 13)
         if (x[:, 3:7].norm(dim=1) < 1e-6).any():
             raise ValueError("x: quaternion x[:, 3:7] has zero norm; accepted: a unit quaternion xyzw")
 
@@ -429,28 +411,28 @@ class QuadrotorScene(Scene):
         """One control step: ``x [N, 13]``, ``u = a_cmd [N, 3]`` m/s² (clamped to the control
         bounds by the firmware) -> ``x_next [N, 13]``. Differentiable in x and u."""
         self._check_state(x)
-        self._check("u", u, 3)
+        self.check_tensor("u", u, 3)
         return warp_call(self._step_op, x, u)[0]
 
     def step_rotors(self, x: torch.Tensor, omega_rpm: torch.Tensor) -> torch.Tensor:
         """Raw level: rotor speeds ``omega_rpm [N, 4]`` (rotor order in ``kernels.quadrotor``,
         clamped to ``[0, omega_max]``) held for one control step. Differentiable in x and ω."""
         self._check_state(x)
-        self._check("omega_rpm", omega_rpm, 4)
+        self.check_tensor("omega_rpm", omega_rpm, 4)
         return warp_call(self._rotor_op, x, omega_rpm)[0]
 
     def wrench(self, x: torch.Tensor, omega_rpm: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """External wrench at ``x`` under rotor speeds ``omega_rpm`` (gravity excluded):
         ``(force [N, 3] N, torque [N, 3] N m)``, both world frame, torque about the COM."""
         self._check_state(x)
-        self._check("omega_rpm", omega_rpm, 4)
+        self.check_tensor("omega_rpm", omega_rpm, 4)
         f = warp_call(self._wrench_op, x, omega_rpm)[0]
         return f[:, :3], f[:, 3:]
 
     def rotor_command(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Rotor speeds ``[N, 4]`` rpm the onboard controller commands at ``x`` for ``u = a_cmd``."""
         self._check_state(x)
-        self._check("u", u, 3)
+        self.check_tensor("u", u, 3)
         return torch.sqrt(warp_call(self._command_op, x, u)[0])
 
     # -- protocol -----------------------------------------------------------------------------

@@ -1,0 +1,704 @@
+"""Soft worm crawling past a sphere obstacle: our own 3-D MLS-MPM (``bundlewarp.kernels.mpm``).
+
+Body (our own procedural geometry): lattice points at spacing ``h`` inside a tapered elliptic
+body 0.5 m long (x), 0.12 m wide (y), 0.1 m high (z), resting on the ground, head at +x;
+``h = 0.01`` gives 3 584 particles (``paper``), ``h = 0.025`` 240 (``quick``). Neo-Hookean,
+E = 5e5 Pa, ν = 0.45, ρ = 1e4 kg/m³; per world μ, λ ±10 % and the muscle stress ±5 %
+(``Episode.params``). Muscle groups from rest positions (``muscle_layout``): ``"paper4"`` is the
+paper's four, "upper" above 30 % of the height range, "fore" the 60 % of the length nearest the
+head: 0 upper-fore, 1 upper-hind, 2 lower-fore, 3 lower-hind; ``"lateral8"`` (default) splits each
+by the sign of the lateral rest coordinate: 0-3 left (y > 0), 4-7 right (midline particles half
+each, :func:`muscle_groups`). Active stress ``s·a (F m)(F m)ᵀ`` with ``s = E`` × the force factor,
+fibres ``m`` along the body axis in the reference (rest) configuration. Ground friction 5 (Coulomb).
+
+Steering: the four paper groups are mirror-symmetric about the body's midplane, so with axial
+fibres no activation can turn the worm (tested: the yaw stays zero); ``paper4`` can only turn with
+chevron fibres (``fibre_tilt``: fore +tilt, hind −tilt; not monotone in steer, notes). ``lateral8``
+turns both ways with the sign of steer (measured at quick scale, heading 0, drive 1, 10 cycles:
+yaw rate ±0.23-0.27 rad/s at steer ±1, ±0.04-0.09 at ±0.25-0.5; 0.11 m/s straight, ~0.085 m/s
+turning; the body also crabs up to ~40° toward the turn).
+
+Grid frame (``grid_frame="body"``, default): each control step is simulated on a grid aligned
+with the body (origin at the start centre of mass, x along the heading), then mapped back: the
+dynamics are exactly planar-SE(2)-equivariant and free of grid-orientation artefacts at the coarse
+quick grid; arena walls are then not simulated. ``"world"``: world-aligned grid, walls at ±1 m.
+
+State ``x [N, 2 + 24 P]``: ``[gait phase φ (rad, in [0, 2π)), heading ψ (rad, unwrapped),
+positions (3P), velocities (3P), C (9P), F (9P)]`` per world, particles in body order.
+
+Control ``u [N, 2] = [drive ∈ [0, 1], steer ∈ [−1, 1]]``. Inside :meth:`WormScene.step` a
+peristaltic pattern generator turns it into the group activations, once per 5e-4 s MPM step
+(held across its substeps): the wave ``w_g = drive · A_g (½ + ½ sin(φ − φ_g))``, bending wave
+``φ_g = (0, −π/2, π, π/2)`` (upper-fore, upper-hind, lower-fore, lower-hind), A_g = 0.7, frequency
+6.25 Hz; φ advances with time. ``lateral8``: left ``clip(w_g (1 + κ f_g σ) + τ f_g max(σ, 0))``,
+right ``clip(w_g (1 − κ f_g σ) + τ f_g max(−σ, 0))`` with steer σ, fore mask f = (1, 0, 1, 0),
+κ = 0.5, τ = 0.3 (fore groups bend toward the turn and stay contracted on that side; steer > 0
+turns left). ``paper4``: ``clip(w_g (1 + 0.3 s_g σ))``, ``s_g = (+1, −1, +1, −1)`` (fore vs hind).
+One control step (``spec.dt`` = 0.16 s) is exactly one gait cycle, so the learned state is
+sampled at the same phase every step. :meth:`WormScene.step_muscles` is the raw level.
+
+Learned state ``z = [p_x, p_y, ψ, v_x, v_y, ψ̇]`` (config_dim 3, relative degree 2): centre of
+mass, heading of the tail→head axis (mean of the foremost vs hindmost 20 % of particles),
+centre-of-mass velocity and the planar rigid-rotation rate ``L_z / I_z``. Planar SE(2)-invariant.
+
+Sensors (:class:`WormSensors`): ``pose`` [p_x, p_y, ψ] and ``rate`` [v_x, v_y, ψ̇] (radii 3e-3 and
+1e-2), and six visual sensors on body particles (head, tail, left/right × fore/hind) measuring
+``y_i = [s_i − o, ‖s_i − o‖] + v_i``, ``‖v_i‖ ≤ α_i ‖s_i − o‖``, α_i ∈ [0.5 %, 2 %] per world.
+
+Protocol (reset): start centre of mass in [−0.2, 0.2]², heading toward the target ± 0.3 rad;
+target 0.6–0.8 m away (kept within ±0.7 m of the arena centre); obstacle sphere r = 0.07 m resting
+on the ground (centre z = 0.07) 0.40–0.45 m along the path (so the 0.5 m body starts clear of
+it), ≤ 0.04 m sideways. Constraint
+``h(x) = min_p ‖x_p − o‖ − r_obs − 0.03`` (nearest particle). Success: final centre of mass
+within 5 cm of the target (planar) and ``h ≥ 0`` throughout. The obstacle is not simulated as a
+body (the filter must keep the worm off it).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import warp as wp
+
+from ..kernels.mpm import MPMSolver
+from ..sensors import SensorArray, SensorBlock
+from ..symmetry import PlanarSE2
+from .base import Episode, Scene, SceneSpec
+
+__all__ = ["WormScene", "WormSensors", "worm_body", "muscle_groups", "MUSCLE_LAYOUTS", "RESOLUTIONS", "simulate"]
+
+LENGTH, WIDTH, HEIGHT = 0.5, 0.12, 0.1  # m
+YOUNG, POISSON, DENSITY = 5.0e5, 0.45, 1.0e4  # Pa, -, kg/m³
+MPM_DT = 5.0e-4  # s per MPM step (actuation held across its substeps)
+GAIT_FREQ = 6.25  # Hz
+GAIT_AMPLITUDE = 0.7  # nominal peak activation at drive 1 (1.0 makes the body jump off the ground)
+GAIT_PHASE = (0.0, -0.5 * math.pi, math.pi, 0.5 * math.pi)  # uf, uh, lf, lh
+STEER_SIGN = (1.0, -1.0, 1.0, -1.0)
+STEER_GAIN = 0.3  # paper4: fore/hind bias per unit steer (turns only with chevron fibres)
+LATERAL_GAIN = 0.5  # lateral8: relative left/right bias of the fore groups' wave per unit steer
+TONIC_GAIN = 0.3  # lateral8: sustained activation of the fore groups on the turning side per unit steer
+FORE = (1.0, 0.0, 1.0, 0.0)  # uf, uh, lf, lh: the groups that steer
+MUSCLE_LAYOUTS = ("paper4", "lateral8")
+R_OBS, CLEARANCE = 0.07, 0.03  # m
+AXIS_HALF = 0.19  # m: half-length of the barrier's capsule axis
+BODY_SLACK = 0.045  # m: deformation allowance (tests: 0.03 fell 3.4 mm short while crawling) of the barrier's capsule over the rest body
+SENSOR_SLACK = 0.1  # m (0.05 was 3 cm short once the fibres followed the body axis): bound on a sensor particle's distance from its rigid-body position
+ALPHA_MAX = 0.02
+STOP_RADIUS = 0.02  # m: the nominal controller stops crawling this close to the target
+ARENA_HALF = 1.0  # m: arena walls (simulated with grid_frame="world" only)
+
+#: per resolution: particle spacing h [m], grid cell dx [m], grid window (Gx, Gy, Gz), substep [s]
+RESOLUTIONS = {
+    "quick": {"spacing": 0.025, "dx": 0.04, "grid": (22, 22, 12), "substep_dt": 2.5e-4},
+    "paper": {"spacing": 0.01, "dx": 1.0 / 64.0, "grid": (44, 44, 16), "substep_dt": 5.0e-5},
+}
+
+
+def worm_body(spacing: float) -> dict[str, np.ndarray]:
+    """Rest particles of the worm at lattice ``spacing`` [m] (head at +x, resting on z = 0).
+
+    Returns ``pos [P, 3]`` float32, ``group [P]`` int32 (the paper's four: 0 uf, 1 uh, 2 lf, 3 lh),
+    ``side [P]`` int32 (+1 left, y > 0; −1 right, y < 0; 0 on the midline y = 0), ``head`` and
+    ``tail`` masks (foremost / hindmost 20 % of the length) and ``mounts [6]`` particle indices of
+    the visual sensors (head, tail, left-fore, right-fore, left-hind, right-hind).
+    """
+    if not (0.004 <= spacing <= 0.03):
+        raise ValueError(f"spacing: got {spacing!r}; accepted: 0.004..0.03 m")
+    nx, ny, nz = (int(round(d / spacing)) for d in (LENGTH, WIDTH, HEIGHT))
+    g = np.stack(np.meshgrid((np.arange(nx) - 0.5 * (nx - 1)) * spacing, (np.arange(ny) - 0.5 * (ny - 1)) * spacing,
+                             (np.arange(nz) + 0.5) * spacing, indexing="ij"), -1).reshape(-1, 3)
+    taper = 1.0 - (np.abs(g[:, 0]) / (LENGTH / 2)) ** 3  # squared radius profile along the axis
+    ellipse = (g[:, 1] / (WIDTH / 2)) ** 2 + ((g[:, 2] - HEIGHT / 2) / (HEIGHT / 2)) ** 2
+    pos = g[ellipse <= taper].astype(np.float32)
+    x, z = pos[:, 0], pos[:, 2]
+    s = (x.max() - x) / (x.max() - x.min())  # 0 at the head
+    upper = (z - z.min()) / (z.max() - z.min()) > 0.3
+    fore = s < 0.6
+    group = np.where(upper, np.where(fore, 0, 1), np.where(fore, 2, 3)).astype(np.int32)
+    y = pos[:, 1]
+    side = np.where(y > 0.25 * spacing, 1, np.where(y < -0.25 * spacing, -1, 0)).astype(np.int32)
+    mid = np.abs(y) < 0.6 * spacing
+    low = np.abs(z - HEIGHT / 2) < 0.6 * spacing + 1e-6
+
+    def pick(score, mask):
+        idx = np.flatnonzero(mask)
+        return int(idx[np.argmax(score[idx])])
+
+    q = 0.2 * LENGTH
+
+    def side_score(sign, x0):  # outermost particle on one side near x = x0
+        return sign * y - 10.0 * np.abs(x - x0)
+
+    mounts = np.array([pick(x, mid), pick(-x, mid), pick(side_score(1, q), low), pick(side_score(-1, q), low),
+                       pick(side_score(1, -q), low), pick(side_score(-1, -q), low)])
+    return {"pos": pos, "group": group, "side": side, "head": s < 0.2, "tail": s > 0.8, "mounts": mounts}
+
+
+def muscle_groups(body: dict[str, np.ndarray], layout: str) -> tuple[np.ndarray, np.ndarray]:
+    """Muscle groups of :func:`worm_body` under ``layout`` (:data:`MUSCLE_LAYOUTS`).
+
+    ``"paper4"``: the paper's four groups (uf, uh, lf, lh). ``"lateral8"``: each of them split by
+    the sign of the lateral rest coordinate, groups ``0..3`` = left (y > 0) uf, uh, lf, lh and
+    ``4..7`` = right (y < 0); a particle on the midline (y = 0, odd lattice widths) is half left,
+    half right. Returns ``(solver_group [P] int32, mix [G, S] float32)``: the solver sees ``S``
+    groups (``S = 4``, or 8 + 4 midline groups) whose activations are ``acts @ mix`` for the
+    ``G`` control-level activations ``acts [..., G]``.
+    """
+    if layout not in MUSCLE_LAYOUTS:
+        raise ValueError(f"muscle_layout: got {layout!r}; accepted: {list(MUSCLE_LAYOUTS)}")
+    base, side = body["group"], body["side"]
+    if layout == "paper4":
+        return base.astype(np.int32), np.eye(4, dtype=np.float32)
+    solver_group = np.where(side > 0, base, np.where(side < 0, base + 4, base + 8)).astype(np.int32)
+    mix = np.zeros((8, 12), dtype=np.float32)
+    mix[np.arange(8), np.arange(8)] = 1.0
+    mix[np.arange(4), 8 + np.arange(4)] = 0.5
+    mix[4 + np.arange(4), 8 + np.arange(4)] = 0.5
+    return solver_group, mix
+
+
+def _wrap(a: torch.Tensor) -> torch.Tensor:
+    return torch.atan2(torch.sin(a), torch.cos(a))
+
+
+def _norm(v: torch.Tensor) -> torch.Tensor:
+    return torch.sqrt((v * v).sum(-1) + 1e-12)
+
+
+class _Segment(torch.autograd.Function):
+    """A run of MPM steps as one differentiable op, checkpointed: the forward keeps only its
+    inputs (and the grid origins it chose); the backward replays the run under a ``wp.Tape`` with
+    per-substep buffers and returns the input adjoints."""
+
+    @staticmethod
+    def forward(ctx, scene, acts, mu, lam, muscle, pos, vel, C, F):
+        solver = scene.solver
+        fail = wp.zeros(scene.num_worlds, dtype=wp.int32, device=solver.device)
+        views = [wp.from_torch(t.detach().contiguous(), dtype=d) for t, d in
+                 zip((pos, vel, C, F), (wp.vec3, wp.vec3, wp.mat33, wp.mat33))]
+        act_list = [wp.from_torch(a.detach().contiguous()) for a in acts]
+        p_views = [wp.from_torch(t.detach().contiguous()) for t in (mu, lam, muscle)]
+        final, origins, _ = solver.run(views, act_list, *p_views, scene.substeps, scene.substep_dt, fail, record=False)
+        outs = tuple(wp.to_torch(a).clone() for a in final)
+        scene._last_fail = wp.to_torch(fail).clone().bool()
+        ctx.scene, ctx.origins = scene, origins
+        ctx.save_for_backward(acts, mu, lam, muscle, pos, vel, C, F)
+        return outs
+
+    @staticmethod
+    def backward(ctx, g_pos, g_vel, g_C, g_F):
+        scene = ctx.scene
+        solver = scene.solver
+        acts, mu, lam, muscle, pos, vel, C, F = ctx.saved_tensors
+        ins, grads = [], []
+        for t, d in zip((pos, vel, C, F), (wp.vec3, wp.vec3, wp.mat33, wp.mat33)):
+            g = torch.zeros_like(t)
+            ins.append(wp.from_torch(t.detach().contiguous(), dtype=d, grad=g, requires_grad=True))
+            grads.append(g)
+        act_grad = torch.zeros_like(acts)
+        act_list = [wp.from_torch(acts[k].detach().contiguous(), grad=act_grad[k], requires_grad=True)
+                    for k in range(acts.shape[0])]
+        p_grads = [torch.zeros_like(t) for t in (mu, lam, muscle)]
+        p_views = [wp.from_torch(t.detach().contiguous(), grad=g, requires_grad=True)
+                   for t, g in zip((mu, lam, muscle), p_grads)]
+        fail = wp.zeros(scene.num_worlds, dtype=wp.int32, device=solver.device)
+        tape = wp.Tape()
+        with tape:
+            final, _, kept = solver.run(ins, act_list, *p_views, scene.substeps, scene.substep_dt, fail,
+                                        record=True, origins=ctx.origins)
+        for arr, go in zip(final, (g_pos, g_vel, g_C, g_F)):
+            if go is not None:
+                wp.to_torch(arr.grad).copy_(go)
+        tape.backward()
+        out = (act_grad.clone(), *(g.clone() for g in p_grads), *(g.clone() for g in grads))
+        tape.reset()
+        del kept
+        return (None, *out)
+
+
+def simulate(scene: "WormScene", pos, vel, C, F, acts: torch.Tensor, params: dict[str, torch.Tensor] | None = None,
+             checkpoint_every: int | None = None):
+    """Differentiable MPM rollout at the muscle level.
+
+    pos, vel ``[N*P, 3]``, C, F ``[N*P, 3, 3]``; ``acts [T, N, G]`` activations of the scene's
+    ``G = scene.num_groups`` muscle groups per MPM step (5e-4 s, held across its substeps); params: ``mu, lam, muscle [N]`` (default the episode's).
+    The rollout is cut into checkpointed segments of ``checkpoint_every`` MPM steps (default the
+    scene's) when anything requires grad, so memory is bounded by the segment length: the
+    backward recomputes one segment at a time. Returns ``(pos, vel, C, F)`` at the end.
+    Sets ``scene.last_fail [N]`` (bool) for worlds that went unstable.
+    """
+    p = scene.params if params is None else params
+    mu, lam, muscle = p["mu"], p["lam"], p["muscle"]
+    need = torch.is_grad_enabled() and any(t.requires_grad for t in (pos, vel, C, F, acts, mu, lam, muscle))
+    k = (checkpoint_every or scene.checkpoint_every) if need else acts.shape[0]
+    if scene.muscle_layout != "paper4":
+        acts = acts @ scene.mix  # control-level groups -> solver groups (midline particles)
+    fail = torch.zeros(scene.num_worlds, dtype=torch.bool, device=pos.device)
+    for s in range(0, acts.shape[0], k):
+        pos, vel, C, F = _Segment.apply(scene, acts[s:s + k], mu, lam, muscle, pos, vel, C, F)
+        fail |= scene._last_fail
+    scene.last_fail = fail
+    return pos, vel, C, F
+
+
+class WormSensors(SensorArray):
+    """The worm's sensors, ``y [N, 30]`` in block order:
+
+    - ``pose`` (3): ``[p_x, p_y, ψ]`` of the centre of mass and body axis, ‖v‖ ≤ 3e-3;
+    - ``rate`` (3): ``[v_x, v_y, ψ̇]``, ‖v‖ ≤ 1e-2;
+    - ``head``, ``tail``, ``left_fore``, ``right_fore``, ``left_hind``, ``right_hind`` (4 each):
+      ``y_i = [s_i − o, ‖s_i − o‖] + v_i`` at the sensor particle ``s_i``, obstacle centre ``o``,
+      ``‖v_i‖ ≤ α_i ‖s_i − o‖`` with α_i ∈ [0.005, 0.02] per world and sensor (datasheet 0.02).
+    """
+
+    VISUAL = ("head", "tail", "left_fore", "right_fore", "left_hind", "right_hind")
+
+    def __init__(self, scene: "WormScene", pose_radius: float = 3e-3, rate_radius: float = 1e-2):
+        super().__init__([SensorBlock("pose", 3), SensorBlock("rate", 3)] + [SensorBlock(n, 4) for n in self.VISUAL])
+        self.scene = scene
+        self.pose_radius, self.rate_radius = float(pose_radius), float(rate_radius)
+        self._dist_cols = [self.block_slice(n).stop - 1 for n in self.VISUAL]
+        self.obstacle = None
+        self.alpha = None
+
+    def set_environment(self, obstacle: torch.Tensor, alpha: torch.Tensor) -> None:
+        """Obstacle centres ``[N, 3]`` m and visual noise ratios ``alpha [N, 6]``."""
+        if alpha.ndim != 2 or alpha.shape[1] != 6 or ((alpha < 0) | (alpha > ALPHA_MAX)).any():
+            raise ValueError(f"alpha: need [N, 6] in [0, {ALPHA_MAX}]; got shape {tuple(alpha.shape)}")
+        self.obstacle, self.alpha = obstacle, alpha
+
+    def _vectors(self, x):
+        s = self.scene.particles(x)[:, self.scene.mounts]  # [N, 6, 3]
+        return s - self.obstacle[:, None, :]
+
+    def h(self, x):
+        z = self.scene.learn_state(x)
+        d = self._vectors(x)
+        vis = torch.cat([d, _norm(d)[..., None]], -1).reshape(x.shape[0], 24)
+        return torch.cat([z, vis], 1)
+
+    def block_radius(self, x):
+        n = x.shape[0]
+        base = torch.tensor([self.pose_radius, self.rate_radius], device=x.device).expand(n, 2)
+        return torch.cat([base, self.alpha * _norm(self._vectors(x))], 1)
+
+    def block_radius_bound(self, y):
+        """``y_d ≥ (1 − α)‖s − o‖`` so ``δ̂_i = α_max y_d / (1 − α_max)``."""
+        n = y.shape[0]
+        base = torch.tensor([self.pose_radius, self.rate_radius], device=y.device).expand(n, 2)
+        yd = y[:, self._dist_cols].clamp_min(0.0)
+        return torch.cat([base, ALPHA_MAX * yd / (1.0 - ALPHA_MAX)], 1)
+
+
+class WormScene(Scene):
+    """N soft worms, one MPM grid window each; see the module docstring.
+
+    Args:
+        num_worlds: N >= 1. device: ``"cpu"`` or ``"cuda[:k]"``. seed: first episode's seed.
+        resolution: ``"quick"`` or ``"paper"`` (:data:`RESOLUTIONS`).
+        substep_dt: MPM substep [s] (default per resolution); ``5e-4 / substep_dt`` must be an
+            integer and the substep must satisfy ``dt ≤ 0.2 dx / c`` with the fastest elastic wave
+            speed ``c`` (incl. the muscle stress): else ``ValueError``.
+        control_dt: control period [s] (default one gait cycle, 0.16 s), a multiple of 5e-4 s.
+        horizon: steps per protocol episode (default 50 = 8 s).
+        youngs [Pa], poisson, muscle_factor (muscle stress = factor · E): nominal material.
+        material_spread (μ, λ, default 0.1), muscle_spread (default 0.05): relative half-widths.
+        friction: ground Coulomb coefficient (default 5). fibre_tilt [rad] (default 0: axial).
+        muscle_layout: ``"lateral8"`` (default, can steer) or ``"paper4"`` (the paper's groups).
+        grid_frame: ``"body"`` (default) or ``"world"`` (module docstring).
+        checkpoint_every: MPM steps per checkpointed segment in differentiable rollouts.
+        on_failure: ``"raise"`` (FloatingPointError) or ``"flag"`` (freeze the world, set
+            ``failed``) when a world goes unstable.
+    """
+
+    RUN_SCALES = {
+        "quick": {"data_worlds": 8, "data_steps": 40, "max_epochs": 40, "patience": 20, "window": 2,
+                  "horizon": 45, "scene_params": {"resolution": "quick", "muscle_layout": "lateral8"}},
+        "paper": {"data_worlds": 64, "data_steps": 200, "max_epochs": 60, "patience": 20, "window": 2,
+                  "horizon": 50, "scene_params": {"resolution": "paper", "muscle_layout": "lateral8"}},
+    }
+
+    def __init__(self, num_worlds: int, device="cpu", seed: int = 0, resolution: str = "quick",
+                 substep_dt: float | None = None, control_dt: float = 1.0 / GAIT_FREQ, horizon: int = 50,
+                 youngs: float = YOUNG, poisson: float = POISSON, muscle_factor: float = 1.0,
+                 material_spread: float = 0.1, muscle_spread: float = 0.05, friction: float = 5.0,
+                 fibre_tilt: float = 0.0, muscle_layout: str = "lateral8", grid_frame: str = "body",
+                 checkpoint_every: int = 5, on_failure: str = "raise"):
+        if not isinstance(num_worlds, int) or num_worlds < 1:
+            raise ValueError(f"num_worlds: got {num_worlds!r}; accepted: an int >= 1")
+        if resolution not in RESOLUTIONS:
+            raise ValueError(f"resolution: got {resolution!r}; accepted: {sorted(RESOLUTIONS)}")
+        res = RESOLUTIONS[resolution]
+        substep_dt = res["substep_dt"] if substep_dt is None else float(substep_dt)
+        substeps = MPM_DT / substep_dt if substep_dt > 0 else 0.0
+        if not (substep_dt > 0 and abs(substeps - round(substeps)) < 1e-6 and round(substeps) >= 1):
+            raise ValueError(f"substep_dt: got {substep_dt!r}; accepted: 5e-4 s / k for an integer k >= 1")
+        ctrl = control_dt / MPM_DT
+        if not (control_dt > 0 and abs(ctrl - round(ctrl)) < 1e-6):
+            raise ValueError(f"control_dt: got {control_dt!r}; accepted: a positive multiple of {MPM_DT} s")
+        if not isinstance(horizon, int) or horizon < 1:
+            raise ValueError(f"horizon: got {horizon!r}; accepted: an int >= 1")
+        if not (1e3 <= youngs <= 1e8):
+            raise ValueError(f"youngs: got {youngs!r}; accepted: 1e3..1e8 Pa")
+        if not (0.0 <= poisson < 0.49):
+            raise ValueError(f"poisson: got {poisson!r}; accepted: 0 <= poisson < 0.49")
+        if not (0.0 <= muscle_factor <= 10.0):
+            raise ValueError(f"muscle_factor: got {muscle_factor!r}; accepted: 0..10 (muscle stress / E)")
+        for name, v in (("material_spread", material_spread), ("muscle_spread", muscle_spread)):
+            if not (0.0 <= v < 0.5):
+                raise ValueError(f"{name}: got {v!r}; accepted: 0 <= {name} < 0.5")
+        if not (0.0 <= friction <= 100.0):
+            raise ValueError(f"friction: got {friction!r}; accepted: 0..100")
+        if not (abs(fibre_tilt) <= 0.8):
+            raise ValueError(f"fibre_tilt: got {fibre_tilt!r}; accepted: |tilt| <= 0.8 rad")
+        if muscle_layout not in MUSCLE_LAYOUTS:
+            raise ValueError(f"muscle_layout: got {muscle_layout!r}; accepted: {list(MUSCLE_LAYOUTS)}")
+        if grid_frame not in ("body", "world"):
+            raise ValueError(f"grid_frame: got {grid_frame!r}; accepted: 'body' or 'world'")
+        if not isinstance(checkpoint_every, int) or checkpoint_every < 1:
+            raise ValueError(f"checkpoint_every: got {checkpoint_every!r}; accepted: an int >= 1 (MPM steps)")
+        if on_failure not in ("raise", "flag"):
+            raise ValueError(f"on_failure: got {on_failure!r}; accepted: 'raise' or 'flag'")
+        mu0 = youngs / (2.0 * (1.0 + poisson))
+        lam0 = youngs * poisson / ((1.0 + poisson) * (1.0 - 2.0 * poisson))
+        # fastest wave: P-wave of the stiffest world plus the muscle's tangent stiffness
+        c = math.sqrt(((1 + material_spread) * (lam0 + 2 * mu0) + 2 * muscle_factor * youngs * (1 + muscle_spread))
+                      / DENSITY)
+        limit = 0.2 * res["dx"] / c
+        if substep_dt > limit:
+            raise ValueError(f"substep_dt: got {substep_dt:g} s; accepted: <= 0.2 dx / c = {limit:.3g} s for this "
+                             f"stiffness and muscle stress (wave speed {c:.3g} m/s, dx {res['dx']:.4g} m)")
+        try:
+            self.device = torch.device(device)
+        except (RuntimeError, TypeError):
+            self.device = None
+        if self.device is None or self.device.type not in ("cpu", "cuda"):
+            raise ValueError(f"device: got {device!r}; accepted: 'cpu' or 'cuda[:k]'")
+        self.num_worlds, self.resolution = num_worlds, resolution
+        self.substep_dt, self.substeps = substep_dt, int(round(substeps))
+        self.steps_per_control = int(round(ctrl))
+        self.mu0, self.lam0, self.muscle0 = mu0, lam0, muscle_factor * youngs
+        self.material_spread, self.muscle_spread = float(material_spread), float(muscle_spread)
+        self.checkpoint_every, self.on_failure = checkpoint_every, on_failure
+        self.obstacle_radius, self.safety_margin = R_OBS, CLEARANCE
+
+        body = worm_body(res["spacing"])
+        self.num_particles = P = len(body["pos"])
+        self.rest = torch.tensor(body["pos"], device=self.device)
+        self.group = torch.tensor(body["group"], device=self.device, dtype=torch.long)
+        self.head_mask = torch.tensor(body["head"], device=self.device)
+        self.tail_mask = torch.tensor(body["tail"], device=self.device)
+        self.mounts = torch.tensor(body["mounts"], device=self.device, dtype=torch.long)
+        com = self.rest.mean(0)
+        self.rest_height = float(com[2])
+        r = (self.rest - com)[:, :2]
+        t = r[:, 0].clamp(-AXIS_HALF, AXIS_HALF)
+        self.capsule_radius = float(torch.sqrt((r[:, 0] - t) ** 2 + r[:, 1] ** 2).max()) + BODY_SLACK
+        self.mount_offsets = (self.rest[self.mounts] - com)  # [6, 3] body frame at rest
+        self.muscle_layout, self.grid_frame = muscle_layout, grid_frame
+        solver_group, mix = muscle_groups(body, muscle_layout)
+        self.num_groups = mix.shape[0]
+        self.mix = torch.tensor(mix, device=self.device)
+        tilts = np.array([fibre_tilt * STEER_SIGN[k % 4] for k in range(mix.shape[1])])  # fore +tilt, hind −tilt
+        fibres = np.stack([np.cos(tilts), np.sin(tilts), np.zeros_like(tilts)], 1)
+        wp.init()
+        self.solver = MPMSolver(num_worlds, solver_group, fibres, res["spacing"] ** 3, DENSITY, res["dx"],
+                                res["grid"], friction=friction, arena_half=ARENA_HALF if grid_frame == "world" else 1.0e6,
+                                device=wp.device_from_torch(self.device))
+        self.gait_phase = torch.tensor(GAIT_PHASE, device=self.device)
+        self.steer_sign = torch.tensor(STEER_SIGN, device=self.device)
+        self.gait_amplitude = torch.full((4,), GAIT_AMPLITUDE, device=self.device)
+        self.spec = SceneSpec(
+            name="worm", state_dim=5 + 24 * P, control_dim=2, measurement_dim=30, learn_dim=6, config_dim=3,
+            dt=self.steps_per_control * MPM_DT, horizon=horizon, control_min=(0.0, -1.0), control_max=(1.0, 1.0),
+            constraint_names=("obstacle",), goal_tolerance=0.05, relative_degree=2)
+        self.sensors = WormSensors(self)
+        self.failed = torch.zeros(num_worlds, dtype=torch.bool, device=self.device)
+        self.last_fail = self.failed.clone()
+        self.k_heading, self.k_rate = 3.0, 0.5
+        self.fibre_tilt = float(fibre_tilt)
+        self.lateral_gain, self.tonic_gain = LATERAL_GAIN, TONIC_GAIN
+        self.fore_mask = torch.tensor(FORE, device=self.device)
+        self.can_steer = muscle_layout == "lateral8" or self.fibre_tilt != 0.0
+        self.heading_noise = 0.3 if self.can_steer else 0.0  # rad: a crawler that cannot turn starts aimed
+        self.reset(seed)
+
+    # -- state packing --------------------------------------------------------------------------
+    def particles(self, x: torch.Tensor) -> torch.Tensor:
+        """Particle positions ``[N, P, 3]`` from ``x``."""
+        P = self.num_particles
+        return x[:, 5:5 + 3 * P].reshape(-1, P, 3)
+
+    def unpack(self, x: torch.Tensor):
+        """``x -> (phase [N], heading [N], pos [N*P, 3], vel [N*P, 3], C [N*P, 3, 3], F [N*P, 3, 3])``
+        (the previous pose ``x[:, 2:5]`` is read by :meth:`learn_state`)."""
+        P, n = self.num_particles, x.shape[0]
+        o = 5
+        pos = x[:, o:o + 3 * P].reshape(n * P, 3)
+        vel = x[:, o + 3 * P:o + 6 * P].reshape(n * P, 3)
+        C = x[:, o + 6 * P:o + 15 * P].reshape(n * P, 3, 3)
+        F = x[:, o + 15 * P:o + 24 * P].reshape(n * P, 3, 3)
+        return x[:, 0], x[:, 1], pos, vel, C, F
+
+    def pack(self, phase, heading, prev, pos, vel, C, F) -> torch.Tensor:
+        """Inverse of :meth:`unpack`; ``prev [N, 3]`` the pose one control step earlier."""
+        n = phase.shape[0]
+        return torch.cat([phase[:, None], heading[:, None], prev, pos.reshape(n, -1), vel.reshape(n, -1),
+                          C.reshape(n, -1), F.reshape(n, -1)], 1)
+
+    def rest_state(self, centre: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
+        """Worms at rest, centre of mass over ``centre [N, 2]`` m, heading ``heading [N]`` rad."""
+        n, P = centre.shape[0], self.num_particles
+        r = self.rest - self.rest.mean(0)
+        c, s = torch.cos(heading)[:, None], torch.sin(heading)[:, None]
+        px = c * r[:, 0] - s * r[:, 1] + centre[:, 0:1]
+        py = s * r[:, 0] + c * r[:, 1] + centre[:, 1:2]
+        pos = torch.stack([px, py, self.rest[:, 2].expand(n, P)], -1)
+        # the reference configuration is the rest body along +x, so F is the rotation by the heading
+        # (F = I would make the reference the rotated body and turn the fibres off the body axis)
+        zero, one = torch.zeros_like(c[:, 0]), torch.ones_like(c[:, 0])
+        Rz = torch.stack([c[:, 0], -s[:, 0], zero, s[:, 0], c[:, 0], zero, zero, zero, one], 1).reshape(n, 1, 3, 3)
+        F = Rz.expand(n, P, 3, 3).reshape(n * P, 3, 3)
+        z = torch.zeros(n * P, 3, device=self.device)
+        prev = torch.cat([centre, heading[:, None]], 1)
+        return self.pack(torch.zeros(n, device=self.device), heading, prev, pos, z, torch.zeros(n * P, 3, 3, device=self.device), F)
+
+    # -- episode --------------------------------------------------------------------------------
+    def reset(self, seed: int) -> Episode:
+        """Sample one trial per world (protocol in the module docstring), install it, return it."""
+        g = torch.Generator().manual_seed(int(seed))
+        n = self.num_worlds
+
+        def U(lo, hi, *shape):
+            return lo + (hi - lo) * torch.rand(n, *shape, generator=g)
+
+        start = U(-0.2, 0.2, 2)
+        # target: 0.6-0.8 m away, inside ±0.7 m (first of 64 candidate directions that fits)
+        dist = U(0.6, 0.8, 1)
+        ang = U(0.0, 2 * math.pi, 64)
+        cand = start[:, None, :] + dist[:, :, None] * torch.stack([torch.cos(ang), torch.sin(ang)], -1)
+        ok = (cand.abs() <= 0.7).all(-1)
+        first = torch.argmax(ok.int(), dim=1)
+        goal = cand[torch.arange(n), first]
+        path = goal - start
+        bearing = torch.atan2(path[:, 1], path[:, 0])
+        heading = bearing + self.heading_noise * U(-1.0, 1.0)
+        # 0.40-0.45 m along the path: the 0.5 m body starts clear of it (half-length + r_obs + 3 cm
+        # + 5 cm); the paper's 45-60 % would overlap the start for this body length
+        frac = U(0.40, 0.45, 1) / dist
+        side = torch.stack([-torch.sin(bearing), torch.cos(bearing)], -1)
+        obs_xy = start + frac * path + side * U(-0.04, 0.04, 1)
+        obstacles = torch.cat([obs_xy, torch.full((n, 1), R_OBS), torch.full((n, 1), R_OBS)], 1)
+        sp, mp = self.material_spread, self.muscle_spread
+        params = {"mu": self.mu0 * (1 + sp * U(-1, 1)), "lam": self.lam0 * (1 + sp * U(-1, 1)),
+                  "muscle": self.muscle0 * (1 + mp * U(-1, 1)), "alpha": U(0.005, ALPHA_MAX, 6)}
+        dev = self.device
+        x0 = self.rest_state(start.to(dev), heading.to(dev))
+        episode = Episode(x0=x0, goal=torch.cat([goal, torch.zeros(n, 1)], 1).to(dev), obstacles=obstacles.to(dev),
+                          params={k: v.to(dev).float().contiguous() for k, v in params.items()}, seed=int(seed))
+        self.set_episode(episode)
+        return episode
+
+    PARAM_SHAPES = {"mu": (), "lam": (), "muscle": (), "alpha": (6,)}
+
+    def set_episode(self, episode: Episode) -> None:
+        """Install an episode's per-world parameters."""
+        n, p = self.num_worlds, episode.params
+        for k, shape in self.PARAM_SHAPES.items():
+            t = p.get(k)
+            if not isinstance(t, torch.Tensor) or t.shape != (n, *shape) or t.device != self.device \
+                    or t.dtype != torch.float32 or not torch.isfinite(t).all():
+                raise ValueError(f"params[{k!r}]: need a finite float32 tensor {(n, *shape)} on {self.device}")
+        if (p["mu"] <= 0).any() or (p["lam"] < 0).any() or (p["muscle"] < 0).any():
+            raise ValueError("params: need mu > 0, lam >= 0, muscle >= 0")
+        if episode.obstacles.shape != (n, 4) or episode.goal.shape != (n, 3):
+            raise ValueError(f"episode: obstacles need shape ({n}, 4) and goal ({n}, 3)")
+        self.episode = episode
+        self.params = {k: p[k].detach().clone() for k in self.PARAM_SHAPES}
+        self.failed = torch.zeros(n, dtype=torch.bool, device=self.device)
+        self.sensors.set_environment(episode.obstacles[:, :3].contiguous(), self.params["alpha"])
+
+    # -- dynamics -------------------------------------------------------------------------------
+    def muscle_pattern(self, phase: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Activations ``[..., N, G]`` (G = :attr:`num_groups`) of the pattern generator at gait
+        phase ``phase [..., N]`` under ``u = [drive, steer] [N, 2]`` (module docstring);
+        differentiable in ``u`` and in ``gait_phase`` / ``gait_amplitude`` when those require grad."""
+        drive = u[:, 0].clamp(0.0, 1.0)[:, None]
+        steer = u[:, 1].clamp(-1.0, 1.0)[:, None]
+        wave = 0.5 + 0.5 * torch.sin(phase[..., None] - self.gait_phase)
+        a = drive * self.gait_amplitude * wave  # [..., N, 4]
+        if self.muscle_layout == "paper4":
+            return (a * (1.0 + STEER_GAIN * steer * self.steer_sign)).clamp(0.0, 1.0)
+        f = self.fore_mask
+        left = a * (1.0 + self.lateral_gain * f * steer) + self.tonic_gain * f * steer.clamp_min(0.0)
+        right = a * (1.0 - self.lateral_gain * f * steer) + self.tonic_gain * f * (-steer).clamp_min(0.0)
+        return torch.cat([left, right], -1).clamp(0.0, 1.0)
+
+    def _check(self, name, t, width):
+        n = self.num_worlds
+        if not isinstance(t, torch.Tensor) or t.shape != (n, width):
+            raise ValueError(f"{name}: got shape {tuple(getattr(t, 'shape', ()))}; accepted: ({n}, {width})")
+        if t.dtype != torch.float32 or t.device != self.device:
+            raise ValueError(f"{name}: got {t.dtype} on {t.device}; accepted: torch.float32 on {self.device}")
+        if not torch.isfinite(t).all():
+            raise ValueError(f"{name}: contains NaN or inf")
+
+    def _to_frame(self, x, pos, vel, C, F, inverse: bool):
+        """Rotate/translate MPM particle state into (``inverse=False``) or out of the body frame
+        of the control step's start: origin at the centre of mass on the floor, x along the
+        heading ``x[:, 1]`` (a fixed, non-differentiated choice of discretisation)."""
+        n, P = x.shape[0], self.num_particles
+        psi = x[:, 1].detach()
+        c, s = torch.cos(psi), torch.sin(psi)
+        zero, one = torch.zeros_like(c), torch.ones_like(c)
+        R = torch.stack([c, -s, zero, s, c, zero, zero, zero, one], 1).reshape(n, 1, 3, 3)
+        com = self.particles(x).detach().mean(1)
+        shift = torch.cat([com[:, :2], zero[:, None]], 1)[:, None, :]
+        Rt = R.transpose(-1, -2)
+        pos, vel = pos.reshape(n, P, 3), vel.reshape(n, P, 3)
+        C, F = C.reshape(n, P, 3, 3), F.reshape(n, P, 3, 3)
+        if inverse:
+            pos = (R @ pos[..., None])[..., 0] + shift
+            vel, C, F = (R @ vel[..., None])[..., 0], R @ C @ Rt, R @ F
+        else:
+            pos = (Rt @ (pos - shift)[..., None])[..., 0]
+            vel, C, F = (Rt @ vel[..., None])[..., 0], Rt @ C @ R, Rt @ F
+        return (pos.reshape(n * P, 3).contiguous(), vel.reshape(n * P, 3).contiguous(),
+                C.reshape(n * P, 3, 3).contiguous(), F.reshape(n * P, 3, 3).contiguous())
+
+    def _advance(self, x, acts, params):
+        phase, heading, pos, vel, C, F = self.unpack(x)
+        if self.grid_frame == "body":
+            pos, vel, C, F = self._to_frame(x, pos, vel, C, F, inverse=False)
+        pos, vel, C, F = simulate(self, pos, vel, C, F, acts, params)
+        if self.grid_frame == "body":
+            pos, vel, C, F = self._to_frame(x, pos, vel, C, F, inverse=True)
+        fail = self.last_fail
+        if fail.any():
+            if self.on_failure == "raise":
+                raise FloatingPointError(
+                    f"worm: world(s) {fail.nonzero().flatten().tolist()} went unstable (a particle left its grid, "
+                    "became non-finite, moved over a cell per substep, or J left [0.05, 20]); lower substep_dt, "
+                    "muscle_factor or the stiffness")
+            self.failed = self.failed | fail
+        n_steps = acts.shape[0]
+        phase = torch.remainder(phase + 2 * math.pi * GAIT_FREQ * MPM_DT * n_steps, 2 * math.pi)
+        com = self.particles(x).mean(1)
+        prev = torch.cat([com[:, :2], heading[:, None]], 1)
+        x_new = self.pack(phase, heading, prev, pos, vel, C, F)
+        x_new = torch.cat([x_new[:, :1], self._heading(x_new, heading)[:, None], x_new[:, 2:]], 1)
+        if self.failed.any():
+            x_new = torch.where(self.failed[:, None], x, x_new)
+        return x_new
+
+    def step(self, x: torch.Tensor, u: torch.Tensor, params: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+        """One control step (``spec.dt``): ``u = [drive, steer] [N, 2]`` through the pattern
+        generator. Differentiable in x, u and ``params`` (``mu, lam, muscle [N]``)."""
+        self._check("x", x, self.spec.state_dim)
+        self._check("u", u, 2)
+        k = torch.arange(self.steps_per_control, device=self.device, dtype=torch.float32)
+        phases = x[:, 0][None, :] + (2 * math.pi * GAIT_FREQ * MPM_DT) * k[:, None]  # [T, N]
+        return self._advance(x, self.muscle_pattern(phases, u), params)
+
+    def step_muscles(self, x: torch.Tensor, acts: torch.Tensor, params: dict[str, torch.Tensor] | None = None
+                     ) -> torch.Tensor:
+        """Raw level: activations ``acts [T, N, G]`` in [0, 1] (``G = num_groups``: 4 for
+        ``paper4``, 8 for ``lateral8``), one row per 5e-4 s MPM step."""
+        self._check("x", x, self.spec.state_dim)
+        G = self.num_groups
+        if acts.ndim != 3 or acts.shape[1:] != (self.num_worlds, G) or not torch.isfinite(acts).all():
+            raise ValueError(f"acts: got {tuple(acts.shape)}; accepted: finite [T, {self.num_worlds}, {G}]")
+        return self._advance(x, acts, params)
+
+    # -- learned state and protocol ---------------------------------------------------------------
+    def _heading(self, x, ref):
+        X = self.particles(x)
+        d = X[:, self.head_mask, :2].mean(1) - X[:, self.tail_mask, :2].mean(1)
+        return ref + _wrap(torch.atan2(d[:, 1], d[:, 0]) - ref)
+
+    def learn_state(self, x: torch.Tensor) -> torch.Tensor:
+        """``z = [p_x, p_y, ψ, v_x, v_y, ψ̇]``: the pose now and its mean rate over the last control
+        step (one gait cycle), ``(pose − pose_prev) / dt``; the within-cycle oscillation of the
+        instantaneous velocity is not part of the slow dynamics the filter acts on."""
+        com = self.particles(x).mean(1)
+        pose = torch.stack([com[:, 0], com[:, 1], self._heading(x, x[:, 1])], 1)
+        return torch.cat([pose, (pose - x[:, 2:5]) / self.spec.dt], 1)
+
+    def symmetry(self) -> PlanarSE2:
+        """Crawling on a flat floor does not depend on where the worm is or which way it faces."""
+        return PlanarSE2(position_index=(0, 1), heading_index=2, vector_index=((3, 4),))
+
+    def position(self, x: torch.Tensor) -> torch.Tensor:
+        """Centre of mass projected to the floor ``[N, 3]`` (z = 0), what the target refers to."""
+        com = self.particles(x).mean(1)
+        return torch.cat([com[:, :2], torch.zeros_like(com[:, :1])], 1)
+
+    def constraints(self, x: torch.Tensor) -> torch.Tensor:
+        """Nearest-particle clearance to the sphere minus 3 cm, ``[N, 1]`` m."""
+        d = _norm(self.particles(x) - self.episode.obstacles[:, None, :3]).min(1).values
+        return (d - self.obstacle_radius - self.safety_margin)[:, None]
+
+    def obstacle_spheres(self, episode: Episode):
+        return episode.obstacles[:, :3], episode.obstacles[:, 3]
+
+    def nominal_controller(self, z_hat: torch.Tensor, episode: Episode) -> torch.Tensor:
+        """Crawl at the target with heading feedback: ``drive = clip((d − 0.02 m) / 0.08 m, 0, 1)``,
+        ``steer = clip(k_ψ e_ψ − k_ω ψ̇, −1, 1)`` (k_ψ = 3, k_ω = 0.5 s) with ``e_ψ`` the wrapped
+        bearing error of the target from the heading; steer > 0 turns left (the body also crabs
+        toward the turn). Steer is 0 for a body
+        that cannot turn (``paper4`` with axial fibres)."""
+        e = episode.goal[:, :2] - z_hat[:, :2]
+        dist = _norm(e)
+        err = _wrap(torch.atan2(e[:, 1], e[:, 0]) - z_hat[:, 2])
+        drive = ((dist - STOP_RADIUS) / 0.08).clamp(0.0, 1.0)
+        steer = (self.k_heading * err - self.k_rate * z_hat[:, 5]).clamp(-1.0, 1.0)
+        if not self.can_steer:  # paper4 with axial fibres: steer cannot turn, keep the gait even
+            steer = torch.zeros_like(steer)
+        return torch.stack([drive, steer], 1)
+
+    def success(self, record: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Final centre of mass within 5 cm of the target (planar) and clearance ``h ≥ 0`` at
+        every recorded step."""
+        x = record["x"][-1]
+        goal = record.get("goal", self.episode.goal)
+        close = (self.position(x)[:, :2] - goal[:, :2]).norm(dim=1) <= self.spec.goal_tolerance
+        h = record["h"] if "h" in record else torch.stack([self.constraints(xx) for xx in record["x"]])
+        return close & (h.min(0).values.min(-1).values >= 0.0)
+
+    # -- mCBF hooks ---------------------------------------------------------------------------------
+    def state_measurement(self, y, radius):
+        return y[:, 0:6], radius[:, 0:6]
+
+    def environment_estimate(self, y, radius, z_meas):
+        """Obstacle centre ``[N, 3]`` from the visual sensor with the smallest bound:
+        ``ô = ŝ_i − y_i[:3]``, ``ŝ_i = p̂ + R(ψ̂) r_i`` (rest mount offset, height from rest), and
+        ``env_radius = δ̂_i + δ_pose (1 + ‖r_i‖) + SENSOR_SLACK`` (deformation of the body)."""
+        s = self.sensors
+        starts = [s.block_slice(nm).start for nm in s.VISUAL]
+        rd = radius[:, starts]  # [N, 6]
+        best = rd.argmin(1)
+        vec = torch.stack([y[:, k:k + 3] for k in starts], 1)  # [N, 6, 3]
+        off = self.mount_offsets  # [6, 3]
+        c, sn = torch.cos(z_meas[:, 2])[:, None], torch.sin(z_meas[:, 2])[:, None]
+        mx = z_meas[:, 0:1] + c * off[:, 0] - sn * off[:, 1]
+        my = z_meas[:, 1:2] + sn * off[:, 0] + c * off[:, 1]
+        mz = (off[:, 2] + self.rest_height).expand_as(mx)
+        est = torch.stack([mx, my, mz], -1) - vec
+        idx = best[:, None, None].expand(-1, 1, 3)
+        env = est.gather(1, idx)[:, 0]
+        pose_r = radius[:, s.block_slice("pose").start]
+        env_radius = rd.gather(1, best[:, None])[:, 0] + pose_r * (1.0 + off.norm(dim=1)[best]) + SENSOR_SLACK
+        return env, env_radius
+
+    def barrier(self, z, env):
+        """Capsule clearance ``[N, 1]`` m: planar distance from the obstacle centre to the body
+        axis segment ``p ± a (cos ψ, sin ψ)`` (a = 0.19 m) minus the capsule radius (rest body
+        plus 4.5 cm deformation allowance), r_obs and 3 cm. The planar distance bounds the 3-D one
+        from below, so it is conservative while the body stays in the capsule."""
+        e = torch.stack([torch.cos(z[:, 2]), torch.sin(z[:, 2])], 1)
+        r = env[:, :2] - z[:, :2]
+        t = (r * e).sum(1, keepdim=True).clamp(-AXIS_HALF, AXIS_HALF)
+        d = _norm(r - t * e)
+        return (d - self.capsule_radius - self.obstacle_radius - self.safety_margin)[:, None]

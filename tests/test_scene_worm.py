@@ -1,0 +1,146 @@
+"""Worm scene: protocol sampling, learned state, sensors and their bounds, the capsule barrier is
+conservative w.r.t. the true nearest-particle clearance, the gait crawls forward, bad inputs."""
+
+import math
+
+import pytest
+import torch
+
+from bundlewarp.scenes import make
+from bundlewarp.scenes.worm import MPM_DT, WormScene, muscle_groups, worm_body
+from bundlewarp.sensors import MeasurementProcess
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make("worm", 6, "cpu", seed=0, resolution="quick")
+
+
+def test_body_and_groups():
+    b = worm_body(0.01)
+    assert 3400 <= len(b["pos"]) <= 3800  # paper scale ~3 700 particles
+    ext = b["pos"].max(0) - b["pos"].min(0)
+    assert ext[0] == pytest.approx(0.49, abs=0.01) and ext[2] == pytest.approx(0.09, abs=0.01)
+    assert set(b["group"].tolist()) == {0, 1, 2, 3}
+    fore = b["pos"][b["group"] == 0][:, 0].mean() > b["pos"][b["group"] == 1][:, 0].mean()
+    upper = b["pos"][b["group"] == 0][:, 2].mean() > b["pos"][b["group"] == 2][:, 2].mean()
+    assert fore and upper
+
+
+def test_protocol(scene):
+    ep = scene.reset(3)
+    z = scene.learn_state(ep.x0)
+    d = (ep.goal[:, :2] - z[:, :2]).norm(dim=1)
+    assert ((d >= 0.6 - 1e-4) & (d <= 0.8 + 1e-4)).all()
+    assert (z[:, :2].abs() <= 0.2 + 1e-4).all() and (ep.goal[:, :2].abs() <= 0.7 + 1e-5).all()
+    along = ((ep.obstacles[:, :2] - z[:, :2]) * (ep.goal[:, :2] - z[:, :2])).sum(1) / d
+    assert ((along > 0.4 - 1e-4) & (along < 0.45 + 1e-4)).all()
+    for k in ("mu", "lam"):
+        nominal = scene.mu0 if k == "mu" else scene.lam0
+        assert ((ep.params[k] / nominal - 1).abs() <= 0.1 + 1e-6).all()
+    assert ((ep.params["muscle"] / scene.muscle0 - 1).abs() <= 0.05 + 1e-6).all()
+    assert (scene.constraints(ep.x0) > 0).all()
+
+
+def test_gait_crawls_forward_and_barrier_is_conservative(scene):
+    ep = scene.reset(1)
+    x = ep.x0
+    z0 = scene.learn_state(x)
+    gen = torch.Generator().manual_seed(0)
+    u = torch.tensor([[1.0, 0.0]]).expand(6, 2).contiguous()
+    worst = math.inf
+    for _ in range(8):
+        x = scene.step(x, u)
+        z = scene.learn_state(x)
+        # obstacles around the body: the true clearance must be >= the capsule barrier
+        ang = 2 * math.pi * torch.rand(6, 16, generator=gen)
+        rad = 0.15 + 0.3 * torch.rand(6, 16, generator=gen)
+        for j in range(16):
+            c = torch.stack([z[:, 0] + rad[:, j] * torch.cos(ang[:, j]), z[:, 1] + rad[:, j] * torch.sin(ang[:, j]),
+                             torch.full((6,), 0.07)], 1)
+            d = (scene.particles(x) - c[:, None]).norm(dim=-1).min(1).values - 0.07 - 0.03
+            worst = min(worst, float((d - scene.barrier(z, c)[:, 0]).min()))
+    assert worst >= 0.0
+    heading = torch.stack([torch.cos(z0[:, 2]), torch.sin(z0[:, 2])], 1)
+    advance = ((z[:, :2] - z0[:, :2]) * heading).sum(1)
+    assert advance.mean() > 0.02  # m in 1.28 s (measured speeds 0.03-0.11 m/s)
+
+
+def test_sensor_bounds_and_environment_estimate(scene):
+    ep = scene.reset(2)
+    x = scene.step(ep.x0, torch.tensor([[1.0, 0.0]]).expand(6, 2).contiguous())
+    s = scene.sensors
+    proc = MeasurementProcess(s, 6, scene.spec.dt, seed=0)
+    y, radius = proc.measure(x)
+    true_r = s.radius(x)
+    assert (radius >= true_r - 1e-7).all()
+    clean = s.h(x)
+    for name in s.VISUAL:
+        sl = s.block_slice(name)
+        assert ((y[:, sl] - clean[:, sl]).norm(dim=1) <= true_r[:, sl.start] + 1e-6).all()
+    z_meas, z_radius = scene.state_measurement(y, radius)
+    env, env_radius = scene.environment_estimate(y, radius, z_meas)
+    assert ((env - ep.obstacles[:, :3]).norm(dim=1) <= env_radius).all()
+
+
+def test_bad_inputs(scene):
+    with pytest.raises(ValueError, match="resolution"):
+        WormScene(1, resolution="fine")
+    with pytest.raises(ValueError, match="control_dt"):
+        WormScene(1, control_dt=3e-4)
+    with pytest.raises(ValueError, match="u"):
+        scene.step(scene.episode.x0, torch.zeros(6, 3))
+    x = scene.episode.x0.clone()
+    x[0, 7] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        scene.step(x, torch.zeros(6, 2))
+    assert scene.spec.relative_degree == 2 and scene.spec.dt == pytest.approx(320 * MPM_DT)
+
+
+def test_lateral8_groups_split_paper4_by_side():
+    b = worm_body(0.025)  # odd lattice width: a midline column
+    g, mix = muscle_groups(b, "lateral8")
+    g4, mix4 = muscle_groups(b, "paper4")
+    assert mix.shape == (8, 12) and mix4.shape == (4, 4)
+    y = b["pos"][:, 1]
+    assert (g[y > 1e-6] < 4).all() and ((g[y < -1e-6] >= 4) & (g[y < -1e-6] < 8)).all()
+    assert (g[abs(y) < 1e-6] >= 8).all() and (g % 4 == g4).all()
+    torch.testing.assert_close(torch.tensor(mix.sum(0)), torch.ones(12))  # every solver group fully driven
+    with pytest.raises(ValueError, match="muscle_layout"):
+        WormScene(1, muscle_layout="paper6")
+
+
+def test_steer_sign_sets_yaw_direction_at_any_heading():
+    s = WormScene(4, resolution="quick")
+    hd = torch.tensor([0.0, 0.0, 1.2, 1.2])  # the same pair of commands at a grid-aligned and an oblique heading
+    x = s.rest_state(torch.zeros(4, 2), hd)
+    u = torch.tensor([[1.0, 1.0], [1.0, -1.0], [1.0, 1.0], [1.0, -1.0]])
+    x = s.step(x, u)
+    z1 = s.learn_state(x)
+    for _ in range(3):
+        x = s.step(x, u)
+    yaw = (s.learn_state(x)[:, 2] - z1[:, 2]) / (3 * s.spec.dt)  # rad/s, after the first cycle
+    assert (yaw[[0, 2]] > 0.05).all() and (yaw[[1, 3]] < -0.05).all(), yaw  # measured ±0.09-0.12 rad/s
+    # mirror images: left and right turns are about equal and opposite, and the heading hardly
+    # matters (the body-aligned grid; stick-slip contact amplifies round-off, hence the tolerances)
+    assert float((yaw[0] + yaw[1]).abs()) < 0.4 * float(yaw[0].abs()), yaw
+    assert float((yaw[2:] - yaw[:2]).abs().max()) < 0.25 * float(yaw[:2].abs().min()), yaw
+
+
+def test_paper4_body_at_rest_is_stress_free_and_crawls_along_its_axis():
+    s = WormScene(2, resolution="quick", muscle_layout="paper4")
+    x = s.rest_state(torch.tensor([[0.0, 0.0], [0.3, -0.1]]), torch.tensor([0.0, 2.0]))
+    x1 = s.step(x, torch.zeros(2, 2))  # no drive: the rotated rest body must stay put (only sag)
+    assert float((s.learn_state(x1)[:, 2] - x[:, 1]).abs().max()) < 1e-4
+    assert float((s.particles(x1) - s.particles(x)).norm(dim=-1).max()) < 5e-3
+    u = torch.tensor([[1.0, 0.0], [1.0, 0.0]])
+    z0 = s.learn_state(x)
+    for _ in range(3):
+        x = s.step(x, u)
+    z = s.learn_state(x)
+    d = z[:, :2] - z0[:, :2]
+    e = torch.stack([torch.cos(z0[:, 2]), torch.sin(z0[:, 2])], 1)
+    along = (d * e).sum(1)
+    assert (along > 0.02).all()  # forward along the body axis at both headings
+    assert float((along[1] - along[0]).abs()) < 0.1 * float(along[0])  # measured 4 %
+    assert float((z[:, 2] - z0[:, 2]).abs().max()) < 1e-3  # no drift toward the grid axes
