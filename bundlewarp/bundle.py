@@ -19,6 +19,7 @@ from typing import Callable
 
 import torch
 
+from .dynamics import INTEGRATORS
 from .sensors import SensorArray
 
 __all__ = ["MeasurementBundle", "ConnectionEstimator", "kalman_gain", "uncertainty_tube", "lipschitz_estimate"]
@@ -67,7 +68,8 @@ def kalman_gain(measurement_var: torch.Tensor, process_var: torch.Tensor | float
 
 
 class ConnectionEstimator:
-    """Observer ``x̂_{t+dt} = x̂_t + dt·[f̂(x̂_t, u_t) + K(x̂_t)(y_t − h(x̂_t))]``.
+    """Observer ``x̂_{t+dt} = Φ_dt(x̂_t, u_t) + dt·K(x̂_t)(y_t − h(x̂_t))``, the discrete form of
+    ``x̂' = f̂(x̂, u) + K(x̂)(y − h(x̂))`` with ``Φ_dt`` one step of ``f̂`` with u held.
 
     Args:
         model: ``f̂(x, u) -> ẋ`` (e.g. a :class:`bundlewarp.dynamics.NeuralODE`).
@@ -77,12 +79,18 @@ class ConnectionEstimator:
         h: measurement map of the estimated state (default identity: ``y`` measures ``x``).
         gain: optional ``K(x̂, radius) -> [N, n, k]``; default diagonal :func:`kalman_gain` with
             measurement variance δ²/3 per channel (conservative for a ball of dim ≥ 1).
+        integrator: ``Φ_dt``, ``"rk4"`` (default) or ``"euler"``. Forward Euler amplifies an
+            undamped mode of frequency ω by ``√(1 + (ω dt)²)`` per step (1.8 % at ω dt = 0.19, the
+            grid's inter-node mode at 20 ms), which a small gain cannot hold back; RK4 does not.
     """
 
     def __init__(self, model: Callable, dt: float, process_var: torch.Tensor | float,
-                 h: Callable | None = None, gain: Callable | None = None):
+                 h: Callable | None = None, gain: Callable | None = None, integrator: str = "rk4"):
         if not (dt > 0.0):
             raise ValueError(f"dt: got {dt}; accepted: > 0 seconds")
+        if integrator not in INTEGRATORS:
+            raise ValueError(f"integrator: got {integrator!r}; accepted: {sorted(INTEGRATORS)}")
+        self.step = INTEGRATORS[integrator]
         self.model, self.dt, self.process_var = model, float(dt), process_var
         self.h = h if h is not None else (lambda x: x)
         self.gain = gain
@@ -101,7 +109,7 @@ class ConnectionEstimator:
             raise ValueError("y: contains NaN or inf; accepted: finite measurements")
         innovation = y - self.h(x_hat)
         correction = torch.einsum("nik,nk->ni", self.K(x_hat, radius), innovation)
-        return x_hat + self.dt * (self.model(x_hat, u) + correction)
+        return self.step(self.model, x_hat, u, self.dt) + self.dt * correction
 
 
 def uncertainty_tube(t: torch.Tensor, eps0: float, lipschitz_f: float, gain: float, radius: float,

@@ -1,3 +1,4 @@
+import math
 """MeasurementBundle fibers, the connection estimator, and the Gronwall uncertainty tube."""
 
 import pytest
@@ -80,6 +81,28 @@ def test_estimator_error_stays_inside_gronwall_tube():
     assert (err <= eps * 1.02 + 1e-4).all()
     assert err[-500:].mean() < err[0]  # the observer actually converges
     assert torch.all(tube >= eps)
+
+
+def test_estimator_prediction_keeps_an_undamped_mode_with_rk4_not_euler():
+    """ω dt = 0.2 and no useful measurement (huge radius): the RK4 prediction follows the exact
+    rotation to 1e-3 over 300 steps, forward Euler grows by √(1 + 0.04)^300 ≈ 360."""
+    w, dt, steps = 10.0, 0.02, 300
+    f = linear_model(torch.tensor([[0.0, 1.0], [-w * w, 0.0]], dtype=torch.float64), torch.zeros(2, 1, dtype=torch.float64))
+    x0 = torch.tensor([[1.0, 0.0]], dtype=torch.float64)
+    u = torch.zeros(1, 1, dtype=torch.float64)
+    radius = torch.full((1, 2), 1e6, dtype=torch.float64)
+    finals = {}
+    for method in ("rk4", "euler"):
+        est = ConnectionEstimator(f, dt, process_var=1e-12, integrator=method)
+        x = x0
+        for _ in range(steps):
+            x = est.update(x, u, torch.zeros(1, 2, dtype=torch.float64), radius)
+        finals[method] = x
+    exact = torch.tensor([[math.cos(w * dt * steps), -w * math.sin(w * dt * steps)]], dtype=torch.float64)
+    torch.testing.assert_close(finals["rk4"], exact, atol=5e-3 * w, rtol=0)
+    assert finals["euler"].norm() > 100 * exact.norm()
+    with pytest.raises(ValueError, match="integrator"):
+        ConnectionEstimator(f, dt, 1.0, integrator="leapfrog")
 
 
 def test_tube_closed_form_and_bad_input():

@@ -67,3 +67,13 @@ def test_scene_run_scales_override_the_defaults(monkeypatch):
     monkeypatch.setattr(QuadrotorScene, "RUN_SCALES", {"quick": {"epochs": 3}})
     with pytest.raises(ValueError, match="unknown keys"):
         RunConfig(scene="quadrotor", scale="quick").sizes()
+
+
+def test_run_id_changes_with_the_code(monkeypatch):
+    from bundlewarp.experiments import runner
+
+    cfg = RunConfig(scene="quadrotor", scale="quick")
+    assert cfg.run_id() == RunConfig(scene="quadrotor", scale="quick", methods=("mcbf",)).run_id()
+    first = cfg.run_id()
+    monkeypatch.setattr(runner, "code_digest", lambda: "another version")
+    assert cfg.run_id() != first

@@ -147,7 +147,7 @@ def test_barrier_lies_inside_the_constraint_at_every_time(scene):
         env, env_r = scene.environment_estimate(scene.sensors.h(x), scene.sensors.radius(x), x)
         assert torch.all(env_r == 0)
         h = scene.constraints(x)
-        assert (scene.barrier(x, env) <= torch.minimum(h[:, :6], h[:, 6:]) + 1e-5).all()
+        assert scene.barrier(x, env).shape == (N, 12) and (scene.barrier(x, env) <= h + 1e-5).all()
     occupied = torch.cat([torch.full((N, 3), 23.0), torch.full((N, 3), 50.0), ep.params["t_on"][:, None] + 60.0], 1)
     torch.testing.assert_close(scene.constraints(occupied)[:, 0], torch.full((N,), 3.0))
 
@@ -156,13 +156,29 @@ def test_relative_fault_uses_the_sensor_scale(scene):
     ep = scene.reset(7)
     proc = MeasurementProcess(scene.sensors, N, 60.0, seed=0, faults=[parse_fault("bias:0.5")], nominal_noise=False)
     y, _ = proc.measure(ep.x0)
-    torch.testing.assert_close(y - ep.x0, torch.tensor([0.15] * 3 + [1.5] * 3 + [0.0]).expand(N, 7))
+    torch.testing.assert_close(y[:, :7] - ep.x0, torch.tensor([0.15] * 3 + [1.5] * 3 + [0.0]).expand(N, 7))
+    torch.testing.assert_close(y[:, 7:] - scene.ambient(ep.x0), torch.tensor([0.3, 3.0]).expand(N, 2))
+
+
+def test_weather_and_calendar_channels_of_the_learned_state(scene):
+    ep = scene.reset(9)
+    x = ep.x0.clone()
+    x[:, 6] = 15.0 * 3600.0  # ambient peak: T_mean + T_amp, RH_mean − RH_amp
+    z = scene.learn_state(x)
+    torch.testing.assert_close(z[:, 7], ep.params["T_mean"] + ep.params["T_amp"])
+    torch.testing.assert_close(z[:, 8], ep.params["H_mean"] - ep.params["H_amp"])
+    x[:, 6] = ep.params["t_on"]  # half-way through the morning switch-on
+    occ = scene.learn_state(x)[:, 9]
+    torch.testing.assert_close(occ, 0.25 * (1.0 + torch.tanh((ep.params["t_off"] - ep.params["t_on"]) / 900.0)))
+    # the measured state's occupancy is the calendar's at the (exact) clock, within its radius
+    z_m, z_r = scene.state_measurement(scene.sensors.h(x), scene.sensors.block_radius_bound(scene.sensors.h(x)))
+    assert z_m.shape == (N, 10) and ((z_m - scene.learn_state(x)).abs() <= z_r).all()
 
 
 def test_protocol_and_bad_inputs(scene):
     ep = scene.reset(8)
     assert ep.x0.shape == (N, 7) and torch.all(ep.x0[:, 6] == 0)
-    assert scene.spec.relative_degree == 1 and scene.spec.config_dim == scene.spec.learn_dim == 7
+    assert scene.spec.relative_degree == 1 and scene.spec.config_dim == scene.spec.learn_dim == 10
     torch.testing.assert_close(scene.reset(8).x0, ep.x0)
     rec = {"x": torch.stack([ep.x0, ep.x0])}
     rec["x"][1, :, 0] = 10.0  # a cold zone at midnight: unoccupied, comfort not required

@@ -110,7 +110,7 @@ def run_episode(scene: Scene, episode: Episode, method: Method, model, process_v
             x = scene.step(x, u)
             y, radius = process.measure(x)
             z_meas, z_radius = scene.state_measurement(y, radius)
-            z_hat = estimator.update(z_hat, u, z_meas, z_radius)
+            z_hat = estimator.update(z_hat, u, z_meas, scene.estimator_radius(z_radius))
             hs.append(scene.constraints(x))
         xs.append(x)
         zs.append(z_hat)

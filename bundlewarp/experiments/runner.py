@@ -98,12 +98,28 @@ class RunConfig:
         return float(a1), float(a2)
 
     def run_id(self) -> str:
-        """Stable name of the run folder: scene, scale, seed and a digest of the rest (not the
-        method list, so adding a method reuses the data and models)."""
+        """Stable name of the run folder: scene, scale, seed and a digest of the rest and of the
+        package's source (not the method list, so adding a method reuses the data and models;
+        a code change starts a fresh folder instead of reusing stale results)."""
         d = dataclasses.asdict(self)
         d.pop("methods")
+        d["code"] = code_digest()
         digest = hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:8]
         return f"{self.scene}-{self.scale}-seed{self.seed}-n{self.trials}-{digest}"
+
+
+def code_digest() -> str:
+    """SHA-1 of every ``.py`` file of the installed ``bundlewarp`` package (paths and contents)."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    h = hashlib.sha1()
+    for folder, dirs, files in sorted(os.walk(root)):
+        dirs.sort()
+        for name in sorted(f for f in files if f.endswith(".py")):
+            path = os.path.join(folder, name)
+            h.update(os.path.relpath(path, root).encode())
+            with open(path, "rb") as f:
+                h.update(f.read())
+    return h.hexdigest()
 
 
 def _log(msg: str) -> None:
@@ -224,7 +240,7 @@ def run(cfg: RunConfig, root: str = "runs") -> dict:
     cfg.validate()
     out = os.path.join(root, cfg.run_id())
     os.makedirs(out, exist_ok=True)
-    report.write_json_atomic(os.path.join(out, "config.json"), dataclasses.asdict(cfg))
+    report.write_json_atomic(os.path.join(out, "config.json"), {**dataclasses.asdict(cfg), "code": code_digest()})
     _log(f"run folder: {out}")
     data = _stage_data(cfg, out)
     scene = make(cfg.scene, cfg.trials, cfg.device, seed=cfg.seed, **cfg.sizes()["scene_params"])

@@ -56,6 +56,15 @@ def _stencil_weights(fx: wp.vec3):
 
 
 @wp.func
+def _stencil(X: wp.vec3):
+    """The 3x3x3 stencil of a point at ``X`` (cell units): its offset ``fx`` from the base node,
+    the weights (:func:`_stencil_weights`) and the base node's integer indices."""
+    base_f = wp.vec3(wp.floor(X[0] - 0.5), wp.floor(X[1] - 0.5), wp.floor(X[2] - 0.5))
+    fx = X - base_f
+    return fx, _stencil_weights(fx), int(base_f[0]), int(base_f[1]), int(base_f[2])
+
+
+@wp.func
 def _grid_coord(x: wp.vec3, origin: wp.vec3, inv_dx: float, gx: int, gy: int, gz: int):
     """Position in cell units relative to the grid origin, clamped so the stencil stays inside
     ``[0, G)`` per axis; returns ``(X, ok)`` with ``ok = 0`` if it had to clamp (or x was NaN)."""
@@ -131,12 +140,7 @@ def p2g(x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), C: wp.array(dtyp
         + muscle[w] * a * wp.outer(fm, fm)
     affine = (-4.0 * dt * p_vol * inv_dx * inv_dx) * tau + p_mass * C[p]
     mv = p_mass * v[p]
-    base_f = wp.vec3(wp.floor(X[0] - 0.5), wp.floor(X[1] - 0.5), wp.floor(X[2] - 0.5))
-    fx = X - base_f
-    W = _stencil_weights(fx)
-    b0 = int(base_f[0])
-    b1 = int(base_f[1])
-    b2 = int(base_f[2])
+    fx, W, b0, b1, b2 = _stencil(X)
     for i in range(STENCIL):
         for j in range(STENCIL):
             for k in range(STENCIL):
@@ -182,12 +186,7 @@ def g2p(x: wp.array(dtype=wp.vec3), F: wp.array(dtype=wp.mat33), grid_v: wp.arra
     w = p // num_particles
     inv_dx = 1.0 / dx
     X, ok = _grid_coord(x[p], origin[w], inv_dx, grid_v.shape[1], grid_v.shape[2], grid_v.shape[3])
-    base_f = wp.vec3(wp.floor(X[0] - 0.5), wp.floor(X[1] - 0.5), wp.floor(X[2] - 0.5))
-    fx = X - base_f
-    W = _stencil_weights(fx)
-    b0 = int(base_f[0])
-    b1 = int(base_f[1])
-    b2 = int(base_f[2])
+    fx, W, b0, b1, b2 = _stencil(X)
     vel = wp.vec3(0.0)
     Cn = wp.mat33(0.0)
     for i in range(STENCIL):

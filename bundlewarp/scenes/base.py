@@ -146,6 +146,13 @@ class Scene:
         ``z_radius`` bounding ``|z_meas − z|`` per component (from the fiber radius bound)."""
         raise NotImplementedError
 
+    def estimator_radius(self, z_radius: torch.Tensor) -> torch.Tensor:
+        """``[N, d]``: the radius by which the state estimator weighs the reading (its measurement
+        variance is ``radius²/3``). Default the certified ``z_radius``. A scene whose certified
+        radius is mostly a deterministic worst case (e.g. a delay compensated by a rate bound)
+        rather than noise may return the noise part only: the filter still gets ``z_radius``."""
+        return z_radius
+
     def environment_estimate(self, y: torch.Tensor, radius: torch.Tensor, z_meas: torch.Tensor
                              ) -> tuple[torch.Tensor, torch.Tensor]:
         """What the sensors say about the environment, ``(env [N, e], env_radius [N])``, with

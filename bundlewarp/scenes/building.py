@@ -14,14 +14,18 @@ isothermal simplification the paper's "similar mass transfer principles" implies
 ``T_amb = T_mean + T_amp cos(2π(t − 15 h)/24 h)``, ``H_amb = H_mean − H_amp cos(…)``; occupancy
 ``occ(t)`` is a smooth window (15-min tanh edges) from ``t_on`` to ``t_off``.
 
-Constants and ranges (randomised per world and trial; orders of magnitude from RC building models,
-Bacher & Madsen 2011, Energy and Buildings 43(7), and occupant gains from the ASHRAE Handbook —
-Fundamentals, ch. 18: ≈ 75 W sensible and ≈ 0.07 kg/h moisture per seated office worker):
-zone heat capacity C ∈ [1.5, 2.5] MJ/K, envelope UA ∈ [80, 150] W/K (time constant 3-9 h),
-inter-zone G ∈ [30, 80] W/K, zone air 300-420 kg, ventilation 0.03-0.07 kg/s (0.3-0.8 air changes
-per hour), inter-zone air exchange 0.01-0.04 kg/s, T_mean ∈ [−5, 30] °C, T_amp ∈ [2, 6] K,
+Constants: one building (the paper randomises initial conditions and disturbances, not the
+plant), orders of magnitude from RC building models (Bacher & Madsen 2011, Energy and Buildings
+43(7)) and occupant gains from the ASHRAE Handbook — Fundamentals, ch. 18 (≈ 75 W sensible and
+≈ 0.07 kg/h moisture per seated office worker): zone heat capacities C = 2.0, 1.8, 2.2 MJ/K,
+inter-zone G = 50, 40, 60 W/K (pairs 12, 13, 23), zone air 360, 330, 390 kg, inter-zone air
+exchange 0.02, 0.015, 0.025 kg/s; envelope UA = 110, 100, 130 W/K (time constants 4.6-5 h) and
+ventilation 0.05, 0.045, 0.055 kg/s (≈ 0.5 air changes per hour), both ±10 % from day to day
+(wind-driven infiltration). Disturbances per day: T_mean ∈ [−5, 30] °C, T_amp ∈ [2, 6] K,
 H_mean ∈ [25, 85] %, H_amp ∈ [5, 15] %, t_on ∈ [7, 9] h, t_off ∈ [17, 19] h, 4-12 occupants per
-zone (300-900 W, 0.3-0.7 kg/h). Start at midnight, T ∈ [16, 24] °C, RH ∈ [35, 65] %.
+zone (300-900 W, 0.3-0.7 kg/h). Start at midnight, T ∈ [16, 24] °C, RH ∈ [35, 65] %. The actuators
+cover the worst day: heat loss ≤ 1.1·130 W/K · 37 K + 120 W/K · 10 K ≈ 6.5 kW < 10 kW, moisture
+load ≤ 1.1 · 0.055 kg/s · ω_s · 30 % + 0.84 kg/h ≈ 1.9 kg/h < 2 kg/h.
 
 Integration: RK4 with 10-s substeps (6 per 1-min control period), coarser than the paper's 0.1 s
 because the fastest time constant is ~1.5 h (humidity, ventilation) and the RK4 error at 10 s is
@@ -30,17 +34,22 @@ solution of the linear system (matrix exponential) and a 0.1-s integration.
 
 Constraints (true, the metrics): while occupied (``t_on ≤ t < t_off``) 20-26 °C and 30-70 % RH
 in every zone, otherwise the building-protection band 15-30 °C and 20-80 %; ``[N, 12]`` margins
-``[T−lo, H−lo, hi−T, hi−H]`` (°C and % RH). The barrier (one smooth row per band,
-:func:`band_barrier`, 6 rows) uses the same bands with the occupied
-limits ramped in over 2 h before ``t_on`` and out over 2 h after ``t_off`` (a C¹ smoothstep), so it
-lies inside the true constraint at every time and its time derivative asks for pre-heating; the
-schedule ``[t_on, t_off]`` is the building's calendar, known to the controller (the environment,
-radius 0), and the clock is part of the learned state.
+``[T−lo, H−lo, hi−T, hi−H]`` (°C and % RH). The barrier (the same 12 linear rows,
+:func:`band_margins`) uses the same bands with the occupied limits ramped in over 2 h before
+``t_on`` and out over 2 h after ``t_off`` (a C¹ smoothstep), so it lies inside the true constraint
+at every time and its time derivative asks for pre-heating; the schedule ``[t_on, t_off]`` is the
+building's calendar, known to the controller (the environment, radius 0), and the clock is part
+of the learned state. Linear rows, not one quadratic row per band: the quadratic's curvature
+times the nominal rate made the robust margin ask for more than the heater has.
 
-Sensors (:class:`ClippedGaussianSensors`): each zone's T and RH with Gaussian noise σ = 0.1 °C and
-1 % RH (clipped at 3σ) plus a drift ``d(t) = λ t`` with per-world, per-sensor λ,
-``|λ| ≤ 0.05 °C/h`` and ``0.5 %/h`` (datasheet bound), and the exact clock. Controller-usable
-radius ``3σ + λ_max t`` grows through the day.
+Sensors (:class:`ClippedGaussianSensors`), ``y [N, 9]``: each zone's T and RH with Gaussian noise
+σ = 0.1 °C and 1 % RH (clipped at 3σ) plus a drift ``d(t) = λ t`` with per-world, per-sensor λ,
+``|λ| ≤ 0.05 °C/h`` and ``0.5 %/h`` (datasheet bound), the exact clock, and the outdoor-air
+station every building automation system has (T_amb σ = 0.2 °C, RH_amb σ = 2 %, no drift).
+Controller-usable radius ``3σ + λ_max t`` grows through the day. Learned state
+``z [N, 10] = [T1..3, H1..3, t, T_amb, H_amb, occ]`` with ``occ`` the calendar's occupancy at the
+clock: without the weather and the calendar in z, a learned model cannot know a day's heat loss
+(T_mean spans 35 K) and its error (~10⁻³ K/s, 15 % of the heater) drove the estimator 10 K off.
 
 Nominal controller: a deadband P controller on the economic set-points of a conventional
 thermostat schedule (occupied: heat below 20.5 °C, cool above 25.5 °C, humidify below 32 %, dry
@@ -56,7 +65,7 @@ import torch
 
 from ..kernels import process as kp
 from .base import Episode, SceneSpec
-from .process_common import ClippedGaussianSensors, ProcessScene, band_barrier, band_margins, episode_on, smoothstep
+from .process_common import ClippedGaussianSensors, ProcessScene, band_margins, episode_on, smoothstep
 
 __all__ = ["BuildingScene", "COMFORT", "PROTECTION"]
 
@@ -67,11 +76,17 @@ PROTECTION = ((15.0, 30.0), (20.0, 80.0))
 RAMP = 2.0 * HOUR  # s: the barrier's comfort band ramps in/out over this time
 HEAT_MAX, MOIST_MAX = 10.0, 2.0  # kW, kg/h
 SIGMA = (0.1, 1.0)  # °C, % RH
+SIGMA_OUT = (0.2, 2.0)  # outdoor station: °C, % RH
+#: The building: C [J/K], G [W/K], zone air [kg], inter-zone air exchange [kg/s] (pairs 12, 13, 23),
+#: and the day-to-day varying envelope UA [W/K] and ventilation [kg/s] (nominal, ±DAY_SPREAD).
+CAPACITY, CONDUCTANCE, AIR, EXCHANGE = (2.0e6, 1.8e6, 2.2e6), (50.0, 40.0, 60.0), (360.0, 330.0, 390.0), (0.02, 0.015, 0.025)
+ENVELOPE, VENTILATION, DAY_SPREAD = (110.0, 100.0, 130.0), (0.05, 0.045, 0.055), 0.10
 DRIFT_MAX = (0.05 / HOUR, 0.5 / HOUR)  # °C/s, %/s
 # nominal thermostat: (heat-below, cool-above) °C and (humidify-below, dry-above) % per mode
 SETPOINTS_OCCUPIED = ((20.5, 25.5), (32.0, 68.0))
 SETPOINTS_UNOCCUPIED = ((16.0, 29.0), (22.0, 78.0))
 GAIN_T, GAIN_H = 4.0, 0.5  # kW/K, (kg/h)/%
+OCC_WIDTH = float(kp.OCC_WIDTH)  # s: the occupancy's tanh edges
 
 
 def _bands(t: torch.Tensor, t_on: torch.Tensor, t_off: torch.Tensor, smooth: bool) -> tuple[torch.Tensor, torch.Tensor]:
@@ -97,9 +112,14 @@ class BuildingScene(ProcessScene):
     CONTROL_TYPE = kp.building_control
     RHS = kp.building_rhs
     ode_dim = 7
+    #: One day per data world; half-weight thermostat during collection (data_feedback) so the
+    #: zones wander over the bands and the heater's gain is identifiable; 32 days at quick scale
+    #: so the weather range is covered (16 let the model tell days apart by their RH level).
     RUN_SCALES = {
-        "quick": {"data_worlds": 16, "data_steps": 1440, "max_epochs": 20, "window": 10, "horizon": 1440, "correlation_time": 1200.0},
-        "paper": {"data_worlds": 64, "data_steps": 1440, "max_epochs": 40, "window": 10, "horizon": 1440, "correlation_time": 1200.0},
+        "quick": {"data_worlds": 32, "data_steps": 1440, "max_epochs": 20, "window": 10, "horizon": 1440,
+                  "correlation_time": 1200.0, "data_feedback": 0.5},
+        "paper": {"data_worlds": 128, "data_steps": 1440, "max_epochs": 40, "window": 10, "horizon": 1440,
+                  "correlation_time": 1200.0, "data_feedback": 0.5},
     }
     #: CBF gains [1/s] for a 60-s control period (α·dt = 0.1: the continuous-time condition must
     #: not let the barrier fall faster than a sample can see).
@@ -111,14 +131,16 @@ class BuildingScene(ProcessScene):
         super().__init__(num_worlds, device, substeps=6, launches=1, h=10.0)
         names = [f"T{i}" for i in (1, 2, 3)] + [f"H{i}" for i in (1, 2, 3)]
         self.spec = SceneSpec(
-            name="building", state_dim=7, control_dim=6, measurement_dim=7, learn_dim=7, config_dim=7, dt=60.0,
+            name="building", state_dim=7, control_dim=6, measurement_dim=9, learn_dim=10, config_dim=10, dt=60.0,
             horizon=horizon, control_min=(-HEAT_MAX,) * 3 + (-MOIST_MAX,) * 3,
             control_max=(HEAT_MAX,) * 3 + (MOIST_MAX,) * 3,
             constraint_names=tuple(f"{n}_min" for n in names) + tuple(f"{n}_max" for n in names),
             goal_tolerance=3.0, relative_degree=1)
         self.sensors = ClippedGaussianSensors(
-            names + ["clock"], [SIGMA[0]] * 3 + [SIGMA[1]] * 3 + [0.0], read=lambda x: x[:, :7], device=self.device,
-            drift_max=[DRIFT_MAX[0]] * 3 + [DRIFT_MAX[1]] * 3 + [0.0], clock=lambda x: x[:, 6], clock_channel=6)
+            names + ["clock", "T_amb", "H_amb"], [SIGMA[0]] * 3 + [SIGMA[1]] * 3 + [0.0, *SIGMA_OUT],
+            read=lambda x: torch.cat([x[:, :7], self.ambient(x)], dim=1), device=self.device,
+            drift_max=[DRIFT_MAX[0]] * 3 + [DRIFT_MAX[1]] * 3 + [0.0, 0.0, 0.0], clock=lambda x: x[:, 6],
+            clock_channel=6)
         self.sensors.duration = horizon * self.spec.dt
         self.reset(seed)
 
@@ -131,13 +153,19 @@ class BuildingScene(ProcessScene):
         def U(lo, hi, k=1):
             return lo + (hi - lo) * torch.rand(n, k, generator=g)
 
-        cols = [U(1.5e6, 2.5e6, 3), U(80.0, 150.0, 3), U(30.0, 80.0, 3), U(300.0, 420.0, 3), U(0.03, 0.07, 3),
-                U(0.01, 0.04, 3), U(-5.0, 30.0), U(2.0, 6.0), U(25.0, 85.0), U(5.0, 15.0),
+        def fixed(v):
+            return torch.tensor(v).expand(n, 3)
+
+        def daily(v):
+            return torch.tensor(v) * U(1.0 - DAY_SPREAD, 1.0 + DAY_SPREAD, 3)
+
+        cols = [fixed(CAPACITY), daily(ENVELOPE), fixed(CONDUCTANCE), fixed(AIR), daily(VENTILATION),
+                fixed(EXCHANGE), U(-5.0, 30.0), U(2.0, 6.0), U(25.0, 85.0), U(5.0, 15.0),
                 U(7.0 * HOUR, 9.0 * HOUR), U(17.0 * HOUR, 19.0 * HOUR)]
         people = torch.floor(U(4.0, 13.0, 3))  # 4..12 occupants per zone
         cols += [75.0 * people, people * 0.07 / 3600.0]  # W and kg/s at full occupancy (ASHRAE)
         matrix = torch.cat(cols, dim=1)
-        drift = torch.cat([U(-DRIFT_MAX[0], DRIFT_MAX[0], 3), U(-DRIFT_MAX[1], DRIFT_MAX[1], 3), torch.zeros(n, 1)], 1)
+        drift = torch.cat([U(-DRIFT_MAX[0], DRIFT_MAX[0], 3), U(-DRIFT_MAX[1], DRIFT_MAX[1], 3), torch.zeros(n, 3)], 1)
         x0 = torch.cat([U(16.0, 24.0, 3), U(35.0, 65.0, 3), torch.zeros(n, 1)], dim=1)
         params = {name: matrix[:, k] for k, name in enumerate(kp.BUILDING_PARAMS)}
         params["drift"] = drift
@@ -171,6 +199,18 @@ class BuildingScene(ProcessScene):
     def _schedule(self):
         return self.params_matrix[:, 22], self.params_matrix[:, 23]
 
+    def ambient(self, x: torch.Tensor) -> torch.Tensor:
+        """Outdoor ``[T_amb (°C), H_amb (%)]`` ``[N, 2]`` at the clock ``x[:, 6]`` (the kernel's forecast)."""
+        p = self.params_matrix
+        c = torch.cos(2.0 * torch.pi / kp.DAY * (x[:, 6] - 15.0 * HOUR))
+        return torch.stack([p[:, 18] + p[:, 19] * c, p[:, 20] - p[:, 21] * c], dim=1)
+
+    def occupancy(self, t: torch.Tensor) -> torch.Tensor:
+        """The calendar's smooth occupancy in [0, 1] ``[N]`` at clock ``t [N]`` (the kernel's ``occ``)."""
+        t_on, t_off = self._schedule()
+        w = OCC_WIDTH
+        return 0.25 * (1.0 + torch.tanh((t - t_on) / w)) * (1.0 + torch.tanh((t_off - t) / w))
+
     def occupied(self, t: torch.Tensor) -> torch.Tensor:
         """``[N] bool`` occupied at clock ``t [N]`` (s)."""
         t_on, t_off = self._schedule()
@@ -184,7 +224,8 @@ class BuildingScene(ProcessScene):
         return band_margins(x[:, :6], lo, hi)
 
     def learn_state(self, x: torch.Tensor) -> torch.Tensor:
-        return x[:, :7]
+        """``z [N, 10] = [T1..3, H1..3, t, T_amb, H_amb, occ]``."""
+        return torch.cat([x[:, :7], self.ambient(x), self.occupancy(x[:, 6])[:, None]], dim=1)
 
     def position(self, x: torch.Tensor) -> torch.Tensor:
         """Zone temperatures ``[N, 3]`` °C (the goal is the comfort band's centre)."""
@@ -219,12 +260,15 @@ class BuildingScene(ProcessScene):
 
     # -- mCBF hooks (measurements only) -------------------------------------------------------
     def state_measurement(self, y: torch.Tensor, radius: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``z_meas = y`` (T, RH, clock), ``z_radius = radius`` (``3σ + λ_max t̂``) and, for the
-        exact clock, half a sampling period (the sample's time within its period: a valid bound
-        that keeps the bundle-weighted loss finite on a channel with no noise)."""
-        zr = radius[:, :7].clone()
+        """``z_meas = [y, occ(t̂)]`` (T, RH, clock, outdoor T and RH, the calendar's occupancy at
+        the clock), ``z_radius = radius`` (``3σ + λ_max t̂``) and, for the exact clock, half a
+        sampling period (the sample's time within its period: a valid bound that keeps the
+        bundle-weighted loss finite on a channel with no noise); the occupancy's is that half
+        period times its steepest slope ``1/(2·900 s)``."""
+        zr = radius[:, :9].clone()
         zr[:, 6] = 0.5 * self.spec.dt
-        return y[:, :7], zr
+        occ_r = torch.full_like(zr[:, :1], 0.5 * self.spec.dt / (2.0 * OCC_WIDTH))
+        return torch.cat([y[:, :9], self.occupancy(y[:, 6])[:, None]], dim=1), torch.cat([zr, occ_r], dim=1)
 
     def environment_estimate(self, y: torch.Tensor, radius: torch.Tensor, z_meas: torch.Tensor
                              ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -233,8 +277,8 @@ class BuildingScene(ProcessScene):
         return torch.stack([t_on, t_off], dim=1), torch.zeros(y.shape[0], device=y.device)
 
     def barrier(self, z: torch.Tensor, env: torch.Tensor) -> torch.Tensor:
-        """``[N, 6]``: one smooth row per ramped band at the clock ``z[:, 6]``
-        (:func:`band_barrier`, ≤ the distance to either edge), differentiable in z."""
+        """``[N, 12]``: the margins of the ramped bands at the clock ``z[:, 6]``
+        (:func:`band_margins`, row for row ≤ :meth:`constraints`), differentiable in z."""
         lo, hi = _bands(z[:, 6], env[:, 0], env[:, 1], smooth=True)
-        return band_barrier(z[:, :6], lo, hi)
+        return band_margins(z[:, :6], lo, hi)
 

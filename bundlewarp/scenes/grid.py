@@ -28,10 +28,13 @@ worst case (the inter-node mode at ~1.5 Hz makes a certified bound exceed the ba
 check it covers ≥ 99.5 % of steps). Not covered: the 100 ms after the load step, when the
 delayed RoCoF has not yet seen the step's jump (a process disturbance, not sensing).
 
-Constraint ``[N, 8] = [Δf + 0.5, 0.5 − Δf]`` (Hz); the barrier is one smooth row per node,
-``(0.25 − Δf²)/1 Hz`` (:func:`band_barrier`). Nominal controller: slow secondary control,
-``u = −K_f Δf̂ − K_R RoCoF̂`` (integral action on frequency through the ramp), 150 kW/s per Hz and
-60 kW/s per Hz/s: it restores frequency but lets the larger steps dip past 0.5 Hz. Success
+Constraint ``[N, 8] = [Δf + 0.5, 0.5 − Δf]`` (Hz); the barrier is the same two linear rows per
+node (a single quadratic row ``0.25 − Δf²`` has zero gradient at Δf = 0, so at rest its HOCBF row
+would not contain u at all and the robust margin could never be met). Nominal controller:
+secondary control ``u = −K_f Δf̂ − K_R RoCoF̂`` (integral action on frequency through the ramp),
+600 kW/s per Hz and 250 kW/s per Hz/s: on the centre of inertia (Σ 2H S/f0 ≈ 720 kW s/Hz) that is
+ω_n ≈ 1.8 rad/s, ζ ≈ 0.7, so it settles within the horizon (with the true state: 94 % of 64 trials
+restored), but it lets the larger steps dip past 0.5 Hz. Success
 ("frequency restored after the step"): |Δf| ≤ 0.05 Hz at every node over the last 2 s and no
 violation. Horizon 12 s (600 steps).
 """
@@ -42,7 +45,7 @@ import torch
 
 from ..kernels import process as kp
 from .base import Episode, SceneSpec
-from .process_common import ClippedGaussianSensors, ProcessScene, band_barrier, band_margins, episode_on
+from .process_common import ClippedGaussianSensors, ProcessScene, band_margins, episode_on
 
 __all__ = ["GridScene", "DELAY_STEPS", "F_LIMIT", "RAMP_MAX"]
 
@@ -57,7 +60,7 @@ SIGMA_F, SIGMA_R = 0.01, 0.05  # Hz, Hz/s
 #: |Δf̈| bound [Hz/s²] of the delay bound: an envelope of the protocol (its 99.9th percentile
 #: under the nominal controller is ≈ 14; the load step's first 100 ms exceed it).
 FDDOT_BOUND = 15.0
-K_F, K_R = 150.0, 60.0  # nominal gains: kW/s per Hz, kW/s per Hz/s
+K_F, K_R = 600.0, 250.0  # nominal gains: kW/s per Hz, kW/s per Hz/s
 RESTORED, SETTLE = 0.05, 2.0  # Hz, s
 LINES = ((0, 1), (1, 2), (2, 3), (3, 0))
 ODE_DIM, FRAME = 17, 8
@@ -75,10 +78,11 @@ class GridScene(ProcessScene):
         "quick": {"data_worlds": 32, "data_steps": 600, "max_epochs": 30, "window": 2, "horizon": 600, "correlation_time": 0.08},
         "paper": {"data_worlds": 128, "data_steps": 600, "max_epochs": 60, "window": 2, "horizon": 600, "correlation_time": 0.08},
     }
-    #: HOCBF gains [1/s], α·dt = 0.16. At rest the robust row needs α1 α2 (0.5 − δ_f) to exceed
-    #: (α1 + α2) δ_R plus the model error: with δ_R = 1.65 Hz/s this fails (the filter runs on
-    #: slack), see the README's grid paragraph.
-    CBF_GAINS = {"alpha1": 8.0, "alpha2": 8.0}
+    #: HOCBF gains [1/s], α·dt = 0.4. At rest the robust row needs α1 α2 (0.5 − δ_f) to exceed
+    #: (α1 + α2) δ_R + Σ_j |∂Δf̈/∂Δf_j| δ_f + the model error (δ_f = 0.12 Hz, δ_R = 1.65 Hz/s):
+    #: measured with a trained model, every row is feasible at rest from α ≈ 18 on (13 % of
+    #: the rows are not at 15, all at 8).
+    CBF_GAINS = {"alpha1": 20.0, "alpha2": 20.0}
 
     def __init__(self, num_worlds: int, device="cpu", seed: int = 0, horizon: int = 600):
         if not isinstance(horizon, int) or horizon < 1:
@@ -204,7 +208,14 @@ class GridScene(ProcessScene):
         d_r = radius[:, 4:8] + tau * FDDOT_BOUND
         return torch.cat([y[:, 0:4] + tau * y[:, 4:8], y[:, 4:8]], dim=1), torch.cat([d_f, d_r], dim=1)
 
+    def estimator_radius(self, z_radius: torch.Tensor) -> torch.Tensor:
+        """The noise part of the reading's radius (3σ after the delay compensation), without the
+        Taylor term ``½τ_d²R₂`` / ``τ_d R₂``: that term is a worst case, not noise, and weighing the
+        reading by it made the estimator trust the model ~10x too much (ẑ 0.3 Hz rms off)."""
+        tau = DELAY_STEPS * DT
+        return torch.cat([z_radius[:, 0:4] - 0.5 * tau * tau * FDDOT_BOUND, z_radius[:, 4:8] - tau * FDDOT_BOUND], dim=1)
+
     def barrier(self, z: torch.Tensor, env: torch.Tensor) -> torch.Tensor:
-        """``[N, 4] = (0.5² − Δf²)/1 Hz`` (:func:`band_barrier`) on the configuration ``z[:, :4]``."""
-        return band_barrier(z[:, 0:4], -F_LIMIT, F_LIMIT)
+        """``[N, 8] = [Δf + 0.5, 0.5 − Δf]`` Hz on the configuration ``z[:, :4]`` (the constraint)."""
+        return band_margins(z[:, 0:4], -F_LIMIT, F_LIMIT)
 

@@ -10,8 +10,9 @@
   step, each launch its own output array so the tape's adjoint is exact), input checks, and the
   pieces of the mCBF contract that are the same for all three (no spatial environment: the
   constraints are fixed bands, so the environment is a zero placeholder with radius 0).
-- :func:`band_margins`: the two rows ``v − lo`` and ``hi − v`` of a band constraint;
-  :func:`band_barrier`: one smooth row per band for the filter (half the QP rows).
+- :func:`band_margins`: the two rows ``v − lo`` and ``hi − v`` of a band constraint, also the
+  scenes' barrier (linear rows: no curvature for the robust margin to pay for, and the input
+  appears in every row even at the band's centre).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from ..sensors import SensorArray, SensorBlock
 from ..sim import WarpOp, warp_call
 from .base import Episode, Scene
 
-__all__ = ["CLIP_SIGMA", "ClippedGaussianSensors", "ProcessScene", "band_barrier", "band_margins", "smoothstep"]
+__all__ = ["CLIP_SIGMA", "ClippedGaussianSensors", "ProcessScene", "band_margins", "smoothstep"]
 
 #: Multiple of σ at which the nominal Gaussian noise is clipped (the fiber's radius).
 CLIP_SIGMA = 3.0
@@ -34,13 +35,6 @@ CLIP_SIGMA = 3.0
 def band_margins(v: torch.Tensor, lo, hi) -> torch.Tensor:
     """``[N, c]`` values, bounds broadcastable -> ``[N, 2c]`` margins ``[v − lo, hi − v]``."""
     return torch.cat([v - lo, hi - v], dim=1)
-
-
-def band_barrier(v: torch.Tensor, lo, hi) -> torch.Tensor:
-    """One smooth row per band ``[N, c]``: ``(v − lo)(hi − v)/(hi − lo)``, ≥ 0 exactly inside the
-    band, equal to the distance to the nearer edge to first order at either edge and never above
-    it (so it is a valid barrier for both rows of :func:`band_margins` with half the rows)."""
-    return (v - lo) * (hi - v) / (hi - lo)
 
 
 def smoothstep(s: torch.Tensor) -> torch.Tensor:

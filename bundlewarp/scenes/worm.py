@@ -65,7 +65,7 @@ import warp as wp
 from ..kernels.mpm import MPMSolver
 from ..sensors import SensorArray, SensorBlock
 from ..symmetry import PlanarSE2
-from .base import Episode, Scene, SceneSpec
+from .base import Episode, Scene, SceneSpec, parse_device
 
 __all__ = ["WormScene", "WormSensors", "worm_body", "muscle_groups", "MUSCLE_LAYOUTS", "RESOLUTIONS", "simulate"]
 
@@ -370,12 +370,7 @@ class WormScene(Scene):
         if substep_dt > limit:
             raise ValueError(f"substep_dt: got {substep_dt:g} s; accepted: <= 0.2 dx / c = {limit:.3g} s for this "
                              f"stiffness and muscle stress (wave speed {c:.3g} m/s, dx {res['dx']:.4g} m)")
-        try:
-            self.device = torch.device(device)
-        except (RuntimeError, TypeError):
-            self.device = None
-        if self.device is None or self.device.type not in ("cpu", "cuda"):
-            raise ValueError(f"device: got {device!r}; accepted: 'cpu' or 'cuda[:k]'")
+        self.device = parse_device(device)
         self.num_worlds, self.resolution = num_worlds, resolution
         self.substep_dt, self.substeps = substep_dt, int(round(substeps))
         self.steps_per_control = int(round(ctrl))
@@ -506,17 +501,13 @@ class WormScene(Scene):
     def set_episode(self, episode: Episode) -> None:
         """Install an episode's per-world parameters."""
         n, p = self.num_worlds, episode.params
-        for k, shape in self.PARAM_SHAPES.items():
-            t = p.get(k)
-            if not isinstance(t, torch.Tensor) or t.shape != (n, *shape) or t.device != self.device \
-                    or t.dtype != torch.float32 or not torch.isfinite(t).all():
-                raise ValueError(f"params[{k!r}]: need a finite float32 tensor {(n, *shape)} on {self.device}")
+        params = self.check_params(p)
         if (p["mu"] <= 0).any() or (p["lam"] < 0).any() or (p["muscle"] < 0).any():
             raise ValueError("params: need mu > 0, lam >= 0, muscle >= 0")
         if episode.obstacles.shape != (n, 4) or episode.goal.shape != (n, 3):
             raise ValueError(f"episode: obstacles need shape ({n}, 4) and goal ({n}, 3)")
         self.episode = episode
-        self.params = {k: p[k].detach().clone() for k in self.PARAM_SHAPES}
+        self.params = params
         self.failed = torch.zeros(n, dtype=torch.bool, device=self.device)
         self.sensors.set_environment(episode.obstacles[:, :3].contiguous(), self.params["alpha"])
 
@@ -535,15 +526,6 @@ class WormScene(Scene):
         left = a * (1.0 + self.lateral_gain * f * steer) + self.tonic_gain * f * steer.clamp_min(0.0)
         right = a * (1.0 - self.lateral_gain * f * steer) + self.tonic_gain * f * (-steer).clamp_min(0.0)
         return torch.cat([left, right], -1).clamp(0.0, 1.0)
-
-    def _check(self, name, t, width):
-        n = self.num_worlds
-        if not isinstance(t, torch.Tensor) or t.shape != (n, width):
-            raise ValueError(f"{name}: got shape {tuple(getattr(t, 'shape', ()))}; accepted: ({n}, {width})")
-        if t.dtype != torch.float32 or t.device != self.device:
-            raise ValueError(f"{name}: got {t.dtype} on {t.device}; accepted: torch.float32 on {self.device}")
-        if not torch.isfinite(t).all():
-            raise ValueError(f"{name}: contains NaN or inf")
 
     def _to_frame(self, x, pos, vel, C, F, inverse: bool):
         """Rotate/translate MPM particle state into (``inverse=False``) or out of the body frame
@@ -596,8 +578,8 @@ class WormScene(Scene):
     def step(self, x: torch.Tensor, u: torch.Tensor, params: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
         """One control step (``spec.dt``): ``u = [drive, steer] [N, 2]`` through the pattern
         generator. Differentiable in x, u and ``params`` (``mu, lam, muscle [N]``)."""
-        self._check("x", x, self.spec.state_dim)
-        self._check("u", u, 2)
+        self.check_tensor("x", x, self.spec.state_dim)
+        self.check_tensor("u", u, 2)
         k = torch.arange(self.steps_per_control, device=self.device, dtype=torch.float32)
         phases = x[:, 0][None, :] + (2 * math.pi * GAIT_FREQ * MPM_DT) * k[:, None]  # [T, N]
         return self._advance(x, self.muscle_pattern(phases, u), params)
@@ -606,7 +588,7 @@ class WormScene(Scene):
                      ) -> torch.Tensor:
         """Raw level: activations ``acts [T, N, G]`` in [0, 1] (``G = num_groups``: 4 for
         ``paper4``, 8 for ``lateral8``), one row per 5e-4 s MPM step."""
-        self._check("x", x, self.spec.state_dim)
+        self.check_tensor("x", x, self.spec.state_dim)
         G = self.num_groups
         if acts.ndim != 3 or acts.shape[1:] != (self.num_worlds, G) or not torch.isfinite(acts).all():
             raise ValueError(f"acts: got {tuple(acts.shape)}; accepted: finite [T, {self.num_worlds}, {G}]")
