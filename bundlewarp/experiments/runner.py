@@ -37,9 +37,11 @@ from .methods import get_method
 #: ``scene_params`` (constructor arguments, e.g. a coarser particle spacing) for that scale.
 SCALES = {
     "quick": {"data_worlds": 16, "data_steps": 300, "max_epochs": 4, "patience": 20, "window": 10,
-              "data_feedback": 1.0, "correlation_time": 1.0},
+              "data_feedback": 1.0, "correlation_time": 1.0,
+              "data_excitation": 0.5, "model_error_quantile": None},
     "paper": {"data_worlds": 128, "data_steps": 1500, "max_epochs": 60, "patience": 20, "window": 10,
-              "data_feedback": 1.0, "correlation_time": 1.0},
+              "data_feedback": 1.0, "correlation_time": 1.0,
+              "data_excitation": 0.5, "model_error_quantile": None},
 }
 
 
@@ -135,23 +137,32 @@ def _stage_data(cfg: RunConfig, out: str) -> dict:
     _log(f"[data] collecting {s['data_worlds']} worlds x {s['data_steps']} steps")
     scene = make(cfg.scene, s["data_worlds"], cfg.device, seed=cfg.seed + 1000, **s["scene_params"])
     data = {k: v.cpu() for k, v in collect_transitions(scene, s["data_steps"], seed=cfg.seed + 1000,
-                                                         feedback=s["data_feedback"],
+                                                         feedback=s["data_feedback"], excitation=s["data_excitation"],
                                                          correlation_time=s["correlation_time"]).items()}
     report.write_torch_atomic(path, data)
     return data
 
 
-def _model_error_bound(model: NeuralODE, ds, num_worlds: int) -> torch.Tensor:
-    """``[d]`` bound on the model's bias per channel: the largest per-world mean residual over the
+def _model_error_bound(model: NeuralODE, ds, num_worlds: int, quantile: float | None = None) -> torch.Tensor:
+    """``[d]`` bound on the model's error per channel: the largest per-world mean residual over the
     data worlds. Each world has its own physical constants (mass, k_f, g, drag) that the learner
     cannot see; averaging over a world's samples removes the measurement noise and leaves that
-    world's bias."""
+    world's bias. With ``quantile`` (a scene's ``model_error_quantile``), at least that quantile of
+    the per-sample |residual| (which includes the derivative targets' noise: conservative), for
+    models whose error is not a per-world bias."""
     if len(ds) % num_worlds != 0:
         raise ValueError(f"dataset: {len(ds)} samples do not split into {num_worlds} worlds (non-finite samples dropped)")
     with torch.no_grad():
         resid = torch.cat([model(ds.z[i:i + 8192], ds.u[i:i + 8192]) - ds.zdot[i:i + 8192]
                            for i in range(0, len(ds), 8192)])
-    return resid.reshape(-1, num_worlds, resid.shape[1]).mean(0).abs().max(0).values
+    bound = resid.reshape(-1, num_worlds, resid.shape[1]).mean(0).abs().max(0).values
+    if quantile is not None:
+        if not 0.0 < quantile < 1.0:
+            raise ValueError(f"model_error_quantile: got {quantile}; accepted: None or in (0, 1)")
+        pointwise = torch.quantile(resid.abs()[torch.randperm(len(resid), generator=torch.Generator().manual_seed(0))[:100_000]],
+                                   quantile, dim=0)
+        bound = torch.maximum(bound, pointwise)
+    return bound
 
 
 def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str, scene) -> tuple[NeuralODE, torch.Tensor, torch.Tensor]:
@@ -159,7 +170,8 @@ def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str, scene) -> tupl
     the model error bound."""
     path = os.path.join(out, f"model-{loss}.pt")
     spec = scene.spec
-    model = NeuralODE(spec.learn_dim, spec.control_dim, invariance=scene.symmetry(), control_affine=cfg.control_affine)
+    model = NeuralODE(spec.learn_dim, spec.control_dim, invariance=scene.symmetry(), prior=scene.dynamics_prior(),
+                      control_affine=cfg.control_affine)
     if os.path.exists(path):
         _log(f"[train:{loss}] reusing {path}")
         saved = torch.load(path)
@@ -179,7 +191,7 @@ def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str, scene) -> tupl
         # residual variance minus the target noise variance = what the model misses
         err_var = (resid.var(0) - val.sigma.mean(0)).clamp_min(0.01 * resid.var(0))
     process_var = err_var * spec.dt
-    model_error = _model_error_bound(model, ds, data["u"].shape[1])
+    model_error = _model_error_bound(model, ds, data["u"].shape[1], s["model_error_quantile"])
     _log(f"[train:{loss}] model error bound per channel: {[round(v, 4) for v in model_error.tolist()]}")
     report.write_torch_atomic(path, {"state_dict": model.state_dict(), "process_var": process_var,
                                      "model_error": model_error,

@@ -122,6 +122,13 @@ class Scene:
         :mod:`bundlewarp.symmetry` invariance), or ``None``."""
         return None
 
+    def dynamics_prior(self):
+        """An ``nn.Module`` ``prior(z, u) -> ż`` the learned model adds its network to (e.g. a
+        nominal rigid-body model with the published constants, so the network learns only what
+        the learner cannot know: payload, friction), or ``None``. It must be affine in u for the
+        filter's rows to stay exact."""
+        return None
+
     def position(self, x: torch.Tensor) -> torch.Tensor:
         """What the protocol's goal and path length refer to, ``[N, p]`` (a position in metres for
         the robots); ``Episode.goal[:, :p]`` is its goal."""
