@@ -77,3 +77,24 @@ def test_run_id_changes_with_the_code(monkeypatch):
     first = cfg.run_id()
     monkeypatch.setattr(runner, "code_digest", lambda: "another version")
     assert cfg.run_id() != first
+
+
+def test_model_error_bound_is_the_worst_world_bias_or_a_residual_quantile():
+    from bundlewarp.experiments.runner import _model_error_bound
+    from bundlewarp.training.data import DynamicsDataset
+
+    T, N = 400, 4
+    g = torch.Generator().manual_seed(0)
+    bias = torch.tensor([0.1, -0.3, 0.2, 0.0])  # per world, channel 0
+    zdot = torch.randn(T, N, 2, generator=g) * torch.tensor([0.01, 1.0])
+    zdot[..., 0] += bias
+    ds = DynamicsDataset(torch.zeros(T * N, 2), torch.zeros(T * N, 1), zdot.reshape(-1, 2), torch.ones(T * N, 2))
+    model = lambda z, u: torch.zeros_like(z)  # noqa: E731 - residual = -zdot
+    bound = _model_error_bound(model, ds, N)
+    assert abs(bound[0] - 0.3) < 0.01  # the worst world's mean
+    assert bound[1] < 0.2  # zero-mean noise averages out of the bias bound
+    q = _model_error_bound(model, ds, N, quantile=0.95)
+    assert abs(q[1] - 1.96) < 0.15  # |N(0, 1)| 95 % quantile
+    assert q[0] >= bound[0]
+    with pytest.raises(ValueError, match="model_error_quantile"):
+        _model_error_bound(model, ds, N, quantile=1.5)

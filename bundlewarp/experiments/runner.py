@@ -188,9 +188,11 @@ def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str, scene) -> tupl
     with torch.no_grad():
         _, val = ds.split(tc.val_fraction, cfg.seed)
         resid = model(val.z, val.u) - val.zdot
-        # residual variance minus the target noise variance = what the model misses
-        err_var = (resid.var(0) - val.sigma.mean(0)).clamp_min(0.01 * resid.var(0))
-    process_var = err_var * spec.dt
+    # The estimator's process noise: the whole validation residual variance. Subtracting the
+    # targets' noise variance would need the true one; the loss's Σ is a conservative upper bound
+    # (δ²/3 per component, a 7-ball's is δ²/9), and subtracting it removed the model's error
+    # altogether on the Franka (gains ~0.01 per step: an open-loop estimator).
+    process_var = resid.var(0) * spec.dt
     model_error = _model_error_bound(model, ds, data["u"].shape[1], s["model_error_quantile"])
     _log(f"[train:{loss}] model error bound per channel: {[round(v, 4) for v in model_error.tolist()]}")
     report.write_torch_atomic(path, {"state_dict": model.state_dict(), "process_var": process_var,
