@@ -1,6 +1,6 @@
 """Grid scene: the start is an equilibrium, power balance (centre of inertia), the load step's
 steady frequency in closed form, monotone response to ramps, the delay exact in steps, the delay
-bound on the protocol, gradients vs finite differences, protocol and bad inputs."""
+Smith predictor (exact with the nominal constants, its bound covering the error), gradients vs finite differences, protocol and bad inputs."""
 
 import pytest
 import torch
@@ -70,26 +70,71 @@ def test_ramping_up_raises_frequency_monotonically(scene):
     torch.testing.assert_close(hi[-1, :, 8:12] - lo[-1, :, 8:12], torch.full((N, 4), 25.0), rtol=1e-5, atol=1e-3)
 
 
-def test_delay_is_exact_in_steps_and_its_bound_covers_the_protocol(scene):
+def test_delay_is_exact_in_steps_and_the_command_history_is_reported(scene):
     ep = scene.reset(5)
     proc = MeasurementProcess(scene.sensors, N, DT, seed=0, nominal_noise=False)
-    x, zs, ys = ep.x0, [], []
-    for _ in range(200):
+    g = torch.Generator().manual_seed(5)
+    x, zs, ys, us = ep.x0, [], [], []
+    for _ in range(120):
         zs.append(scene.learn_state(x))
         ys.append(proc.measure(x)[0])
-        x = scene.step(x, scene.nominal_controller(scene.learn_state(x), ep))
-    for k in range(DELAY_STEPS, 200):
-        torch.testing.assert_close(ys[k], zs[k - DELAY_STEPS], rtol=0, atol=1e-6)
-    # the extrapolated, noisy reading lies within z_radius at (nearly) every step of a protocol run
-    proc = MeasurementProcess(scene.sensors, N, DT, seed=1)
-    x, covered, total = ep.x0, 0, 0
-    for _ in range(300):
-        y, r = proc.measure(x)
-        z_meas, z_radius = scene.state_measurement(y, r)
-        covered += int(((z_meas - scene.learn_state(x)).abs() <= z_radius).all(1).sum())
-        total += N
-        x = scene.step(x, scene.nominal_controller(z_meas, ep))
-    assert covered >= 0.98 * total
+        u = scene.nominal_controller(scene.learn_state(x), ep) + 60.0 * torch.randn(N, 4, generator=g)
+        us.append(scene.clamp_control(u))
+        x = scene.step(x, u)
+    assert (torch.stack(us).abs() == 50.0).any()  # some commands were clamped: the history holds what was applied
+    for k in range(DELAY_STEPS, 120):
+        torch.testing.assert_close(ys[k][:, :8], zs[k - DELAY_STEPS], rtol=0, atol=1e-6)
+        for lag in range(DELAY_STEPS):
+            torch.testing.assert_close(ys[k][:, 8 + 4 * lag:12 + 4 * lag], us[k - 1 - lag], rtol=0, atol=0)
+    r = proc.measure(x)[1]
+    assert (r[:, 8:] == 0).all() and (r[:, :4] == 0.03).all()
+
+
+def _smith_run(scene, ep, steps, seed, noise=True):
+    """Errors ``|z_meas − z|`` and radii ``[T, N, 8]`` of the Smith predictor on the installed
+    episode ``ep`` under the nominal controller plus random ramps (σ 20 kW/s), and the mask
+    ``[T, N]`` of the steps whose 100-ms window holds no load change (and t ≥ 100 ms: the start's
+    zero history is an equilibrium only of the drawn constants, not of those ``_install`` sets)."""
+    first_on = torch.round(ep.params["t_step"] / DT).long()  # first state whose z has the load
+    proc = MeasurementProcess(scene.sensors, N, DT, seed=seed + 100, nominal_noise=noise)
+    g = torch.Generator().manual_seed(seed)
+    x, errs, rads, ok = ep.x0, [], [], []
+    for t in range(steps):
+        z_meas, z_radius = scene.state_measurement(*proc.measure(x))
+        errs.append((z_meas - scene.learn_state(x)).abs())
+        rads.append(z_radius)
+        ok.append(~((t >= first_on) & (t < first_on + DELAY_STEPS)) & (t >= DELAY_STEPS))
+        x = scene.step(x, scene.nominal_controller(z_meas, ep) + 20.0 * torch.randn(N, 4, generator=g))
+    return torch.stack(errs), torch.stack(rads), torch.stack(ok)
+
+
+def _install(scene, seed, H, D, B):
+    ep = scene.reset(seed)
+    ep.params["H"], ep.params["D"], ep.params["B"] = (torch.as_tensor(v).float().expand(N, 4).clone() for v in (H, D, B))
+    scene.set_episode(ep)
+    return ep
+
+
+def test_smith_predictor_is_exact_with_the_nominal_constants_and_no_noise(scene):
+    ep = _install(scene, 9, 4.5, 22.5, 1150.0)
+    errs, rads, ok = _smith_run(scene, ep, 200, seed=9, noise=False)
+    assert errs[ok].max() < 2e-3  # float32 angles and RK4 at 2 ms vs the matrix exponential
+    assert errs[~ok].max() > 0.1  # a load step inside the window is not seen (excluded from the bound)
+
+
+def test_smith_bound_covers_the_true_error_at_every_step_outside_the_load_step_window(scene):
+    for seed in (10, 11, 12):
+        ep = scene.reset(seed)
+        errs, rads, ok = _smith_run(scene, ep, 250, seed)
+        assert ok.float().mean() > 0.95
+        assert (errs[ok] <= rads[ok]).all(), (seed, (errs[ok] / rads[ok]).max(0).values)
+    # the corners of the ranges, where the nominal model is furthest off
+    ep = _install(scene, 13, [3.0, 6.0, 3.0, 6.0], [15.0, 30.0, 30.0, 15.0], [1500.0, 800.0, 1500.0, 800.0])
+    errs, rads, ok = _smith_run(scene, ep, 250, seed=13)
+    assert (errs[ok] <= rads[ok]).all(), (errs[ok] / rads[ok]).max(0).values
+    # the estimator's radius is the noise part |Φ⁵| 3σ only: frequency ≈ 3σ_f + τ 3σ_R, RoCoF ≥ 3σ_R
+    er = scene.estimator_radius(rads[-1])
+    assert (er <= rads[-1]).all() and (er[:, :4] > 0.04).all() and (er[:, 4:] >= 0.15).all()
 
 
 def test_gradients_match_finite_differences(scene):
@@ -121,6 +166,7 @@ def test_protocol_and_bad_inputs(scene):
     ep = scene.reset(7)
     spec = scene.spec
     assert spec.relative_degree == 2 and 2 * spec.config_dim == spec.learn_dim == 8
+    assert spec.state_dim == 77 and spec.measurement_dim == 28
     assert torch.equal(scene.constraints(ep.x0), torch.full((N, 8), F_LIMIT))
     x = ep.x0.clone()
     rec = {"x": torch.stack([x] * 200)}
@@ -137,3 +183,20 @@ def test_protocol_and_bad_inputs(scene):
     with pytest.raises(ValueError, match="params"):
         ep.params["H"] = -ep.params["H"]
         scene.set_episode(ep)
+
+
+def test_dynamics_prior_is_the_swing_equation_at_the_mid_constants(scene):
+    ep = scene.reset(8)
+    p = ep.params
+    p["H"], p["D"], p["B"] = torch.full((N, 4), 4.5), torch.full((N, 4), 22.5), torch.full((N, 4), 1150.0)
+    scene.set_episode(ep)
+    g = torch.Generator().manual_seed(1)
+    x = ep.x0.clone()
+    x[:, 0:4] += 0.02 * torch.randn(N, 4, generator=g)
+    x[:, 4:8] += 0.1 * torch.randn(N, 4, generator=g)
+    u = 40.0 * torch.rand(N, 4, generator=g) - 20.0
+    z0, z1 = scene.learn_state(x), scene.learn_state(scene.step(x, u))
+    prior = scene.dynamics_prior()
+    # the prior is linear, so its mean over the step is its value at the mean state (trapezoid)
+    torch.testing.assert_close(prior(0.5 * (z0 + z1), u), (z1 - z0) / DT, rtol=2e-2, atol=2e-2)
+    assert not any(t.requires_grad for t in prior.parameters())
