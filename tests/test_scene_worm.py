@@ -42,15 +42,17 @@ def test_protocol(scene):
     assert (scene.constraints(ep.x0) > 0).all()
 
 
+MIXED_U = torch.tensor([[1.0, 0.0], [1.0, 1.0], [1.0, -1.0], [0.6, 0.5], [0.0, 0.0], [0.8, -1.0]])
+
+
 def test_gait_crawls_forward_and_barrier_is_conservative(scene):
     ep = scene.reset(1)
     x = ep.x0
     z0 = scene.learn_state(x)
     gen = torch.Generator().manual_seed(0)
-    u = torch.tensor([[1.0, 0.0]]).expand(6, 2).contiguous()
     worst = math.inf
     for _ in range(8):
-        x = scene.step(x, u)
+        x = scene.step(x, MIXED_U)  # straight, turning both ways, slow, idle
         z = scene.learn_state(x)
         # obstacles around the body: the true clearance must be >= the capsule barrier
         ang = 2 * math.pi * torch.rand(6, 16, generator=gen)
@@ -63,24 +65,59 @@ def test_gait_crawls_forward_and_barrier_is_conservative(scene):
     assert worst >= 0.0
     heading = torch.stack([torch.cos(z0[:, 2]), torch.sin(z0[:, 2])], 1)
     advance = ((z[:, :2] - z0[:, :2]) * heading).sum(1)
-    assert advance.mean() > 0.02  # m in 1.28 s (measured speeds 0.03-0.11 m/s)
+    assert advance[:3].mean() > 0.02  # m in 1.28 s (measured speeds 0.03-0.11 m/s)
 
 
 def test_sensor_bounds_and_environment_estimate(scene):
     ep = scene.reset(2)
-    x = scene.step(ep.x0, torch.tensor([[1.0, 0.0]]).expand(6, 2).contiguous())
     s = scene.sensors
     proc = MeasurementProcess(s, 6, scene.spec.dt, seed=0)
-    y, radius = proc.measure(x)
-    true_r = s.radius(x)
-    assert (radius >= true_r - 1e-7).all()
-    clean = s.h(x)
-    for name in s.VISUAL:
-        sl = s.block_slice(name)
-        assert ((y[:, sl] - clean[:, sl]).norm(dim=1) <= true_r[:, sl.start] + 1e-6).all()
-    z_meas, z_radius = scene.state_measurement(y, radius)
-    env, env_radius = scene.environment_estimate(y, radius, z_meas)
-    assert ((env - ep.obstacles[:, :3]).norm(dim=1) <= env_radius).all()
+    x = ep.x0
+    for _ in range(5):  # the planar estimate must contain the centre at every step, for every control
+        x = scene.step(x, MIXED_U)
+        y, radius = proc.measure(x)
+        true_r = s.radius(x)
+        assert (radius >= true_r - 1e-7).all()
+        clean = s.h(x)
+        for name in s.VISUAL:
+            sl = s.block_slice(name)
+            assert ((y[:, sl] - clean[:, sl]).norm(dim=1) <= true_r[:, sl.start] + 1e-6).all()
+        z_meas, z_radius = scene.state_measurement(y, radius)
+        env, env_radius = scene.environment_estimate(y, radius, z_meas)
+        assert env.shape == (6, 2) and (env_radius < 0.05).all()  # side mounts: 3.5 cm + noise
+        assert ((env - ep.obstacles[:, :2]).norm(dim=1) <= env_radius).all()
+
+
+def test_gait_prior_steady_crawl_and_equivariance(scene):
+    """The prior's steady state (v̇ = 0) at drive 1 is the simulated mean crawl speed; it is
+    affine in u and SE(2)-equivariant."""
+    ep = scene.reset(4)
+    x = ep.x0
+    u = torch.tensor([[1.0, 0.0]]).expand(6, 2).contiguous()
+    speeds = []
+    for k in range(6):
+        x = scene.step(x, u)
+        if k >= 2:  # after the start-up transient
+            z = scene.learn_state(x)
+            e = torch.stack([torch.cos(z[:, 2]), torch.sin(z[:, 2])], 1)
+            speeds.append((z[:, 3:5] * e).sum(1))
+    prior = scene.dynamics_prior()
+    zs = z.clone()
+    zs[:, 3:5] = prior.speed * e  # at the prior's steady crawl
+    zs[:, 5] = 0.0
+    torch.testing.assert_close(prior(zs, u)[:, 3:6], torch.zeros(6, 3), atol=1e-6, rtol=0)
+    assert prior.speed == pytest.approx(float(torch.stack(speeds).mean()), rel=0.3)  # measured 0.09-0.11 m/s
+    u2 = torch.tensor([[0.3, -0.4]]).expand(6, 2)
+    torch.testing.assert_close(prior(z, 0.5 * (u + u2)), 0.5 * (prior(z, u) + prior(z, u2)), atol=1e-6, rtol=1e-5)
+    a = 0.7
+    c, s_ = math.cos(a), math.sin(a)
+    zr = z.clone()
+    zr[:, 0], zr[:, 1] = c * z[:, 0] - s_ * z[:, 1], s_ * z[:, 0] + c * z[:, 1]
+    zr[:, 3], zr[:, 4] = c * z[:, 3] - s_ * z[:, 4], s_ * z[:, 3] + c * z[:, 4]
+    zr[:, 2] = z[:, 2] + a
+    f, fr = prior(z, u), prior(zr, u)
+    torch.testing.assert_close(fr[:, 3], c * f[:, 3] - s_ * f[:, 4], atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(fr[:, 5], f[:, 5], atol=1e-5, rtol=1e-4)
 
 
 def test_bad_inputs(scene):

@@ -45,7 +45,13 @@ Sensors (:class:`WormSensors`): ``pose`` [p_x, p_y, ψ] and ``rate`` [v_x, v_y, 
 1e-2), and six visual sensors on body particles (head, tail, left/right × fore/hind) measuring
 ``y_i = [s_i − o, ‖s_i − o‖] + v_i``, ``‖v_i‖ ≤ α_i ‖s_i − o‖``, α_i ∈ [0.5 %, 2 %] per world.
 
-Protocol (reset): start centre of mass in [−0.2, 0.2]², heading toward the target ± 0.3 rad;
+Filter hooks: :meth:`WormScene.environment_estimate` gives the planar obstacle centre from the
+visual sensor with the smallest total bound, at the mount's calibrated phase-0 position
+(:data:`MOUNT_SHIFT`, :data:`MOUNT_SLACK`: ~4 cm from a side mount); :meth:`WormScene.dynamics_prior`
+is :class:`GaitPrior`, a first-order crawl model the network refines (without it the learned input
+gain was 6x too small: ∂v̇/∂drive 0.13 vs 0.73 m/s² simulated); ``CBF_GAINS`` α1 = 1, α2 = 2.5 1/s.
+
+Protocol (reset, horizon 80 steps = 12.8 s): start centre of mass in [−0.2, 0.2]², heading toward the target ± 0.3 rad;
 target 0.6–0.8 m away (kept within ±0.7 m of the arena centre); obstacle sphere r = 0.07 m resting
 on the ground (centre z = 0.07) 0.40–0.45 m along the path (so the 0.5 m body starts clear of
 it), ≤ 0.04 m sideways. Constraint
@@ -67,7 +73,7 @@ from ..sensors import SensorArray, SensorBlock
 from ..symmetry import PlanarSE2
 from .base import Episode, Scene, SceneSpec, parse_device
 
-__all__ = ["WormScene", "WormSensors", "worm_body", "muscle_groups", "MUSCLE_LAYOUTS", "RESOLUTIONS", "simulate"]
+__all__ = ["WormScene", "WormSensors", "GaitPrior", "worm_body", "muscle_groups", "MUSCLE_LAYOUTS", "RESOLUTIONS", "simulate"]
 
 LENGTH, WIDTH, HEIGHT = 0.5, 0.12, 0.1  # m
 YOUNG, POISSON, DENSITY = 5.0e5, 0.45, 1.0e4  # Pa, -, kg/m³
@@ -83,11 +89,21 @@ FORE = (1.0, 0.0, 1.0, 0.0)  # uf, uh, lf, lh: the groups that steer
 MUSCLE_LAYOUTS = ("paper4", "lateral8")
 R_OBS, CLEARANCE = 0.07, 0.03  # m
 AXIS_HALF = 0.19  # m: half-length of the barrier's capsule axis
-BODY_SLACK = 0.045  # m: deformation allowance (tests: 0.03 fell 3.4 mm short while crawling) of the barrier's capsule over the rest body
-SENSOR_SLACK = 0.1  # m (0.05 was 3 cm short once the fibres followed the body axis): bound on a sensor particle's distance from its rigid-body position
+BODY_SLACK = 0.03  # m: planar deformation allowance of the barrier's capsule over the rest body (measured need 1.6 cm)
+#: per visual sensor (head, tail, left/right fore, left/right hind): planar body-frame shift [m] of the
+#: mount at the control instants (gait phase 0) from its rest offset, the midrange of the measured
+#: deviation (the body is axially contracted at phase 0 while crawling, at rest when idle), and the
+#: bound [m] on the planar distance from that calibrated position (measured max 5.4, 4.6, 1.9-2.6 cm
+#: over random drive/steer, x ~1.4; tests/test_scene_worm.py checks the fused estimate)
+MOUNT_SHIFT = ((-0.032, 0.0), (0.026, 0.0), (-0.0125, 0.0), (-0.0125, 0.0), (0.013, 0.0), (0.013, 0.0))
+MOUNT_SLACK = (0.075, 0.065, 0.035, 0.035, 0.035, 0.035)
 ALPHA_MAX = 0.02
-STOP_RADIUS = 0.02  # m: the nominal controller stops crawling this close to the target
+STOP_RADIUS = 0.01  # m: the nominal controller stops crawling this close to the target
+SLOW_RADIUS = 0.03  # m: ... and ramps the drive down over this distance (the gait stalls below drive ~0.4)
 ARENA_HALF = 1.0  # m: arena walls (simulated with grid_frame="world" only)
+PRIOR_SPEED = 0.1  # m/s at drive 1: the nominal body's steady crawl speed (measured 0.09-0.11, cycle to cycle 0.035-0.13)
+PRIOR_YAW = 0.25  # rad/s at steer ±1: the nominal yaw rate (measured 0.23-0.27)
+PRIOR_TAU = 0.4  # s: relaxation of the per-cycle velocity (measured v' ≈ 0.6-0.7 v per 0.16 s cycle at drive 0)
 
 #: per resolution: particle spacing h [m], grid cell dx [m], grid window (Gx, Gy, Gz), substep [s]
 RESOLUTIONS = {
@@ -243,6 +259,27 @@ def simulate(scene: "WormScene", pos, vel, C, F, acts: torch.Tensor, params: dic
     return pos, vel, C, F
 
 
+class GaitPrior(torch.nn.Module):
+    """Nominal crawl model on ``z = [p, ψ, v, ψ̇]`` (fixed constants of the nominal body, no
+    per-world knowledge), the learned model's prior: the velocity relaxes with time constant
+    ``τ`` (0.4 s, ~2.5 cycles) toward the commanded crawl, ``v̇ = (k_v·drive·(cos ψ, sin ψ) − v) / τ``,
+    ``ψ̈ = (k_ω·steer − ψ̇) / τ``, ``ṗ = v``, ``ψ̇ = ψ̇``. Affine in ``u`` and SE(2)-equivariant;
+    the network learns the rest (gait dead zone below drive ~0.4, crabbing, drive-dependent yaw).
+    ``z [N, 6], u [N, 2] -> ż [N, 6]``."""
+
+    def __init__(self, tau: float = PRIOR_TAU, speed: float = PRIOR_SPEED, yaw: float = PRIOR_YAW):
+        super().__init__()
+        if not (tau > 0 and speed >= 0 and yaw >= 0):
+            raise ValueError(f"tau, speed, yaw: got {tau}, {speed}, {yaw}; accepted: tau > 0, speed >= 0, yaw >= 0")
+        self.tau, self.speed, self.yaw = float(tau), float(speed), float(yaw)
+
+    def forward(self, z: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        e = torch.stack([torch.cos(z[:, 2]), torch.sin(z[:, 2])], 1)
+        vdot = (self.speed * u[:, 0:1] * e - z[:, 3:5]) / self.tau
+        wdot = (self.yaw * u[:, 1:2] - z[:, 5:6]) / self.tau
+        return torch.cat([z[:, 3:6], vdot, wdot], 1)
+
+
 class WormSensors(SensorArray):
     """The worm's sensors, ``y [N, 30]`` in block order:
 
@@ -302,7 +339,7 @@ class WormScene(Scene):
             integer and the substep must satisfy ``dt ≤ 0.2 dx / c`` with the fastest elastic wave
             speed ``c`` (incl. the muscle stress): else ``ValueError``.
         control_dt: control period [s] (default one gait cycle, 0.16 s), a multiple of 5e-4 s.
-        horizon: steps per protocol episode (default 50 = 8 s).
+        horizon: steps per protocol episode (default 80 = 12.8 s).
         youngs [Pa], poisson, muscle_factor (muscle stress = factor · E): nominal material.
         material_spread (μ, λ, default 0.1), muscle_spread (default 0.05): relative half-widths.
         friction: ground Coulomb coefficient (default 5). fibre_tilt [rad] (default 0: axial).
@@ -313,15 +350,25 @@ class WormScene(Scene):
             ``failed``) when a world goes unstable.
     """
 
+    # data: the nominal controller at half weight plus wide, fast OU noise (σ = the half range,
+    # 0.5 s), so the drive covers its dead zone (< ~0.4) and the steer both signs; horizon 80 steps
+    # (12.8 s) = time to crawl the 0.6-0.8 m path and a detour at ~0.1 m/s
     RUN_SCALES = {
-        "quick": {"data_worlds": 8, "data_steps": 40, "max_epochs": 40, "patience": 20, "window": 2,
-                  "horizon": 45, "scene_params": {"resolution": "quick", "muscle_layout": "lateral8"}},
+        "quick": {"data_worlds": 16, "data_steps": 40, "max_epochs": 40, "patience": 20, "window": 2,
+                  "data_feedback": 0.5, "data_excitation": 1.0, "correlation_time": 0.5,
+                  "horizon": 80, "scene_params": {"resolution": "quick", "muscle_layout": "lateral8"}},
         "paper": {"data_worlds": 64, "data_steps": 200, "max_epochs": 60, "patience": 20, "window": 2,
-                  "horizon": 50, "scene_params": {"resolution": "paper", "muscle_layout": "lateral8"}},
+                  "data_feedback": 0.5, "data_excitation": 1.0, "correlation_time": 0.5,
+                  "horizon": 80, "scene_params": {"resolution": "paper", "muscle_layout": "lateral8"}},
     }
+    # HOCBF gains [1/s] on the worm's time scale: α2 = 1/τ of the velocity response (PRIOR_TAU
+    # 0.4 s), α1 = 1/s: approach at ≤ b per second (≤ 0.1 m/s, the full crawl, at 10 cm). Measured
+    # (quick, 20 trials): (4, 4) without the prior 84 % of steps on slack; (1, 5) 67 %; (1, 2.5) 42 %;
+    # (2, 2.5) 69 % and two violations (a larger α1 raises the velocity terms' margins)
+    CBF_GAINS = {"alpha1": 1.0, "alpha2": 2.5}
 
     def __init__(self, num_worlds: int, device="cpu", seed: int = 0, resolution: str = "quick",
-                 substep_dt: float | None = None, control_dt: float = 1.0 / GAIT_FREQ, horizon: int = 50,
+                 substep_dt: float | None = None, control_dt: float = 1.0 / GAIT_FREQ, horizon: int = 80,
                  youngs: float = YOUNG, poisson: float = POISSON, muscle_factor: float = 1.0,
                  material_spread: float = 0.1, muscle_spread: float = 0.05, friction: float = 5.0,
                  fibre_tilt: float = 0.0, muscle_layout: str = "lateral8", grid_frame: str = "body",
@@ -387,11 +434,12 @@ class WormScene(Scene):
         self.tail_mask = torch.tensor(body["tail"], device=self.device)
         self.mounts = torch.tensor(body["mounts"], device=self.device, dtype=torch.long)
         com = self.rest.mean(0)
-        self.rest_height = float(com[2])
         r = (self.rest - com)[:, :2]
         t = r[:, 0].clamp(-AXIS_HALF, AXIS_HALF)
         self.capsule_radius = float(torch.sqrt((r[:, 0] - t) ** 2 + r[:, 1] ** 2).max()) + BODY_SLACK
         self.mount_offsets = (self.rest[self.mounts] - com)  # [6, 3] body frame at rest
+        self.mount_planar = self.mount_offsets[:, :2] + torch.tensor(MOUNT_SHIFT, device=self.device)  # [6, 2] calibrated
+        self.mount_slack = torch.tensor(MOUNT_SLACK, device=self.device)
         self.muscle_layout, self.grid_frame = muscle_layout, grid_frame
         solver_group, mix = muscle_groups(body, muscle_layout)
         self.num_groups = mix.shape[0]
@@ -608,6 +656,10 @@ class WormScene(Scene):
         pose = torch.stack([com[:, 0], com[:, 1], self._heading(x, x[:, 1])], 1)
         return torch.cat([pose, (pose - x[:, 2:5]) / self.spec.dt], 1)
 
+    def dynamics_prior(self) -> GaitPrior:
+        """:class:`GaitPrior` with the nominal body's constants."""
+        return GaitPrior()
+
     def symmetry(self) -> PlanarSE2:
         """Crawling on a flat floor does not depend on where the worm is or which way it faces."""
         return PlanarSE2(position_index=(0, 1), heading_index=2, vector_index=((3, 4),))
@@ -626,15 +678,15 @@ class WormScene(Scene):
         return episode.obstacles[:, :3], episode.obstacles[:, 3]
 
     def nominal_controller(self, z_hat: torch.Tensor, episode: Episode) -> torch.Tensor:
-        """Crawl at the target with heading feedback: ``drive = clip((d − 0.02 m) / 0.08 m, 0, 1)``,
+        """Crawl at the target with heading feedback: ``drive = clip((d − 0.01 m) / 0.03 m, 0, 1)``
+        (full drive until 4 cm: the gait stalls below drive ~0.4, so a longer ramp stops short),
         ``steer = clip(k_ψ e_ψ − k_ω ψ̇, −1, 1)`` (k_ψ = 3, k_ω = 0.5 s) with ``e_ψ`` the wrapped
         bearing error of the target from the heading; steer > 0 turns left (the body also crabs
-        toward the turn). Steer is 0 for a body
-        that cannot turn (``paper4`` with axial fibres)."""
+        toward the turn). Steer is 0 for a body that cannot turn (``paper4`` with axial fibres)."""
         e = episode.goal[:, :2] - z_hat[:, :2]
         dist = _norm(e)
         err = _wrap(torch.atan2(e[:, 1], e[:, 0]) - z_hat[:, 2])
-        drive = ((dist - STOP_RADIUS) / 0.08).clamp(0.0, 1.0)
+        drive = ((dist - STOP_RADIUS) / SLOW_RADIUS).clamp(0.0, 1.0)
         steer = (self.k_heading * err - self.k_rate * z_hat[:, 5]).clamp(-1.0, 1.0)
         if not self.can_steer:  # paper4 with axial fibres: steer cannot turn, keep the gait even
             steer = torch.zeros_like(steer)
@@ -654,30 +706,29 @@ class WormScene(Scene):
         return y[:, 0:6], radius[:, 0:6]
 
     def environment_estimate(self, y, radius, z_meas):
-        """Obstacle centre ``[N, 3]`` from the visual sensor with the smallest bound:
-        ``ô = ŝ_i − y_i[:3]``, ``ŝ_i = p̂ + R(ψ̂) r_i`` (rest mount offset, height from rest), and
-        ``env_radius = δ̂_i + δ_pose (1 + ‖r_i‖) + SENSOR_SLACK`` (deformation of the body)."""
+        """Planar obstacle centre ``[N, 2]`` (the barrier is planar; the height is not needed) from
+        the visual sensor with the smallest bound: ``ô = ŝ_i − y_i[:2]`` with the mount's calibrated
+        planar position ``ŝ_i = p̂ + R(ψ̂) c_i`` (``c_i`` = rest offset + :data:`MOUNT_SHIFT`) and
+        ``env_radius = δ̂_i + δ_pose (1 + ‖c_i‖) + MOUNT_SLACK_i`` (sensor noise, pose error with
+        its lever, deformation of the body), per sensor; the smallest is taken."""
         s = self.sensors
         starts = [s.block_slice(nm).start for nm in s.VISUAL]
-        rd = radius[:, starts]  # [N, 6]
-        best = rd.argmin(1)
-        vec = torch.stack([y[:, k:k + 3] for k in starts], 1)  # [N, 6, 3]
-        off = self.mount_offsets  # [6, 3]
+        vec = torch.stack([y[:, k:k + 2] for k in starts], 1)  # [N, 6, 2]
+        off = self.mount_planar  # [6, 2]
         c, sn = torch.cos(z_meas[:, 2])[:, None], torch.sin(z_meas[:, 2])[:, None]
         mx = z_meas[:, 0:1] + c * off[:, 0] - sn * off[:, 1]
         my = z_meas[:, 1:2] + sn * off[:, 0] + c * off[:, 1]
-        mz = (off[:, 2] + self.rest_height).expand_as(mx)
-        est = torch.stack([mx, my, mz], -1) - vec
-        idx = best[:, None, None].expand(-1, 1, 3)
-        env = est.gather(1, idx)[:, 0]
+        est = torch.stack([mx, my], -1) - vec
         pose_r = radius[:, s.block_slice("pose").start]
-        env_radius = rd.gather(1, best[:, None])[:, 0] + pose_r * (1.0 + off.norm(dim=1)[best]) + SENSOR_SLACK
+        total = radius[:, starts] + pose_r[:, None] * (1.0 + off.norm(dim=1)) + self.mount_slack  # [N, 6]
+        env_radius, best = total.min(1)
+        env = est.gather(1, best[:, None, None].expand(-1, 1, 2))[:, 0]
         return env, env_radius
 
     def barrier(self, z, env):
         """Capsule clearance ``[N, 1]`` m: planar distance from the obstacle centre to the body
         axis segment ``p ± a (cos ψ, sin ψ)`` (a = 0.19 m) minus the capsule radius (rest body
-        plus 4.5 cm deformation allowance), r_obs and 3 cm. The planar distance bounds the 3-D one
+        plus 3 cm deformation allowance), r_obs and 3 cm; ``env [N, ≥2]`` (the planar centre). The planar distance bounds the 3-D one
         from below, so it is conservative while the body stays in the capsule."""
         e = torch.stack([torch.cos(z[:, 2]), torch.sin(z[:, 2])], 1)
         r = env[:, :2] - z[:, :2]
