@@ -187,14 +187,6 @@ class BuildingScene(ProcessScene):
         self.sensors.set_drift(p["drift"].to(self.device))
         self.episode = episode
 
-    # -- dynamics -----------------------------------------------------------------------------
-    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """One minute: ``x [N, 7]``, ``u [N, 6]`` (clamped to the bounds) -> ``x [N, 7]``.
-        Differentiable in x and u."""
-        self.check("x", x, 7)
-        self.check("u", u, 6)
-        return self.integrate(x, self.clamp_control(u))
-
     # -- protocol -----------------------------------------------------------------------------
     def _schedule(self):
         return self.params_matrix[:, 22], self.params_matrix[:, 23]

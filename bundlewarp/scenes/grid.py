@@ -225,8 +225,8 @@ class GridScene(ProcessScene):
         with ``u`` (kW/s, clamped) held, the delay line shifted by the frame at the period's
         start and the command history by the applied (clamped) ``u``. ``x [N, 77]``,
         ``u [N, 4]`` -> ``x [N, 77]``; differentiable in x and u."""
-        self.check("x", x, self.spec.state_dim)
-        self.check("u", u, 4)
+        self.check_tensor("x", x, self.spec.state_dim)
+        self.check_tensor("u", u, 4)
         x = self._with_load(x)
         u = self.clamp_control(u)
         frame = torch.cat([x[:, 4:8], self.rocof(x)], dim=1)
@@ -297,8 +297,8 @@ class GridScene(ProcessScene):
         1e-2 Hz/s); the tests check coverage at every step, also at the ranges' corners. Not covered: the 100 ms after the load step (the reading
         predates the step: a process disturbance of up to f0 ΔP/(2 H S) = 2.9 Hz/s, not sensing).
         """
-        self.check("y", y, self.spec.measurement_dim)
-        self.check("radius", radius, self.spec.measurement_dim)
+        self.check_tensor("y", y, self.spec.measurement_dim)
+        self.check_tensor("radius", radius, self.spec.measurement_dim)
         n, d = y.shape[0], DELAY_STEPS
         commands = y[:, FRAME:].reshape(n, d, 4)  # [:, k] applied (k+1)·20 ms ago
         noise = torch.einsum("kij,nj->kni", self._phi_abs_pow, radius[:, :FRAME])  # [d+1, N, 8]

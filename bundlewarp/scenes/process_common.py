@@ -24,7 +24,7 @@ import warp as wp
 
 from ..sensors import SensorArray, SensorBlock
 from ..sim import WarpOp, warp_call
-from .base import Episode, Scene
+from .base import Episode, Scene, parse_device
 
 __all__ = ["CLIP_SIGMA", "ClippedGaussianSensors", "ProcessScene", "band_margins", "smoothstep"]
 
@@ -129,12 +129,7 @@ class ProcessScene(Scene):
     def __init__(self, num_worlds: int, device, substeps: int, launches: int, h: float):
         if not isinstance(num_worlds, int) or num_worlds < 1:
             raise ValueError(f"num_worlds: got {num_worlds!r}; accepted: an int >= 1")
-        try:
-            self.device = torch.device(device)
-        except (RuntimeError, TypeError):
-            self.device = None
-        if self.device is None or self.device.type not in ("cpu", "cuda"):
-            raise ValueError(f"device: got {device!r}; accepted: 'cpu' or 'cuda[:k]'")
+        self.device = parse_device(device)
         if not (isinstance(launches, int) and launches >= 1):
             raise ValueError(f"launches: got {launches!r}; accepted: an int >= 1")
         self.num_worlds = num_worlds
@@ -167,14 +162,12 @@ class ProcessScene(Scene):
         (differentiable through the Warp tape)."""
         return warp_call(self._op, x_ode.contiguous(), u.contiguous())[0]
 
-    def check(self, name: str, t, width: int) -> None:
-        n = self.num_worlds
-        if not isinstance(t, torch.Tensor) or t.shape != (n, width):
-            raise ValueError(f"{name}: got shape {tuple(getattr(t, 'shape', ()))}; accepted: ({n}, {width})")
-        if t.dtype != torch.float32 or t.device != self.device:
-            raise ValueError(f"{name}: got {t.dtype} on {t.device}; accepted: torch.float32 on {self.device}")
-        if not torch.isfinite(t).all():
-            raise ValueError(f"{name}: contains NaN or inf")
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """One control period: ``x [N, state_dim]``, ``u [N, control_dim]`` (clamped to the
+        bounds) -> ``x [N, state_dim]``. Differentiable in x and u."""
+        self.check_tensor("x", x, self.spec.state_dim)
+        self.check_tensor("u", u, self.spec.control_dim)
+        return self.integrate(x, self.clamp_control(u))
 
     def clamp_control(self, u: torch.Tensor) -> torch.Tensor:
         lo = torch.tensor(self.spec.control_min, device=u.device)

@@ -144,13 +144,6 @@ class ReactorScene(ProcessScene):
         self.episode = episode
 
     # -- dynamics -----------------------------------------------------------------------------
-    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """30 s: ``x [N, 6]``, ``u [N, 2]`` (clamped to the bounds) -> ``x [N, 6]``.
-        Differentiable in x and u."""
-        self.check("x", x, 6)
-        self.check("u", u, 2)
-        return self.integrate(x, self.clamp_control(u))
-
     def rate(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """``ẋ [N, 6]`` at ``x`` under ``u`` (torch, the kernel's right-hand side)."""
         p = self.episode.params
