@@ -11,7 +11,9 @@ prior with learnable parameters (the MLP then learns the residual):
 With ``control_affine=True`` the MLP sees only the state features and outputs a drift and an input
 matrix, ``MLP(s) = [a(s), B(s)]`` with ``f̂ = to_world(x, μ_out + σ_out ⊙ (a + B ũ))``, ``ũ`` the
 normalised control: exactly affine in ``u``, the structure a CBF quadratic program assumes (its
-affine rows are then exact for the model, not a linearisation at the nominal control).
+affine rows are then exact for the model, not a linearisation at the nominal control). An
+``input_mask`` (known actuator wiring: which state derivatives each input can move) zeroes the
+network's ``B`` elsewhere, so the learner cannot invent couplings the plant does not have.
 
 Integrators hold ``u`` constant over a step (zero-order hold) and are chosen by name from
 :data:`INTEGRATORS`. Everything is differentiable with ``torch.autograd``.
@@ -105,6 +107,8 @@ class NeuralODE(nn.Module):
     prior: an ``nn.Module`` with ``forward(x, u) -> [N, n]`` whose output is added to the
         neural residual; its parameters are trained with the MLP.
     control_affine: the affine-in-u form ``a(x) + B(x) u`` (see the module docstring).
+    input_mask: ``[n, m]`` bool (control-affine only): where the network's ``B`` may be nonzero,
+        in its output coordinates (the world's when there is no invariance); the prior keeps its own.
 
     The normalisation buffers ``in_mean, in_std [k + m]`` and ``out_mean, out_std [n]`` start at
     0 and 1; :meth:`fit_normalisation` sets them from data. They live in the ``state_dict``.
@@ -112,7 +116,7 @@ class NeuralODE(nn.Module):
 
     def __init__(self, state_dim: int, control_dim: int, hidden: Sequence[int] = (128, 64, 32),
                  invariance: GroupAction | None = None, prior: nn.Module | None = None,
-                 control_affine: bool = False):
+                 control_affine: bool = False, input_mask: torch.Tensor | None = None):
         super().__init__()
         if int(state_dim) < 1:
             raise ValueError(f"state_dim: expected >= 1, got {state_dim}")
@@ -133,6 +137,16 @@ class NeuralODE(nn.Module):
         layers.append(nn.Linear(width, self.state_dim * (1 + self.control_dim) if self.control_affine else self.state_dim))
         self.net = nn.Sequential(*layers)
         self.prior = prior
+        if input_mask is not None:
+            input_mask = torch.as_tensor(input_mask)
+            if not self.control_affine:
+                raise ValueError("input_mask: accepted only with control_affine=True (the general form has no input matrix)")
+            if input_mask.dtype != torch.bool or input_mask.shape != (self.state_dim, self.control_dim):
+                raise ValueError(f"input_mask: got {input_mask.dtype} {tuple(input_mask.shape)}; "
+                                 f"accepted: bool [{self.state_dim}, {self.control_dim}]")
+            self.register_buffer("input_mask", input_mask.clone())
+        else:
+            self.input_mask = None
         self.register_buffer("in_mean", torch.zeros(feat + self.control_dim))
         self.register_buffer("in_std", torch.ones(feat + self.control_dim))
         self.register_buffer("out_mean", torch.zeros(self.state_dim))
@@ -175,6 +189,8 @@ class NeuralODE(nn.Module):
             out = self.net(z[..., :k])
             drift, gain = out[..., :self.state_dim], out[..., self.state_dim:]
             gain = gain.reshape(*gain.shape[:-1], self.state_dim, self.control_dim)
+            if self.input_mask is not None:
+                gain = gain * self.input_mask
             w = drift + (gain @ z[..., k:, None])[..., 0]
         else:
             w = self.net(z)

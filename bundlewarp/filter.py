@@ -301,7 +301,10 @@ def _solve_proxsuite(filt: "SafetyFilter", p: _Scaled):
     else:
         for i in range(N):
             filt._batch.get(i).update(g=-vn[i], C=C[i], l=lower[i], u=upper[i])
-    threads = filt.num_threads or (1 if N < _PARALLEL_MIN_WORLDS else len(os.sched_getaffinity(0)))
+    # the process's thread budget (torch follows OMP_NUM_THREADS): OpenMP threads spinning on a
+    # core another process needs stalled a contended run 10-20x
+    cores = min(len(os.sched_getaffinity(0)), torch.get_num_threads())
+    threads = filt.num_threads or (1 if N < _PARALLEL_MIN_WORLDS else cores)
     proxsuite.proxqp.dense.solve_in_parallel(filt._batch, threads)
     x = np.empty((N, n))
     z = np.empty((N, c + n))
@@ -396,7 +399,8 @@ class SafetyFilter:
 
     backend: a key of :data:`BACKENDS` ("auto", "proxsuite", "closed_form", "daqp").
     slack_penalty: ρ > 0 of the slack-relaxed problem used for infeasible worlds.
-    num_threads: ProxSuite threads; None: 1 below 64 worlds, else every available core.
+    num_threads: ProxSuite threads; None: 1 below 64 worlds, else the process's thread budget
+        (the available cores, capped by ``torch.get_num_threads()``, which follows OMP_NUM_THREADS).
     max_iter: ProxSuite iteration cap per QP (a world that hits it is re-solved exactly by DAQP).
     """
 

@@ -227,3 +227,26 @@ def test_control_affine_model_is_exactly_affine_in_u_and_equivariant(invariance)
         g = inv.sample(64, _gen(5))
         torch.testing.assert_close(model(inv.act(g, x), u), inv.act_tangent(g, x, model(x, u)),
                                    rtol=1e-9, atol=1e-9)
+
+
+def test_input_mask_zeroes_the_learned_input_matrix_outside_the_wiring_and_keeps_the_prior():
+    mask = torch.zeros(4, 2, dtype=torch.bool)
+    mask[2, 0] = mask[3, 1] = True
+    prior = LinearPrior(4, 2, B=torch.tensor([[0.0, 0.0], [0.0, 0.0], [1.0, 0.5], [0.0, 2.0]]), learnable=False)
+    model = NeuralODE(4, 2, hidden=(16, 8), control_affine=True, input_mask=mask, prior=prior).double()
+    x = torch.randn(32, 4, generator=_gen(1), dtype=torch.float64)
+    u = torch.randn(32, 2, generator=_gen(2), dtype=torch.float64)
+    model.fit_normalisation(x, u, torch.randn(32, 4, generator=_gen(3), dtype=torch.float64))
+    J = model.control_jacobian(x, u)
+    # the network's part is zero off the wiring; the prior's (1, 0.5 | 0, 2) stays where it is
+    net = J - prior.B.double()
+    assert net[:, ~mask].abs().max() == 0.0
+    assert net[:, mask].abs().min() > 0.0
+    torch.testing.assert_close(J[:, 2, 1], torch.full((32,), 0.5, dtype=torch.float64), rtol=0, atol=0)
+    assert "input_mask" in model.state_dict()
+    with pytest.raises(ValueError, match="input_mask: accepted only with control_affine"):
+        NeuralODE(4, 2, input_mask=mask)
+    with pytest.raises(ValueError, match=r"input_mask: got .*accepted: bool \[4, 2\]"):
+        NeuralODE(4, 2, control_affine=True, input_mask=mask.float())
+    with pytest.raises(ValueError, match=r"accepted: bool \[4, 2\]"):
+        NeuralODE(4, 2, control_affine=True, input_mask=mask[:3])

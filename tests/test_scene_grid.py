@@ -5,7 +5,7 @@ Smith predictor (exact with the nominal constants, its bound covering the error)
 import pytest
 import torch
 
-from bundlewarp.scenes.grid import DELAY_STEPS, DT, F_LIMIT, GridScene
+from bundlewarp.scenes.grid import DELAY_STEPS, DT, ECONOMIC_RAMP, F_LIMIT, GridScene
 from bundlewarp.sensors import MeasurementProcess
 
 N = 4
@@ -177,7 +177,7 @@ def test_protocol_and_bad_inputs(scene):
     rec["x"][-1, :, 5] = 0.1  # not restored at the end
     assert not scene.success(rec).any()
     u = scene.nominal_controller(torch.cat([torch.full((N, 4), -0.3), torch.zeros(N, 4)], 1), ep)
-    assert (u > 0).all() and (u <= 50.0).all()
+    assert torch.equal(u, torch.full((N, 4), ECONOMIC_RAMP))  # the dispatch's rate, not the emergency one
     with pytest.raises(ValueError, match="x"):
         scene.step(ep.x0[:, :17], torch.zeros(N, 4))
     with pytest.raises(ValueError, match="params"):
@@ -200,3 +200,56 @@ def test_dynamics_prior_is_the_swing_equation_at_the_mid_constants(scene):
     # the prior is linear, so its mean over the step is its value at the mean state (trapezoid)
     torch.testing.assert_close(prior(0.5 * (z0 + z1), u), (z1 - z0) / DT, rtol=2e-2, atol=2e-2)
     assert not any(t.requires_grad for t in prior.parameters())
+
+
+def _nadir(sizes, corner, control):
+    """Lowest node frequency (Hz) over 5 s after load steps of ``sizes`` (kW) at node 0 at 1 s,
+    with the constants ``corner = (H, D, B)`` at every node and ``control(scene, k, x) -> u``."""
+    n = len(sizes)
+    scene = GridScene(n, seed=0)
+    ep = scene.reset(0)
+    H, D, B = corner
+    size = torch.tensor(sizes)
+    ep.params.update(H=torch.full((n, 4), H), D=torch.full((n, 4), D), B=torch.full((n, 4), B),
+                     step=torch.nn.functional.one_hot(torch.zeros(n, dtype=torch.long), 4).float() * size[:, None],
+                     t_step=torch.full((n,), 1.0))
+    x = ep.x0.clone()
+    x[:, 0:4] = 0.0
+    x[:, 8:12] = 0.0
+    scene.set_episode(ep)
+    nadir = torch.zeros(n)
+    for k in range(int(round(6.0 / DT))):
+        x = scene.step(x, control(scene, k, x))
+        nadir = torch.minimum(nadir, x[:, 4:8].min(1).values)
+    return nadir
+
+
+def _emergency_ramp_once_seen(scene, k, x):
+    """+50 kW/s at every generator from the moment the step is seen (100 ms + one period)."""
+    seen = k * DT >= 1.0 + (DELAY_STEPS + 1) * DT - 1e-9
+    return torch.full((x.shape[0], 4), 50.0 if seen else 0.0)
+
+
+def test_the_largest_load_step_is_recoverable_within_the_band_and_only_just():
+    from bundlewarp.scenes.grid import B_RANGE, D_RANGE, H_RANGE, STEP_RANGE
+    # the ranges' worst corner (least inertia, damping and coupling): the largest step is held,
+    # a step 40 % larger is not, whatever the control (+50 kW/s everywhere is the most it can do)
+    nadir = _nadir([STEP_RANGE[1], 1.4 * STEP_RANGE[1]], (H_RANGE[0], D_RANGE[0], B_RANGE[0]), _emergency_ramp_once_seen)
+    assert -F_LIMIT < nadir[0] < -0.9 * F_LIMIT
+    assert nadir[1] < -F_LIMIT
+    # the nominal dispatch (economic ramp), even on the true, undelayed state, does not hold it
+    nominal = _nadir([STEP_RANGE[1]], (H_RANGE[0], D_RANGE[0], B_RANGE[0]),
+                     lambda scene, k, x: scene.nominal_controller(scene.learn_state(x), scene.episode))
+    assert nominal[0] < -F_LIMIT
+
+
+def test_learned_model_follows_the_generator_wiring(scene):
+    from bundlewarp.dynamics import NeuralODE
+    mask = scene.input_structure()
+    model = NeuralODE(8, 4, hidden=(8,), prior=scene.dynamics_prior(), control_affine=True, input_mask=mask)
+    z = torch.randn(3, 8, generator=torch.Generator().manual_seed(0))
+    J = model.control_jacobian(z, torch.zeros(3, 4))
+    assert J[:, :4].abs().max() == 0.0  # Δḟ = RoCoF: no input enters
+    off = ~torch.eye(4, dtype=torch.bool)
+    assert J[:, 4:][:, off].abs().max() == 0.0  # generator i's ramp moves only node i
+    assert (J[:, 4:].diagonal(dim1=1, dim2=2) != 0).all()

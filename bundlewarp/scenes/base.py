@@ -129,6 +129,12 @@ class Scene:
         filter's rows to stay exact."""
         return None
 
+    def input_structure(self) -> torch.Tensor | None:
+        """``[learn_dim, control_dim]`` bool: which learned-state derivatives each input can move
+        (known actuator wiring, e.g. a generator's ramp acts on its own node only), or ``None``
+        (unknown: the learned input matrix is dense). The control-affine model is zero elsewhere."""
+        return None
+
     def position(self, x: torch.Tensor) -> torch.Tensor:
         """What the protocol's goal and path length refer to, ``[N, p]`` (a position in metres for
         the robots); ``Episode.goal[:, :p]`` is its goal."""

@@ -18,8 +18,11 @@ D ∈ [15, 30] kW/Hz (1-2 % load damping per % frequency on a 1000-kVA, 50-Hz ba
 ranges, Kundur, *Power System Stability and Control*, 1994, ch. 3 and 11), ring lines
 B ∈ [800, 1500] kW/rad, S = 1000 kVA, f0 = 50 Hz. Start at a synchronous equilibrium
 (Δf = 0) with random generation P_m ∈ ±50 kW (zero sum) and the line angles that carry it; a
-load step of 100-350 kW at one random node at t_s ∈ [1, 3] s (on the 20-ms grid, applied at the
-start of that period).
+load step of 100-250 kW at one random node at t_s ∈ [1, 3] s (on the 20-ms grid, applied at the
+start of that period). 250 kW is the largest step the ramp limit can hold: with every generator
+ramping at +50 kW/s from the moment the step is seen, the nadir at the ranges' worst corner is
+0.47 Hz (a larger step could not be recovered safely by any controller, so it would test the
+disturbance, not the filter).
 
 Sensors (PMUs at each node): frequency with σ = 0.01 Hz and RoCoF with σ = 0.05 Hz/s (Gaussian,
 clipped at 3σ), both 100 ms old, plus the controller's own last five commands as exact channels
@@ -37,9 +40,11 @@ Constraint ``[N, 8] = [Δf + 0.5, 0.5 − Δf]`` (Hz); the barrier is the same t
 node (a single quadratic row ``0.25 − Δf²`` has zero gradient at Δf = 0, so at rest its HOCBF row
 would not contain u at all and the robust margin could never be met). Nominal controller:
 secondary control ``u = −K_f Δf̂ − K_R RoCoF̂`` (integral action on frequency through the ramp),
-600 kW/s per Hz and 250 kW/s per Hz/s: on the centre of inertia (Σ 2H S/f0 ≈ 720 kW s/Hz) that is
-ω_n ≈ 1.8 rad/s, ζ ≈ 0.7, so it settles within the horizon (with the true state: 94 % of 64 trials
-restored), but it lets the larger steps dip past 0.5 Hz. Success
+600 kW/s per Hz and 250 kW/s per Hz/s, dispatched within the units' economic ramp rate of
+±20 kW/s; ±50 kW/s is their emergency rate, which only the safety filter calls on. On the centre
+of inertia (Σ 2H S/f0 ≈ 720 kW s/Hz) the gains give ω_n ≈ 1.8 rad/s, ζ ≈ 0.7. With the true state
+and 256 trials the nominal holds the band in 89 % of them (the larger steps dip to 0.62 Hz); the
+emergency rate is what holds the largest step (tests). Success
 ("frequency restored after the step"): |Δf| ≤ 0.05 Hz at every node over the last 2 s and no
 violation. Horizon 12 s (600 steps).
 
@@ -63,13 +68,17 @@ __all__ = ["GridScene", "DELAY_STEPS", "F_LIMIT", "RAMP_MAX"]
 
 F0, S = 50.0, 1000.0  # Hz, kVA
 H_RANGE, D_RANGE, B_RANGE = (3.0, 6.0), (15.0, 30.0), (800.0, 1500.0)
-STEP_RANGE, STEP_TIME = (100.0, 350.0), (1.0, 3.0)  # kW, s
+#: load steps up to 250 kW: ramping every generator at the limit from the moment the step is
+#: seen (100 ms + one period) holds the nadir at 0.47 Hz at the ranges' worst corner (H 3 s,
+#: D 15 kW/Hz, B 800 kW/rad; tested); a 350-kW step there dips to 0.82 Hz whatever the control.
+STEP_RANGE, STEP_TIME = (100.0, 250.0), (1.0, 3.0)  # kW, s
 RAMP_MAX = 50.0  # kW/s
 F_LIMIT = 0.5  # Hz
 DT = 0.02  # s
 DELAY_STEPS = 5  # 100 ms
 SIGMA_F, SIGMA_R = 0.01, 0.05  # Hz, Hz/s
 K_F, K_R = 600.0, 250.0  # nominal gains: kW/s per Hz, kW/s per Hz/s
+ECONOMIC_RAMP = 20.0  # kW/s: the nominal dispatch's ramp limit (the units' normal rate; ±50 is the emergency rate)
 RESTORED, SETTLE = 0.05, 2.0  # Hz, s
 LINES = ((0, 1), (1, 2), (2, 3), (3, 0))
 ODE_DIM, FRAME = 17, 8
@@ -251,6 +260,12 @@ class GridScene(ProcessScene):
         B = torch.cat([torch.zeros(4, 4), k * eye])
         return LinearPrior(8, 4, A=A, B=B, learnable=False)
 
+    def input_structure(self) -> torch.Tensor:
+        """``[8, 4]``: generator i's ramp moves only its own node's RoCoF derivative (``Δf̈_i``)."""
+        mask = torch.zeros(8, 4, dtype=torch.bool)
+        mask[4:] = torch.eye(4, dtype=torch.bool)
+        return mask
+
     # -- protocol -----------------------------------------------------------------------------
     def constraints(self, x: torch.Tensor) -> torch.Tensor:
         """``[N, 8] = [Δf + 0.5, 0.5 − Δf]`` Hz."""
@@ -266,8 +281,8 @@ class GridScene(ProcessScene):
         return x[:, 4:8]
 
     def nominal_controller(self, z_hat: torch.Tensor, episode: Episode) -> torch.Tensor:
-        """``u = −K_f Δf̂ − K_R RoCoF̂`` kW/s, clamped ``[N, 4]``."""
-        return self.clamp_control(-K_F * z_hat[:, 0:4] - K_R * z_hat[:, 4:8])
+        """``u = −K_f Δf̂ − K_R RoCoF̂`` kW/s, within the economic ramp ±20 kW/s ``[N, 4]``."""
+        return (-K_F * z_hat[:, 0:4] - K_R * z_hat[:, 4:8]).clamp(-ECONOMIC_RAMP, ECONOMIC_RAMP)
 
     def success(self, record: dict[str, torch.Tensor]) -> torch.Tensor:
         """``[N]``: no violation at any step ``t ≥ 1`` and |Δf| ≤ 0.05 Hz at every node over the
