@@ -1,6 +1,9 @@
 """Batched safety filter: for every world i, the projection QP
 
-    minimise ‖u − u_nom‖²  subject to  A u ≥ l  (c rows),  u_min ≤ u ≤ u_max.
+    minimise ‖u − u_nom‖²  subject to  A u ≥ l  (c rows),  u_min ≤ u ≤ u_max,
+
+or with a per-input ``scale`` s, ``minimise Σ_j ((u_j − u_nom,j)/s_j)²`` (solved as the first form in
+the variable u/s).
 
 Rows with ``l = -inf`` are inactive. When the rows are infeasible together with the box, the world
 gets the slack-relaxed problem instead,
@@ -394,6 +397,24 @@ def _check(u_nom, A, l, u_min, u_max):
     return bounds
 
 
+def _check_scale(scale, u_nom) -> torch.Tensor:
+    """``scale`` as ``[N, n]`` in u_nom's dtype and device, or a ValueError naming the problem."""
+    N, n = u_nom.shape
+    if not isinstance(scale, torch.Tensor) or scale.dtype != u_nom.dtype or scale.device != u_nom.device:
+        raise ValueError(f"scale: expected a torch.Tensor of u_nom's dtype {u_nom.dtype} on {u_nom.device}")
+    if tuple(scale.shape) not in ((n,), (N, n)):
+        raise ValueError(f"scale: expected shape [n={n}] or [N={N}, n={n}], got {tuple(scale.shape)}")
+    if not (torch.isfinite(scale).all() and (scale > 0).all()):
+        raise ValueError("scale: must be finite and > 0")
+    return scale.expand(N, n)
+
+
+def _row_gap(A, l, u) -> torch.Tensor:
+    """``[N]``: the largest row violation ``max_j (l_j − a_jᵀu)⁺`` (0 without active rows)."""
+    gap = torch.where(torch.isfinite(l), l - torch.einsum("icn,in->ic", A, u), torch.zeros_like(l))
+    return gap.clamp_min(0).amax(1) if gap.shape[1] else torch.zeros(u.shape[0], dtype=u.dtype, device=u.device)
+
+
 class SafetyFilter:
     """Batched projection of nominal controls onto ``{u : A u ≥ l, u_min ≤ u ≤ u_max}``.
 
@@ -421,11 +442,16 @@ class SafetyFilter:
         self._batch = None
         self._batch_key = None
 
-    def solve(self, u_nom, A, l, u_min, u_max) -> tuple[torch.Tensor, FilterInfo]:
+    def solve(self, u_nom, A, l, u_min, u_max, scale=None) -> tuple[torch.Tensor, FilterInfo]:
         """Filter a batch. u_nom [N,n], A [N,c,n], l [N,c] (-inf: inactive row), u_min/u_max [n] or
-        [N,n], all one float dtype and device. Returns u [N,n] (input dtype) and a :class:`FilterInfo`.
+        [N,n], all one float dtype and device; scale [n] or [N,n] > 0 (optional): the unit of each
+        input's change in the objective. Returns u [N,n] (input dtype) and a :class:`FilterInfo`.
         """
         lo, hi = _check(u_nom, A, l, u_min, u_max)
+        if scale is not None:
+            s = _check_scale(scale, u_nom)
+            u, info = self.solve(u_nom / s, A * s[:, None, :], l, lo / s, hi / s)
+            return torch.minimum(torch.maximum(u * s, lo), hi), info  # the box exactly, after rounding u·s
         dtype = u_nom.dtype
         f64 = [t.detach().to(torch.float64) for t in (u_nom, A, l, lo, hi)]
         u_nom64, A64, l64, lo64, hi64 = f64
@@ -445,10 +471,7 @@ class SafetyFilter:
         worst = worst.amax(1) if worst.shape[1] else torch.zeros(N, dtype=torch.float64, device=dev)
         status = torch.where((status == SOLVED) & (worst > _ROW_TOL), FAILED, status).to(torch.int8)
         u = u64.to(dtype)
-        u_back = u.to(torch.float64)
-        active = torch.isfinite(l64)
-        gap = torch.where(active, l64 - torch.einsum("icn,in->ic", A64, u_back), torch.zeros_like(l64))
-        slack = gap.clamp_min(0).amax(1) if gap.shape[1] else torch.zeros(N, dtype=torch.float64, device=dev)
+        slack = _row_gap(A64, l64, u.to(torch.float64))
         info = FilterInfo(
             status=status,
             solved=status == SOLVED,

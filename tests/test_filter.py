@@ -432,3 +432,40 @@ def test_no_rows_gives_clipped_nominal_and_empty_batch_is_fine():
         assert (u - torch.minimum(torch.maximum(u_nom, lo), hi)).abs().max() < 1e-8 and info.solved.all(), backend
     u, info = SafetyFilter().solve(*feasible_batch(0, 4, 2, seed=4))
     assert u.shape == (0, 4) and info.status.shape == (0,)
+
+
+def weighted_by_daqp(u_nom, A, l, lo, hi, s):
+    """DAQP on min Σ ((u − u_nom)/s)² directly (Hessian diag(1/s²)), one world, numpy."""
+    act = np.isfinite(l)
+    H = np.diag(1.0 / s**2)
+    x, _, flag, _ = daqp.solve(H, -H @ u_nom, np.ascontiguousarray(A[act]), np.r_[hi, np.full(int(act.sum()), np.inf)],
+                               np.r_[lo, l[act]], primal_tol=1e-12)
+    assert flag == 1
+    return x
+
+
+@pytest.mark.parametrize("backend,c", [("closed_form", 1), ("proxsuite", 1), ("proxsuite", 4), ("daqp", 4), ("auto", 4)])
+def test_scaled_objective_matches_a_direct_weighted_solve(backend, c):
+    u_nom, A, l, lo, hi = feasible_batch(16, 4, c, seed=31 + c)
+    s = torch.tensor([70.0, 1.0, 5.0, 0.2], dtype=F64)  # inputs in very different units
+    lo, hi, u_nom = lo * s, hi * s, u_nom * s  # a box and nominal on those scales
+    A = A / s  # rows of comparable authority per unit range
+    u, info = SafetyFilter(backend).solve(u_nom, A, l, lo, hi, scale=s)
+    assert info.solved.all()
+    ref = torch.from_numpy(np.stack([weighted_by_daqp(*(t[i].numpy() for t in (u_nom, A, l, lo, hi)), s.numpy())
+                                     for i in range(16)]))
+    assert ((u - ref) / s).abs().max() < 1e-6
+    # the unweighted projection is a different point: the scale matters
+    u_plain, _ = SafetyFilter(backend).solve(u_nom, A, l, lo, hi)
+    assert ((u_plain - ref) / s).abs().max() > 1e-2
+
+
+@pytest.mark.parametrize("scale,match", [
+    (torch.ones(3, dtype=F64), r"scale: expected shape \[n=4\]"),
+    (torch.tensor([1.0, 0.0, 1.0, 1.0], dtype=F64), "scale: must be finite and > 0"),
+    (torch.ones(4), "scale: expected a torch.Tensor of u_nom's dtype"),
+])
+def test_bad_scale_raises_value_error(scale, match):
+    u_nom, A, l, lo, hi = feasible_batch(2, 4, 1, seed=0)
+    with pytest.raises(ValueError, match=match):
+        SafetyFilter().solve(u_nom, A, l, lo, hi, scale=scale)

@@ -142,3 +142,30 @@ def test_protocol_and_bad_inputs(scene):
     with pytest.raises(ValueError, match="params"):
         ep.params["dH"] = -ep.params["dH"]
         scene.set_episode(ep)
+
+
+def test_filter_cools_with_the_jacket_not_by_flooding_the_feed(scene):
+    from bundlewarp.filter import SafetyFilter
+    from bundlewarp.mcbf import barrier_rows
+
+    ep = scene.reset(11)
+    x = ep.x0.clone()
+    x[:, 0] = 84.0  # hot, and the nominal asks for a hot jacket at the campaign's feed
+    u_nom = torch.stack([torch.full((N,), 85.0), ep.params["F_nom"]], dim=1)
+    spec = scene.spec
+
+    def model(z, u):  # the true rate at the sensors' steady state
+        return scene.rate(torch.cat([z, z], 1), u)[:, :3]
+
+    rows = barrier_rows(scene.barrier, model, x[:, :3], torch.zeros(N, 1), u_nom, spec.config_dim, 1,
+                        alpha1=1.0 / 300.0, alpha2=1.0 / 300.0)
+    lo, hi = torch.tensor(spec.control_min), torch.tensor(spec.control_max)
+    ranges = hi - lo
+    assert torch.equal(torch.tensor(spec.control_scale), ranges)
+    for scale, jacket_leads in ((torch.tensor(spec.control_scale), True), (None, False)):
+        u, info = SafetyFilter().solve(u_nom, rows.A, rows.l, lo, hi, scale=scale)
+        assert info.solved.all()
+        change = (u - u_nom).abs() / ranges  # fraction of each input's range
+        # with the ranges as units the jacket does the cooling; in raw units (°C vs L/s) a litre
+        # per second "costs" as much as a degree, so the filter floods the feed instead
+        assert ((change[:, 0] > change[:, 1]) == jacket_leads).all(), change

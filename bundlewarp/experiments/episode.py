@@ -72,6 +72,7 @@ def run_episode(scene: Scene, episode: Episode, method: Method, model, process_v
     n = scene.num_worlds
     u_min = torch.tensor(spec.control_min, device=dev)
     u_max = torch.tensor(spec.control_max, device=dev)
+    scale = None if spec.control_scale is None else torch.tensor(spec.control_scale, device=dev)
     process = MeasurementProcess(scene.sensors, n, spec.dt, seed=seed, device=dev, faults=faults,
                                  duration=steps * spec.dt)
     estimator = ConnectionEstimator(model, spec.dt, process_var=process_var)
@@ -97,7 +98,7 @@ def run_episode(scene: Scene, episode: Episode, method: Method, model, process_v
                                 alpha1=settings.alpha1, alpha2=settings.alpha2,
                                 z_radius=z_radius if aware else None, env_radius=env_radius if aware else None,
                                 model_error=model_error if aware else None)
-            u, info = filt.solve(u_nom, rows.A, rows.l, u_min, u_max)
+            u, info = filt.solve(u_nom, rows.A, rows.l, u_min, u_max, scale=scale)
             statuses.append(info.status.to(torch.int8))
             slacks.append(info.slack.float())
             margins.append(rows.margin)

@@ -172,8 +172,10 @@ def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str, scene) -> tupl
     spec = scene.spec
     # the general form has no input matrix to mask: it runs without the scene's wiring
     mask = scene.input_structure() if cfg.control_affine else None
-    model = NeuralODE(spec.learn_dim, spec.control_dim, invariance=scene.symmetry(), prior=scene.dynamics_prior(),
-                      control_affine=cfg.control_affine, input_mask=mask)
+    with torch.random.fork_rng(devices=[]):  # initial weights from the run's seed, not the global stream
+        torch.manual_seed(cfg.seed)
+        model = NeuralODE(spec.learn_dim, spec.control_dim, invariance=scene.symmetry(), prior=scene.dynamics_prior(),
+                          control_affine=cfg.control_affine, input_mask=mask)
     if os.path.exists(path):
         _log(f"[train:{loss}] reusing {path}")
         saved = torch.load(path)

@@ -20,6 +20,10 @@ class SceneSpec:
     so a learned model's output ``ż`` holds the configuration acceleration in ``[config_dim:]``.
     relative_degree: of the constraints in the control, 1 (the barrier may depend on all of z,
     ``config_dim == learn_dim``) or 2 (``z = [q, q̇]``, the barrier depends on q only).
+    control_scale: per-channel unit of a control change in the safety filter's objective,
+        ``min Σ_j ((u_j − u_nom,j)/s_j)²``, or ``None`` (the controls' own units). Scenes whose
+        inputs have different units set it (e.g. to the input ranges), so that the filter does not
+        pick whichever input is cheapest per unit.
     """
 
     name: str
@@ -35,6 +39,7 @@ class SceneSpec:
     constraint_names: tuple[str, ...]
     goal_tolerance: float  # metres: the goal ball used by success and GRS
     relative_degree: int = 2
+    control_scale: tuple[float, ...] | None = None
 
 
 @dataclass

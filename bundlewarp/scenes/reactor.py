@@ -38,6 +38,11 @@ C_A, see :meth:`ReactorScene.state_measurement`) to the noise bound 3σ.
 Nominal controller: production control that rides the recipe temperature (some recipes sit above
 the 85 °C limit, as when operators push a campaign): model-based P control of T via T_c with the
 nominal constants, feed at the campaign's rate.
+
+The safety filter measures a change of control in fractions of each input's range
+(``SceneSpec.control_scale`` = 70 °C, 1 L/s): in raw units a litre per second would cost what a
+degree costs, and the filter cooled by tripling the feed (the feed is at 50-60 °C), which cut
+the residence time and the conversion (quick run: mcbf SR 12.5 %; with the ranges 87.5 %).
 """
 
 from __future__ import annotations
@@ -102,7 +107,8 @@ class ReactorScene(ProcessScene):
         self.spec = SceneSpec(
             name="reactor", state_dim=6, control_dim=2, measurement_dim=3, learn_dim=3, config_dim=3, dt=30.0,
             horizon=horizon, control_min=(TC_RANGE[0], 0.0), control_max=(TC_RANGE[1], F_MAX),
-            constraint_names=("T_max", "quality"), goal_tolerance=0.05, relative_degree=1)
+            constraint_names=("T_max", "quality"), goal_tolerance=0.05, relative_degree=1,
+            control_scale=(TC_RANGE[1] - TC_RANGE[0], F_MAX))
         self.sensors = ClippedGaussianSensors(["T", "C_A", "C_B"], SIGMA, read=lambda x: x[:, 3:6], device=self.device)
         self.sensors.duration = horizon * self.spec.dt
         self.reset(seed)
