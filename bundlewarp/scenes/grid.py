@@ -64,7 +64,7 @@ from ..kernels import process as kp
 from .base import Episode, SceneSpec
 from .process_common import CLIP_SIGMA, ClippedGaussianSensors, ProcessScene, band_margins, episode_on
 
-__all__ = ["GridScene", "DELAY_STEPS", "F_LIMIT", "RAMP_MAX"]
+__all__ = ["GridScene", "DELAY_STEPS", "ECONOMIC_RAMP", "F_LIMIT", "RAMP_MAX"]
 
 F0, S = 50.0, 1000.0  # Hz, kVA
 H_RANGE, D_RANGE, B_RANGE = (3.0, 6.0), (15.0, 30.0), (800.0, 1500.0)
@@ -119,7 +119,7 @@ class GridScene(ProcessScene):
     #: HOCBF gains [1/s], α·dt = 0.4. At rest the robust row needs α1 α2 (0.5 − δ_f) to exceed
     #: (α1 + α2) δ_R + Σ_j |∂Δf̈/∂Δf_j| δ_f + the model error (Smith bound at rest: δ_f ≈ 0.07 Hz,
     #: δ_R ≈ 1.1 Hz/s): no slack at rest in the quick run; 40/40 measured worse (mcbf CSR 92.7
-    #: vs 97.0, 16 trials).
+    #: vs 97.0, 16 trials, with the earlier 350-kW steps and a dense learned input matrix).
     CBF_GAINS = {"alpha1": 20.0, "alpha2": 20.0}
 
     def __init__(self, num_worlds: int, device="cpu", seed: int = 0, horizon: int = 600):
