@@ -95,21 +95,23 @@ def _worst_case(fn: Callable, z: torch.Tensor, env: torch.Tensor, z_radius: torc
     the measured point and at the worst point it predicts (a guard against curvature).
     """
 
-    def bound_at(zz, ee):
-        """Per row: (value, first-order margin, ∂/∂z, ∂/∂env) at (zz, ee); ``[c, N, ·]`` stacked."""
+    def bound_at(zz, ee, row=None):
+        """(value [N, c], first-order margin, ∂/∂z, ∂/∂env) at (zz, ee), the last three
+        ``[c, N, ·]`` stacked for every row, or ``[1, N, ·]`` for row ``row`` only."""
         with torch.enable_grad():
             zz = zz.detach().requires_grad_(True)
             ee = ee.detach().requires_grad_(True)
             val = fn(zz, ee)
-            gz, ge = _row_grads(val, (zz, ee))
+            gz, ge = _row_grads(val if row is None else val[:, row:row + 1], (zz, ee))
         return val.detach(), ((gz.abs() * z_radius).sum(-1) + ge.norm(dim=-1) * env_radius, gz, ge)
 
     val, (m0, gz, ge) = bound_at(z, env)
     z_worst = z - torch.sign(gz) * z_radius                                     # [c, N, d]
     env_worst = env - ge / ge.norm(dim=-1, keepdim=True).clamp_min(1e-12) * env_radius.unsqueeze(-1)
     # each row's margin again at that row's own worst point (the functions may hold per-world
-    # data, so the worst points are evaluated one row at a time, all worlds together)
-    m1 = torch.stack([bound_at(z_worst[j], env_worst[j])[1][0][j] for j in range(val.shape[1])])
+    # data, so the worst points are evaluated one row at a time, all worlds together; only that
+    # row's gradient is taken there)
+    m1 = torch.stack([bound_at(z_worst[j], env_worst[j], row=j)[1][0][0] for j in range(val.shape[1])])
     return val, torch.maximum(m0, m1).T
 
 
