@@ -79,7 +79,7 @@ def timed(fn, repeats):
     return statistics.median(times), result
 
 
-def bench_case(N, n, c, repeats, sample):
+def bench_case(N, n, c, repeats, sample, proxsuite_threads):
     tensors = problems(N, n, c, seed=1000 * n + 10 * c + N)
     arrays = [t.numpy() for t in tensors]
     u_ref = daqp_loop(*arrays, N)
@@ -99,7 +99,7 @@ def bench_case(N, n, c, repeats, sample):
 
     backends = ["auto", "proxsuite", "daqp"] + (["closed_form"] if c == 1 else [])
     for backend in backends:
-        filt = SafetyFilter(backend)
+        filt = SafetyFilter(backend, num_threads=proxsuite_threads if N >= 64 else 1)
         seconds, (u, info) = timed(lambda: filt.solve(*tensors), repeats)
         record(f"ours:{backend}", seconds, u.numpy(), N, info)
     seconds, u = timed(lambda: daqp_loop(*arrays, N), repeats)
@@ -145,6 +145,9 @@ def main(argv=None):
     ap.add_argument("--torch-threads", type=int, default=1,
                     help="torch intra-op threads (default 1: on a shared 2-core machine 2 threads stalled "
                          "the closed form 10-20x whenever another process held a core)")
+    ap.add_argument("--proxsuite-threads", type=int, default=None,
+                    help="ProxSuite threads at N >= 64 (default: every available core; the filter's own default "
+                         "caps them at torch's thread count, which this benchmark sets to --torch-threads)")
     ap.add_argument("--sample", type=int, default=None, help="qpsolvers loops: problems timed when N is larger (default 256, quick 64)")
     args = ap.parse_args(argv)
     worlds = WORLDS[:3] if args.quick else WORLDS
@@ -153,11 +156,14 @@ def main(argv=None):
     if repeats < 1 or sample < 1 or args.torch_threads < 1:
         raise ValueError("--repeats, --sample and --torch-threads must be >= 1")
     torch.set_num_threads(args.torch_threads)
+    proxsuite_threads = args.proxsuite_threads or len(os.sched_getaffinity(0))
+    if proxsuite_threads < 1:
+        raise ValueError("--proxsuite-threads must be >= 1")
     rows = []
     for N in worlds:
         for n in CONTROLS:
             for c in ROWS:
-                rows += bench_case(N, n, c, repeats, sample)
+                rows += bench_case(N, n, c, repeats, sample, proxsuite_threads)
                 print(f"done N={N} n={n} c={c}", flush=True)
     print(table(rows))
     missing = [s for s in ("piqp",) if s not in qpsolvers.available_solvers]
@@ -165,7 +171,7 @@ def main(argv=None):
         "reference: direct daqp.solve loop on the raw problem (its own error is 0 by definition)",
         f"qpsolvers loops timed on the first {sample} problems when N > {sample}, scaled to N",
         "qpsolvers solvers run with their default settings",
-        "ours:proxsuite threads: 1 below N = 64, else all available cores (machine shared, noisy)",
+        f"ours:proxsuite threads: 1 below N = 64, else {proxsuite_threads} (machine shared, noisy)",
         f"torch intra-op threads: {args.torch_threads}",
     ] + [f"qpsolvers solver {s!r} not installed: skipped" for s in missing]
     print("\n".join(f"note: {x}" for x in notes))
@@ -174,6 +180,7 @@ def main(argv=None):
         "quick": args.quick,
         "repeats": repeats,
         "torch_threads": args.torch_threads,
+        "proxsuite_threads": proxsuite_threads,
         "sample": sample,
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "cores": len(os.sched_getaffinity(0))},
         "versions": {"torch": torch.__version__, "numpy": np.__version__, "qpsolvers": qpsolvers.__version__,
