@@ -38,6 +38,15 @@ def test_run_writes_results_and_resumes(tmp_path, capsys):
     assert "reusing" in err
     assert stamps == {f: os.path.getmtime(os.path.join(run_dir, f)) for f in stamps}
     assert json.load(open(os.path.join(run_dir, "metrics.json"))) == summary
+    # the same command from scratch, after other work moved the global random stream: the same
+    # model and the same numbers (deterministic under the seed)
+    torch.rand(1000)
+    out2 = str(tmp_path / "again")
+    assert main(ARGS + ["--out", out2]) == 0
+    (run_dir2,) = [os.path.join(out2, d) for d in os.listdir(out2)]
+    first, second = (torch.load(os.path.join(d, "model-bundle.pt"))["state_dict"] for d in (run_dir, run_dir2))
+    assert all(torch.equal(first[k], second[k]) for k in first)
+    assert json.load(open(os.path.join(run_dir2, "metrics.json")))["mcbf"]["CSR"] == summary["mcbf"]["CSR"]
 
 
 def test_bad_input_is_named(capsys):
