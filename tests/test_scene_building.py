@@ -54,18 +54,25 @@ def _linear(ep, w, u):
     return A, c
 
 
-def test_rk4_at_10s_matches_the_closed_form(scene):
+def _two_hour_error_vs_closed_form(scene):
+    """Largest |T|, |RH| error (°C, % RH) after 2 h of constant input against the matrix exponential."""
     ep = _frozen(scene)
     u = torch.tensor([[3.0, -2.0, 0.0, 1.0, -0.5, 0.0]]).repeat(N, 1)
     x = ep.x0
-    for _ in range(120):  # two hours
+    for _ in range(120):
         x = scene.step(x, u)
+    err = 0.0
     for w in range(N):
         A, c = _linear(ep, w, u[w].numpy())
         aug = np.zeros((8, 8))
         aug[:7, :7], aug[:7, 7] = A, c
-        ref = (scipy.linalg.expm(aug * 7200.0) @ np.append(ep.x0[w].numpy().astype(np.float64), 1.0))[:7]
-        np.testing.assert_allclose(x[w].numpy(), ref, rtol=0, atol=2e-3)  # °C, % RH (float32 over 120 steps)
+        ref = (scipy.linalg.expm(aug * 7200.0) @ np.append(ep.x0[w].numpy().astype(np.float64), 1.0))[:6]
+        err = max(err, float(np.abs(x[w, :6].numpy() - ref).max()))
+    return err
+
+
+def test_rk4_at_10s_matches_the_closed_form(scene):
+    assert _two_hour_error_vs_closed_form(scene) < 2e-4  # °C, % RH after 2 h (float32 over 720 RK4 steps)
 
 
 def test_steady_state_is_a_fixed_point_and_balances_energy(scene):
@@ -195,3 +202,14 @@ def test_protocol_and_bad_inputs(scene):
         make("building", 2, horizon=0)
     with pytest.raises(ValueError, match="num_worlds"):
         BuildingScene(0)
+
+
+def test_the_default_10s_step_is_more_accurate_in_float32_than_the_papers_01s(scene):
+    fine = BuildingScene(N, seed=0, integration_step=0.1)
+    assert (fine.substeps, fine.launches) == (15, 40)
+    # at 0.1 s a step changes T by ~1e-5 °C, near float32's resolution at 20 °C: rounding, not
+    # truncation, dominates, so the paper's step is the less accurate one here
+    assert _two_hour_error_vs_closed_form(fine) > 2e-4 > _two_hour_error_vs_closed_form(scene)
+    for bad in (7.0, 0.0, "10"):
+        with pytest.raises(ValueError, match="integration_step"):
+            BuildingScene(N, integration_step=bad)

@@ -27,10 +27,12 @@ zone (300-900 W, 0.3-0.7 kg/h). Start at midnight, T ∈ [16, 24] °C, RH ∈ [3
 cover the worst day: heat loss ≤ 1.1·130 W/K · 37 K + 120 W/K · 10 K ≈ 6.5 kW < 10 kW, moisture
 load ≤ 1.1 · 0.055 kg/s · ω_s · 30 % + 0.84 kg/h ≈ 1.9 kg/h < 2 kg/h.
 
-Integration: RK4 with 10-s substeps (6 per 1-min control period), coarser than the paper's 0.1 s
-because the fastest time constant is ~1.5 h (humidity, ventilation) and the RK4 error at 10 s is
-far below the sensor noise; ``tests/test_scene_building.py`` checks it against the closed-form
-solution of the linear system (matrix exponential) and a 0.1-s integration.
+Integration: RK4 with 10-s substeps (6 per 1-min control period) by default, coarser than the
+paper's 0.1 s because the fastest time constant is ~1.5 h (humidity, ventilation): after 2 h the
+error against the closed-form solution of the linear system (matrix exponential) is 5e-5 °C/%RH
+at 10 s, 2e-4 at 1 s and 3e-2 at 0.1 s, where each step's increment nears float32's resolution
+and rounding dominates. ``integration_step=0.1`` runs the paper's step anyway (100x the kernel
+work); ``tests/test_scene_building.py`` checks both against the closed form.
 
 Constraints (true, the metrics): while occupied (``t_on ≤ t < t_off``) 20-26 °C and 30-70 % RH
 in every zone, otherwise the building-protection band 15-30 °C and 20-80 %; ``[N, 12]`` margins
@@ -65,7 +67,7 @@ import torch
 
 from ..kernels import process as kp
 from .base import Episode, SceneSpec
-from .process_common import ClippedGaussianSensors, ProcessScene, band_margins, episode_on, smoothstep
+from .process_common import ClippedGaussianSensors, ProcessScene, band_margins, episode_on, smoothstep, split_period
 
 __all__ = ["BuildingScene", "COMFORT", "PROTECTION"]
 
@@ -106,7 +108,8 @@ def _bands(t: torch.Tensor, t_on: torch.Tensor, t_off: torch.Tensor, smooth: boo
 
 class BuildingScene(ProcessScene):
     """Three-zone building over one day (module docstring). Args: num_worlds, device, seed,
-    horizon (control steps of 60 s, default 1440 = one day)."""
+    horizon (control steps of 60 s, default 1440 = one day), integration_step (RK4 step [s],
+    default 10; any step dividing the 60-s period, e.g. the paper's 0.1)."""
 
     STATE_TYPE = kp.building_state
     CONTROL_TYPE = kp.building_control
@@ -125,10 +128,14 @@ class BuildingScene(ProcessScene):
     #: not let the barrier fall faster than a sample can see).
     CBF_GAINS = {"alpha1": 1.0 / 600.0, "alpha2": 1.0 / 600.0}
 
-    def __init__(self, num_worlds: int, device="cpu", seed: int = 0, horizon: int = 1440):
+    def __init__(self, num_worlds: int, device="cpu", seed: int = 0, horizon: int = 1440,
+                 integration_step: float = 10.0):
         if not isinstance(horizon, int) or horizon < 1:
             raise ValueError(f"horizon: got {horizon!r}; accepted: an int >= 1")
-        super().__init__(num_worlds, device, substeps=6, launches=1, h=10.0)
+        if not isinstance(integration_step, (int, float)):
+            raise ValueError(f"integration_step: got {integration_step!r}; accepted: a number of seconds dividing 60")
+        substeps, launches = split_period(60.0, float(integration_step))
+        super().__init__(num_worlds, device, substeps=substeps, launches=launches, h=float(integration_step))
         names = [f"T{i}" for i in (1, 2, 3)] + [f"H{i}" for i in (1, 2, 3)]
         self.spec = SceneSpec(
             name="building", state_dim=7, control_dim=6, measurement_dim=9, learn_dim=10, config_dim=10, dt=60.0,

@@ -17,6 +17,8 @@
 
 from __future__ import annotations
 
+import math
+
 from typing import Callable, Sequence
 
 import torch
@@ -111,6 +113,20 @@ class ClippedGaussianSensors(SensorArray):
     def covariance(self, x: torch.Tensor) -> torch.Tensor:
         """``diag(σ²)`` ``[N, k, k]`` (the clip lowers the true variance by 0.5 %; drift is not noise)."""
         return torch.diag_embed((self.sigma ** 2).expand(x.shape[0], self.dim))
+
+
+def split_period(dt: float, step: float) -> tuple[int, int]:
+    """``(substeps, launches)`` with ``substeps · launches · step = dt``: a control period of
+    ``dt`` seconds in integration steps of ``step`` seconds, at most Warp's ``max_unroll``
+    unrolled per kernel launch (the most of them, so the fewest launches). ValueError unless ``step`` divides
+    ``dt`` into a whole number of steps."""
+    total = dt / step if step > 0 else math.nan
+    if not (math.isfinite(total) and total >= 1 and abs(total - round(total)) < 1e-9 * total):
+        raise ValueError(f"integration_step: got {step!r} s; accepted: > 0 and dividing the {dt:g}-s period "
+                         f"into a whole number of steps")
+    total = int(round(total))
+    substeps = max(k for k in range(1, wp.config.max_unroll + 1) if total % k == 0)
+    return substeps, total // substeps
 
 
 class ProcessScene(Scene):
