@@ -11,6 +11,7 @@ from bundlewarp.kernels.process import BUILDING_PARAMS
 from bundlewarp.scenes import make
 from bundlewarp.scenes.building import DRIFT_MAX, BuildingScene
 from bundlewarp.sensors import MeasurementProcess, parse_fault
+from gradcheck import assert_gradients_match_central_differences
 
 N = 4
 
@@ -119,16 +120,8 @@ def test_gradients_match_finite_differences(scene):
             x = scene.step(x, u)
         return (x * wx).sum()
 
-    xg, ug = x0.clone().requires_grad_(True), u.clone().requires_grad_(True)
-    loss(xg, ug).backward()
-    assert ug.grad.abs().sum() > 0 and xg.grad.abs().sum() > 0
-    for name, base, grad, idx, eps in (("u", u, ug.grad, (1, 0), 0.5), ("u", u, ug.grad, (2, 4), 0.5),
-                                       ("x", x0, xg.grad, (0, 0), 0.5), ("x", x0, xg.grad, (3, 4), 2.0)):
-        plus, minus = base.clone(), base.clone()
-        plus[idx] += eps
-        minus[idx] -= eps
-        fd = ((loss(plus, u) - loss(minus, u)) if name == "x" else (loss(x0, plus) - loss(x0, minus))) / (2 * eps)
-        assert abs(fd.item() - grad[idx].item()) <= 2e-2 * abs(fd.item()) + 1e-4, (name, idx, fd.item(), grad[idx].item())
+    assert_gradients_match_central_differences(
+        loss, x0, u, (("u", (1, 0), 0.5), ("u", (2, 4), 0.5), ("x", (0, 0), 0.5), ("x", (3, 4), 2.0)), atol=1e-4)
 
 
 def test_drift_bound_covers_the_reading_and_grows_through_the_day(scene):

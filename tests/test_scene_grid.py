@@ -7,6 +7,7 @@ import torch
 
 from bundlewarp.scenes.grid import DELAY_STEPS, DT, ECONOMIC_RAMP, F_LIMIT, GridScene
 from bundlewarp.sensors import MeasurementProcess
+from gradcheck import assert_gradients_match_central_differences
 
 N = 4
 
@@ -149,17 +150,8 @@ def test_gradients_match_finite_differences(scene):
             x = scene.step(x, u)
         return (x * w).sum()
 
-    xg, ug = x0.clone().requires_grad_(True), u.clone().requires_grad_(True)
-    loss(xg, ug).backward()
-    assert ug.grad.abs().sum() > 0 and xg.grad.abs().sum() > 0
-    for name, idx, eps in (("u", (0, 0), 5.0), ("u", (2, 3), 5.0), ("x", (1, 4), 0.05), ("x", (3, 0), 0.05)):
-        base = u if name == "u" else x0
-        grad = ug.grad if name == "u" else xg.grad
-        plus, minus = base.clone(), base.clone()
-        plus[idx] += eps
-        minus[idx] -= eps
-        fd = ((loss(x0, plus) - loss(x0, minus)) if name == "u" else (loss(plus, u) - loss(minus, u))) / (2 * eps)
-        assert abs(fd.item() - grad[idx].item()) <= 2e-2 * abs(fd.item()) + 1e-3, (name, idx, fd.item(), grad[idx].item())
+    assert_gradients_match_central_differences(
+        loss, x0, u, (("u", (0, 0), 5.0), ("u", (2, 3), 5.0), ("x", (1, 4), 0.05), ("x", (3, 0), 0.05)), atol=1e-3)
 
 
 def test_protocol_and_bad_inputs(scene):

@@ -9,6 +9,7 @@ import torch
 
 from bundlewarp.scenes.reactor import NOMINAL, QUALITY_MIN, T_MAX, ReactorScene
 from bundlewarp.sensors import MeasurementProcess
+from gradcheck import assert_gradients_match_central_differences
 
 N = 4
 
@@ -110,17 +111,8 @@ def test_gradients_match_finite_differences(scene):
             x = scene.step(x, u)
         return (x * w).sum()
 
-    xg, ug = ep.x0.clone().requires_grad_(True), u.clone().requires_grad_(True)
-    loss(xg, ug).backward()
-    assert ug.grad.abs().sum() > 0 and xg.grad.abs().sum() > 0
-    for name, idx, eps in (("u", (0, 0), 1.0), ("u", (1, 1), 0.05), ("x", (2, 0), 1.0), ("x", (3, 1), 0.02)):
-        base = u if name == "u" else ep.x0
-        grad = ug.grad if name == "u" else xg.grad
-        plus, minus = base.clone(), base.clone()
-        plus[idx] += eps
-        minus[idx] -= eps
-        fd = ((loss(ep.x0, plus) - loss(ep.x0, minus)) if name == "u" else (loss(plus, u) - loss(minus, u))) / (2 * eps)
-        assert abs(fd.item() - grad[idx].item()) <= 2e-2 * abs(fd.item()) + 1e-4, (name, idx, fd.item(), grad[idx].item())
+    assert_gradients_match_central_differences(
+        loss, ep.x0, u, (("u", (0, 0), 1.0), ("u", (1, 1), 0.05), ("x", (2, 0), 1.0), ("x", (3, 1), 0.02)), atol=1e-4)
 
 
 def test_protocol_and_bad_inputs(scene):
