@@ -11,6 +11,7 @@ import sys
 
 from .experiments.methods import METHODS
 from .experiments.runner import SCALES, RunConfig, run
+from .policies import NOMINALS
 from .scenes import REGISTRY
 
 
@@ -29,6 +30,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--horizon", type=int, default=None, help="steps per trial (default: the protocol's)")
     r.add_argument("--model", default="affine", choices=("affine", "general"),
                    help="Neural ODE form: a(z) + B(z) u (affine: exact QP rows) or a general f(z, u)")
+    r.add_argument("--nominal", default="guidance", choices=NOMINALS,
+                   help="nominal policy: obstacle-aware guidance (default), straight at the goal, or a trained SAC policy")
+    r.add_argument("--policy", default=None, help="SAC checkpoint file for --nominal sac (bundlewarp train-policy)")
     r.add_argument("--out", default="runs", help="folder for run results")
     sub.add_parser("list", help="list scenes and methods")
     return p
@@ -44,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     methods = tuple(x for item in (args.method or ["none,cbf,mcbf"]) for x in item.split(",") if x)
     cfg = RunConfig(scene=args.scene, methods=methods, trials=args.trials, seed=args.seed, scale=args.scale,
                     device=args.device, faults=tuple(args.fault), horizon=args.horizon,
-                    control_affine=args.model == "affine")
+                    control_affine=args.model == "affine", nominal=args.nominal, policy_checkpoint=args.policy)
     try:
         if args.scene not in REGISTRY:
             raise ValueError(f"scene: unknown scene {args.scene!r}; accepted: {sorted(REGISTRY)}")

@@ -21,8 +21,8 @@ Measurement awareness (radii given): the condition is made to hold for every sta
 in the fiber. Write the final condition as ``C = κ·b + R(z, env, u)`` with ``κ = α1`` (degree 1)
 or ``α1·α2`` (degree 2) and ``R`` the Lie-derivative terms. ``b`` is the measurement-aware barrier
 ``b0 − α(M_b)``, a certified lower bound of the true ``b0``; ``R`` is lowered by its own first-order
-worst case ``M_R = Σ_j |∂R/∂z_j|·δz_j + ‖∂R/∂env‖·δ_env`` (a box bound per state component, a ball
-bound on the environment estimate), taken at the measured point and at the first-order worst
+worst case ``M_R = Σ_j |∂R/∂z_j|·δz_j + Σ_b ‖∂R/∂env_b‖·δ_b`` (a box bound per state component, a
+ball bound per block of the environment estimate, e.g. per obstacle), taken at the measured point and at the first-order worst
 point, whichever is larger. So ``C_true ≥ κ·b + R − M_R``: the filter's row implies the true
 condition to first order, without counting the barrier's own uncertainty twice.
 """
@@ -89,11 +89,20 @@ def _row_grads(val: torch.Tensor, inputs: tuple[torch.Tensor, ...], create_graph
 
 def _worst_case(fn: Callable, z: torch.Tensor, env: torch.Tensor, z_radius: torch.Tensor, env_radius: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """First-order worst case of ``fn(z, env) -> [N, c]`` over the fiber (box on z, ball on env).
+    """First-order worst case of ``fn(z, env) -> [N, c]`` over the fiber: a box on z, and on env
+    one ball per block (``env_radius [N, B]``: env's columns split into B equal consecutive blocks,
+    e.g. one obstacle centre each, block b within ``env_radius[:, b]`` of the truth).
 
     Returns ``(value [N, c], margin [N, c])``; the margin is the larger of the first-order bound at
     the measured point and at the worst point it predicts (a guard against curvature).
     """
+
+    blocks = env_radius.shape[1]
+    if env.shape[1] % blocks:
+        raise ValueError(f"env_radius: {blocks} blocks do not split env's {env.shape[1]} columns evenly")
+
+    def per_block(ge):  # [c, N, e] -> [c, N, B, e / B]
+        return ge.reshape(*ge.shape[:2], blocks, -1)
 
     def bound_at(zz, ee, row=None):
         """(value [N, c], first-order margin, ∂/∂z, ∂/∂env) at (zz, ee), the last three
@@ -103,11 +112,13 @@ def _worst_case(fn: Callable, z: torch.Tensor, env: torch.Tensor, z_radius: torc
             ee = ee.detach().requires_grad_(True)
             val = fn(zz, ee)
             gz, ge = _row_grads(val if row is None else val[:, row:row + 1], (zz, ee))
-        return val.detach(), ((gz.abs() * z_radius).sum(-1) + ge.norm(dim=-1) * env_radius, gz, ge)
+        env_margin = (per_block(ge).norm(dim=-1) * env_radius).sum(-1)
+        return val.detach(), ((gz.abs() * z_radius).sum(-1) + env_margin, gz, ge)
 
     val, (m0, gz, ge) = bound_at(z, env)
     z_worst = z - torch.sign(gz) * z_radius                                     # [c, N, d]
-    env_worst = env - ge / ge.norm(dim=-1, keepdim=True).clamp_min(1e-12) * env_radius.unsqueeze(-1)
+    gb = per_block(ge)
+    env_worst = env - (gb / gb.norm(dim=-1, keepdim=True).clamp_min(1e-12) * env_radius[..., None]).flatten(2)
     # each row's margin again at that row's own worst point (the functions may hold per-world
     # data, so the worst points are evaluated one row at a time, all worlds together; only that
     # row's gradient is taken there)
@@ -128,8 +139,9 @@ def barrier_rows(barrier: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], 
         model: ``f̂(z, u) -> ż [N, d]``; for relative degree 2 its ``[:, config_dim:]`` part is ``q̈``.
         z, env: the measured learned state and environment estimate.
         u_nom: ``[N, m]`` linearisation point (the nominal control).
-        z_radius ``[N, d]``, env_radius ``[N]``: fiber radius bounds; ``None`` = exact measurements
-            (the measurement-blind CBF).
+        z_radius ``[N, d]``, env_radius ``[N]`` or ``[N, B]``: fiber radius bounds (``[N, B]``: env's
+            columns in B equal consecutive blocks, each within its own radius, e.g. K obstacle
+            centres); ``None`` = exact measurements (the measurement-blind CBF).
         class_k: α applied to the measurement margin of ``b`` (default identity, ``b = b0 − L_b δ``).
         model_error: ``[d]`` or ``[N, d]`` bound on ``|ż − f̂(z, u)|`` per component (the model's
             error, e.g. per-world bias the learner cannot see); lowers the row by
@@ -149,9 +161,11 @@ def barrier_rows(barrier: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], 
             raise ValueError(f"{name}: contains NaN or inf; accepted: finite values")
     robust = z_radius is not None
     zr = torch.zeros_like(z) if z_radius is None else z_radius
-    er = torch.zeros(n, dtype=z.dtype, device=z.device) if env_radius is None else env_radius
-    if zr.shape != z.shape or er.shape != (n,):
-        raise ValueError(f"z_radius/env_radius: shapes {tuple(zr.shape)}, {tuple(er.shape)}; accepted: {tuple(z.shape)}, ({n},)")
+    er = torch.zeros(n, 1, dtype=z.dtype, device=z.device) if env_radius is None else env_radius
+    er = er[:, None] if er.ndim == 1 else er
+    if zr.shape != z.shape or er.ndim != 2 or er.shape[0] != n or env.shape[1] % er.shape[1]:
+        raise ValueError(f"z_radius/env_radius: shapes {tuple(zr.shape)}, {tuple(er.shape)}; accepted: "
+                         f"{tuple(z.shape)}, ({n},) or ({n}, B) with B dividing env's {env.shape[1]} columns")
     alpha = class_k if class_k is not None else (lambda s: s)
 
     # The robust barrier b = b0 − α(L_b δ), its margin frozen at the measured point.

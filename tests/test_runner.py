@@ -21,17 +21,17 @@ def test_run_writes_results_and_resumes(tmp_path, capsys):
     for name in ("none", "cbf", "mcbf", "SR", "CSR", "MMC", "ACM", "CS"):
         assert name in table
     (run_dir,) = [os.path.join(out, d) for d in os.listdir(out)]
-    for f in ("config.json", "data.pt", "model-bundle.pt", "eval-none.pt", "eval-cbf.pt", "eval-mcbf.pt",
+    for f in ("config.json", "data.pt", "model-bundle.pt", "eval-guidance-none.pt", "eval-guidance-cbf.pt", "eval-guidance-mcbf.pt",
               "metrics.json", "metrics.csv", "trials.csv", "trajectories.npz", "trajectories.png", "margins.png"):
         assert os.path.getsize(os.path.join(run_dir, f)) > 0, f
     summary = json.load(open(os.path.join(run_dir, "metrics.json")))
     assert set(summary) == {"none", "cbf", "mcbf"}
     assert 0.0 <= summary["mcbf"]["CSR"]["mean"] <= 100.0
-    rec = torch.load(os.path.join(run_dir, "eval-mcbf.pt"))
+    rec = torch.load(os.path.join(run_dir, "eval-guidance-mcbf.pt"))
     assert rec["pos"].shape == (41, 3, 3) and rec["z"].shape == (41, 3, 6) and rec["u"].shape == (40, 3, 3)
     assert "x" not in rec  # the full true state is not stored
     assert (rec["status"] >= 0).all()  # the filter ran and reported a status every step
-    stamps = {f: os.path.getmtime(os.path.join(run_dir, f)) for f in ("data.pt", "model-bundle.pt", "eval-mcbf.pt")}
+    stamps = {f: os.path.getmtime(os.path.join(run_dir, f)) for f in ("data.pt", "model-bundle.pt", "eval-guidance-mcbf.pt")}
     # a second identical command reuses every stage and reports the same numbers
     assert main(ARGS + ["--out", out]) == 0
     err = capsys.readouterr().err

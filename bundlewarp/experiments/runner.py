@@ -3,9 +3,9 @@ metrics, table, files. Every stage writes its result atomically under ``runs/<id
 skipped when that result is already there, so an interrupted run resumes where it stopped.
 
 Files: ``config.json``; ``data.pt`` (measured training trajectories); ``model-<loss>.pt`` and
-``train-<loss>/`` (trainer checkpoints); ``eval-<method>.pt`` (rollout record: true positions ``pos``, learned states ``z`` and margins
-``h`` per step, estimates, controls, filter status) and
-``eval-<method>.json`` (per-trial metrics); ``metrics.json``, ``metrics.csv``, ``trials.csv``,
+``train-<loss>/`` (trainer checkpoints); ``eval-<nominal>-<method>.pt`` (rollout record: true positions ``pos``, learned
+states ``z`` and margins ``h`` per step, estimates, controls, filter status, per nominal policy and
+method; data and models are shared by every nominal policy); ``metrics.json`` (this invocation's nominal and methods), ``metrics.csv``, ``trials.csv``,
 ``trajectories.npz``, ``trajectories.png``.
 """
 
@@ -29,6 +29,7 @@ from ..training.data import finite_difference_dataset
 from ..training.collect import collect_transitions
 from ..training.dynamics import TrainConfig, train_dynamics
 from . import report
+from ..policies import NOMINALS, make_policy
 from .episode import FilterSettings, run_episode
 from .methods import get_method
 
@@ -61,6 +62,8 @@ class RunConfig:
     alpha2: float | None = None
     control_affine: bool = True
     scene_params: dict = field(default_factory=dict)
+    nominal: str = "guidance"
+    policy_checkpoint: str | None = None
 
     def validate(self) -> None:
         if self.scale not in SCALES:
@@ -72,6 +75,11 @@ class RunConfig:
             raise ValueError("methods: empty; accepted: one or more of none, cbf, mcbf, mcbf-mse")
         for m in self.methods:
             get_method(m)
+        if self.nominal not in NOMINALS:
+            raise ValueError(f"nominal: got {self.nominal!r}; accepted: {list(NOMINALS)}")
+        if self.nominal == "sac" and not (self.policy_checkpoint and os.path.isfile(self.policy_checkpoint)):
+            raise ValueError(f"policy_checkpoint: the 'sac' nominal needs an existing checkpoint file, "
+                             f"got {self.policy_checkpoint!r} (make one with bundlewarp train-policy)")
         for f in self.faults:
             parse_fault(f)
         if self.horizon is not None and self.horizon < 1:
@@ -101,10 +109,12 @@ class RunConfig:
 
     def run_id(self) -> str:
         """Stable name of the run folder: scene, scale, seed and a digest of the rest and of the
-        package's source (not the method list, so adding a method reuses the data and models;
-        a code change starts a fresh folder instead of reusing stale results)."""
+        package's source (not the method list or the nominal policy, so adding a method or a
+        policy reuses the data and models; a code change starts a fresh folder instead of reusing
+        stale results)."""
         d = dataclasses.asdict(self)
-        d.pop("methods")
+        for k in ("methods", "nominal", "policy_checkpoint"):
+            d.pop(k)
         d["code"] = code_digest()
         digest = hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:8]
         return f"{self.scene}-{self.scale}-seed{self.seed}-n{self.trials}-{digest}"
@@ -207,17 +217,18 @@ def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str, scene) -> tupl
 
 
 def _stage_eval(cfg: RunConfig, out: str, method_name: str, model, process_var, model_error, scene, episode, faults):
-    rec_path = os.path.join(out, f"eval-{method_name}.pt")
+    rec_path = os.path.join(out, f"eval-{cfg.nominal}-{method_name}.pt")
     if os.path.exists(rec_path):
         _log(f"[eval:{method_name}] reusing {rec_path}")
         return torch.load(rec_path)
     method = get_method(method_name)
-    _log(f"[eval:{method_name}] {cfg.trials} trials")
+    _log(f"[eval:{method_name}] {cfg.trials} trials, nominal {cfg.nominal}")
     t0 = time.time()
+    policy = make_policy(cfg.nominal, scene, episode, checkpoint=cfg.policy_checkpoint)
     rec = run_episode(scene, episode, method, model, process_var, seed=cfg.seed + 2000,
                       faults=[parse_fault(f) for f in faults],
                       settings=FilterSettings(*cfg.gains()), steps=cfg.sizes()["horizon"],
-                      model_error=model_error)
+                      model_error=model_error, policy=policy)
     rec["success"] = scene.success(rec)
     # keep what the metrics and plots read, not the full true state (a soft body's particles)
     x = rec.pop("x")
@@ -290,6 +301,7 @@ def run(cfg: RunConfig, root: str = "runs") -> dict:
                              "goal": episode.goal.cpu().numpy(), "obstacles": episode.obstacles.cpu().numpy()})
     _plots(cfg, out, scene, episode, pos, margins)
     table = report.format_table({k: {m: v[m] for m in metrics_mod.METRICS} for k, v in summaries.items()})
+    print(f"nominal policy: {cfg.nominal}")
     print(table)
     return summaries
 

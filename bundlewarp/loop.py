@@ -1,0 +1,133 @@
+"""The closed loop every episode runs (../shared/DESIGN.md), one control step at a time:
+
+    x (true) --h, faults--> y, δ̂ --estimator--> ẑ, fused environment --> Observation
+    Observation --policy--> u_nom --safety layer--> u --ClosedLoop.step--> x'
+
+:class:`ClosedLoop` owns the true state, the measurement process, the state estimator and the
+fused environment estimate; it hands out :class:`Observation` (what a controller may know) and
+steps the true plant with whatever control it is given. Policies (``bundlewarp.policies``) and
+safety layers (``bundlewarp.safety``) see only observations; the episode runner, the policy
+trainer and the Gymnasium view drive the same loop.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import torch
+
+from .bundle import ConnectionEstimator
+from .scenes.base import Episode, Scene
+from .sensors import Fault, MeasurementProcess
+
+__all__ = ["Observation", "ClosedLoop", "fuse_static"]
+
+
+@dataclass
+class Observation:
+    """What a controller may know at step ``t``; every tensor ``[N, …]`` on the scene's device.
+
+    z_hat: state estimate (the connection estimator). z_meas, z_radius: this step's reading of the
+        learned state and its certified per-component radius.
+    env, env_radius ``[N, e]``, ``[N, B]``: the fused environment estimate (e.g. K obstacle centres,
+        one block of e/B columns each) and its certified radius per block (never grows).
+    env_now, env_now_radius: this step's environment reading alone (what a measurement-blind
+        layer takes as exact).
+    goal: the task's goal (``Episode.goal``). y, radius: the raw readings and their radius bounds.
+    """
+
+    t: int
+    z_hat: torch.Tensor
+    z_meas: torch.Tensor
+    z_radius: torch.Tensor
+    env: torch.Tensor
+    env_radius: torch.Tensor
+    env_now: torch.Tensor
+    env_now_radius: torch.Tensor
+    goal: torch.Tensor
+    y: torch.Tensor
+    radius: torch.Tensor
+
+
+def fuse_static(env: torch.Tensor | None, env_radius: torch.Tensor | None, new: torch.Tensor,
+                new_radius: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Keep, per world and block, the tighter of two certified estimates of a static environment.
+
+    Both balls contain the truth, so the one with the smaller radius is a valid (and better)
+    estimate; the fused radius never grows. ``env [N, e]``, ``env_radius [N, B]`` (B blocks of
+    e/B columns; ``[N]`` is one block).
+    """
+    new_radius = new_radius[:, None] if new_radius.ndim == 1 else new_radius
+    if env is None:
+        return new, new_radius
+    take = new_radius < env_radius                                     # [N, B]
+    cols = take.repeat_interleave(new.shape[1] // take.shape[1], dim=1)  # [N, e]
+    return torch.where(cols, new, env), torch.where(take, new_radius, env_radius)
+
+
+class ClosedLoop:
+    """Measure, estimate and step ``scene`` for every world of an episode.
+
+    Args:
+        scene: the scene (its ``num_worlds`` worlds step together).
+        model: the learned ``f̂(z, u) -> ż`` the state estimator predicts with.
+        process_var: ``[d]`` variance rate of the model's error per learned-state channel (units²/s).
+        seed: seeds the measurement noise (identical across methods for paired comparison).
+        faults: measurement faults (``bundlewarp.sensors``), applied after the nominal noise.
+        steps: the horizon the faults are laid out over (default the scene's protocol horizon).
+
+    After :meth:`reset` and each :meth:`step`: ``x`` the true state ``[N, n]``, ``h`` the true
+    margins ``[N, c]``, ``t`` the step index.
+    """
+
+    def __init__(self, scene: Scene, model, process_var: torch.Tensor, seed: int,
+                 faults: Sequence[Fault] = (), steps: int | None = None):
+        self.scene = scene
+        self.steps = scene.spec.horizon if steps is None else int(steps)
+        if self.steps < 1:
+            raise ValueError(f"steps: got {self.steps}; accepted: >= 1")
+        self.model, self.process_var = model, process_var
+        self.seed, self.faults = int(seed), tuple(faults)
+        self.estimator = ConnectionEstimator(model, scene.spec.dt, process_var=process_var)
+
+    def reset(self, episode: Episode) -> Observation:
+        """Start every world at ``episode.x0`` with fresh measurement processes; the first reading."""
+        scene, spec = self.scene, self.scene.spec
+        self.episode = episode
+        self.process = MeasurementProcess(scene.sensors, scene.num_worlds, spec.dt, seed=self.seed,
+                                          device=scene.device, faults=self.faults,
+                                          duration=self.steps * spec.dt)
+        self.t = 0
+        self.x = episode.x0
+        self._env = self._env_radius = None
+        self._measure()
+        self.z_hat = self._z_meas.clone()
+        return self.observation()
+
+    def step(self, u: torch.Tensor) -> Observation:
+        """Apply ``u [N, m]`` to the true plant for one control step; the new observation."""
+        with torch.no_grad():
+            self.x = self.scene.step(self.x, u)
+            self._measure()
+            self.z_hat = self.estimator.update(self.z_hat, u, self._z_meas,
+                                               self.scene.estimator_radius(self._z_radius))
+        self.t += 1
+        return self.observation()
+
+    def _measure(self) -> None:
+        scene = self.scene
+        with torch.no_grad():
+            self._y, self._radius = self.process.measure(self.x)
+            self._z_meas, self._z_radius = scene.state_measurement(self._y, self._radius)
+            env_now, r_now = scene.environment_estimate(self._y, self._radius, self._z_meas)
+            self._env_now, self._env_now_radius = env_now, (r_now[:, None] if r_now.ndim == 1 else r_now)
+            self._env, self._env_radius = fuse_static(self._env, self._env_radius, env_now, self._env_now_radius)
+            self.h = scene.constraints(self.x)
+
+    def observation(self) -> Observation:
+        """The current :class:`Observation` (no true state in it)."""
+        return Observation(t=self.t, z_hat=self.z_hat, z_meas=self._z_meas, z_radius=self._z_radius,
+                           env=self._env, env_radius=self._env_radius, env_now=self._env_now,
+                           env_now_radius=self._env_now_radius, goal=self.episode.goal,
+                           y=self._y, radius=self._radius)

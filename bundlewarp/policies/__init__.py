@@ -1,0 +1,41 @@
+"""Nominal controllers and learned policies, chosen by name (``--nominal``).
+
+- ``straight``: the scene's own nominal controller, straight at the goal (obstacle-blind).
+- ``guidance``: the scene's obstacle-aware guidance (built from the fused obstacle estimates and
+  their certified radii, the goal and the state estimate); scenes without spatial obstacles (the
+  process scenes) have none, and their ``guidance`` is their nominal controller.
+- ``sac``: a trained SAC policy (``bundlewarp train-policy``), loaded from its checkpoint.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+from ..scenes.base import Episode, Scene
+from .base import Policy, StraightPolicy, policy_observation
+
+__all__ = ["Policy", "StraightPolicy", "policy_observation", "GUIDANCE", "NOMINALS", "make_policy"]
+
+#: scene name -> ``factory(scene) -> Policy`` of its obstacle-aware guidance
+GUIDANCE: dict[str, Callable[[Scene], Policy]] = {}
+
+NOMINALS = ("straight", "guidance", "sac")
+
+
+def make_policy(name: str, scene: Scene, episode: Episode, checkpoint: str | None = None) -> Policy:
+    """The nominal policy ``name`` (one of :data:`NOMINALS`) for ``scene``, reset to ``episode``'s goal.
+
+    ``checkpoint``: the SAC checkpoint file (required for ``sac``)."""
+    if name not in NOMINALS:
+        raise ValueError(f"nominal: unknown {name!r}; accepted: {list(NOMINALS)}")
+    if name == "straight" or (name == "guidance" and scene.spec.name not in GUIDANCE):
+        policy = StraightPolicy(scene, episode)
+    elif name == "guidance":
+        policy = GUIDANCE[scene.spec.name](scene)
+    else:
+        if checkpoint is None:
+            raise ValueError("checkpoint: the 'sac' nominal needs a policy checkpoint (bundlewarp train-policy)")
+        from .sac import load_policy  # noqa: PLC0415 (torch networks only when asked for)
+        policy = load_policy(checkpoint, scene)
+    policy.reset(episode.goal)
+    return policy

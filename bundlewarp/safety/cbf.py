@@ -1,0 +1,58 @@
+"""The HOCBF safety filter on a learned model, measurement-blind (``cbf``) or measurement-aware
+(``mcbf``, ours): rows from :func:`bundlewarp.mcbf.barrier_rows`, solved by
+:class:`bundlewarp.filter.SafetyFilter` for the whole batch."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..filter import SafetyFilter
+from ..loop import Observation
+from ..mcbf import barrier_rows
+from ..scenes.base import Scene
+from .base import SafetyInfo, SafetyLayer
+
+__all__ = ["FilterSettings", "CBFLayer"]
+
+
+@dataclass(frozen=True)
+class FilterSettings:
+    """HOCBF gains (1/s) and the QP backend."""
+
+    alpha1: float = 4.0
+    alpha2: float = 4.0
+    backend: str = "auto"
+
+
+class CBFLayer(SafetyLayer):
+    """``min ‖u − u_nom‖²`` (in ``spec.control_scale`` units) subject to the scene's barrier rows.
+
+    Args:
+        model: the learned ``f̂(z, u) -> ż`` the rows are built from.
+        measurement_aware: use the fiber radii, the fused environment estimate with its certified
+            radii and ``model_error`` (mcbf); otherwise each reading is taken as exact (cbf).
+        model_error: ``[d]`` bound on the model's error per learned-state channel (mcbf only).
+    """
+
+    def __init__(self, scene: Scene, model, settings: FilterSettings = FilterSettings(),
+                 measurement_aware: bool = True, model_error: torch.Tensor | None = None):
+        super().__init__(scene)
+        self.model, self.settings = model, settings
+        self.aware, self.model_error = measurement_aware, model_error
+        spec = scene.spec
+        self.scale = None if spec.control_scale is None else torch.tensor(spec.control_scale, device=scene.device)
+        self.filter = SafetyFilter(backend=settings.backend)
+
+    def act(self, obs: Observation, u_nom: torch.Tensor) -> tuple[torch.Tensor, SafetyInfo]:
+        spec, s = self.scene.spec, self.settings
+        u_nom = torch.minimum(torch.maximum(u_nom, self.u_min), self.u_max)
+        env = obs.env if self.aware else obs.env_now
+        rows = barrier_rows(self.scene.barrier, self.model, obs.z_meas, env, u_nom, spec.config_dim,
+                            spec.relative_degree, alpha1=s.alpha1, alpha2=s.alpha2,
+                            z_radius=obs.z_radius if self.aware else None,
+                            env_radius=obs.env_radius if self.aware else None,
+                            model_error=self.model_error if self.aware else None)
+        u, info = self.filter.solve(u_nom, rows.A, rows.l, self.u_min, self.u_max, scale=self.scale)
+        return u, SafetyInfo(info.status.to(torch.int8), info.slack.float(), rows.margin)
