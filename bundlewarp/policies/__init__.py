@@ -9,15 +9,17 @@
 
 from __future__ import annotations
 
-from typing import Callable
+import importlib
 
 from ..scenes.base import Episode, Scene
 from .base import Policy, StraightPolicy, policy_observation
 
 __all__ = ["Policy", "StraightPolicy", "policy_observation", "GUIDANCE", "NOMINALS", "make_policy"]
 
-#: scene name -> ``factory(scene) -> Policy`` of its obstacle-aware guidance
-GUIDANCE: dict[str, Callable[[Scene], Policy]] = {}
+#: scene name -> ``"module:Class"`` (in this package) of its obstacle-aware guidance, a
+#: ``Policy`` built as ``Class(scene)``; imported when asked for
+GUIDANCE: dict[str, str] = {
+}
 
 NOMINALS = ("straight", "guidance", "sac")
 
@@ -31,7 +33,8 @@ def make_policy(name: str, scene: Scene, episode: Episode, checkpoint: str | Non
     if name == "straight" or (name == "guidance" and scene.spec.name not in GUIDANCE):
         policy = StraightPolicy(scene, episode)
     elif name == "guidance":
-        policy = GUIDANCE[scene.spec.name](scene)
+        module, cls = GUIDANCE[scene.spec.name].split(":")
+        policy = getattr(importlib.import_module(f"{__name__}.{module}"), cls)(scene)
     else:
         if checkpoint is None:
             raise ValueError("checkpoint: the 'sac' nominal needs a policy checkpoint (bundlewarp train-policy)")
