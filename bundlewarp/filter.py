@@ -3,30 +3,41 @@
     minimise ‖u − u_nom‖²  subject to  A u ≥ l  (c rows),  u_min ≤ u ≤ u_max,
 
 or with a per-input ``scale`` s, ``minimise Σ_j ((u_j − u_nom,j)/s_j)²`` (solved as the first form in
-the variable u/s).
+the variable w = u/s).
 
-Rows with ``l = -inf`` are inactive. When the rows are infeasible together with the box, the world
-gets the slack-relaxed problem instead,
+Rows with ``l = -inf`` are inactive. Every backend solves in float64 on a per-world rescaled problem
+(w = center + σ v: box centred, widest half-width 1; rows of unit norm â_j = a_j/‖a_j‖, computed
+safely by dividing by max |a_j| first, l̂_j the matching bound), which leaves the minimiser unchanged
+and makes the tolerances scale-free. When the rows are infeasible together with the box, the world
+gets the slack problem instead, with its status saying so:
 
-    minimise ‖u − u_nom‖² + ρ‖s‖²  subject to  A u + s ≥ l,  s ≥ 0,  u_min ≤ u ≤ u_max,
+    minimise ‖v − v_nom‖² + ρ Σ_j max(0, l̂_j − â_j·v)²  over the box,
 
-and its status says so. Backends are chosen by name from :data:`BACKENDS`:
+i.e. ρ weighs each row's violation in units of the box (distance of u from the row's half-space
+over the widest box half-width), the same for every row whatever its length (ρ = ``slack_penalty``).
 
+Backends are chosen by name from :data:`BACKENDS`:
+
+- ``"qp_kernel"``: the batched Warp kernel of :mod:`bundlewarp.kernels.qp` (Goldfarb–Idnani dual
+  active set, one QP per thread, n ≤ 16 controls and c ≤ 16 rows); every world ends with an exact
+  KKT certificate (and a Farkas certificate of infeasibility before slack); a world whose
+  certificate fails is re-solved by DAQP (``FilterInfo.exact_fallback``).
 - ``"closed_form"``: exact and vectorised for at most one active row per world. The dual scalar
-  λ ≥ 0 gives u(λ) = clip(u_nom + λ a, u_min, u_max); aᵀu(λ) is piecewise linear and nondecreasing,
-  so the root of aᵀu(λ) = l is found exactly between sorted breakpoints (slack: aᵀu(λ) + λ/ρ = l).
-- ``"proxsuite"``: ProxSuite ``BatchQP`` + ``solve_in_parallel`` with exact settings (duality-gap
-  check, tight tolerances), the box stacked into C, reused across calls of one (N, n, c) shape.
-  Every result's status and KKT conditions are checked; a world that fails them is re-solved by the
-  exact DAQP path (``FilterInfo.exact_fallback``).
+  λ ≥ 0 gives v(λ) = clip(v_nom + λ â, lo, hi); â·v(λ) is piecewise linear and nondecreasing, so the
+  root of â·v(λ) = l̂ is found exactly between sorted breakpoints (slack: â·v(λ) + λ/ρ = l̂).
+- ``"proxsuite"``: ProxSuite ``BatchQP`` + ``solve_in_parallel`` with exact settings, any size: the
+  box stacked into C, the batch kept per (N, n, c) shape and warm-started from each world's previous
+  solution. Each result is polished by an exact re-solve on its active set and accepted only with a
+  KKT certificate; a world that fails is re-solved by DAQP (``FilterInfo.exact_fallback``).
 - ``"daqp"``: DAQP (dual active set, exact) in a Python loop over worlds: the reference path.
-- ``"auto"``: closed form when every world has at most one active row, else ProxSuite.
+- ``"auto"``: ``qp_kernel`` where it applies (n ≤ 16, c ≤ 16), else ``proxsuite``.
 
-All backends solve in float64 on a per-world rescaled problem (box centred, widest half-width 1,
-rows normalised), which leaves the minimiser unchanged and makes the tolerances scale-free. A world
-reported SOLVED satisfies every row to 1e-8 in those units (row norm times box half-width in the
-rows' units) and the box exactly; any backend result that does not is reported FAILED. Outputs are
-detached: the filter is not differentiable.
+A world reported SOLVED satisfies every row to 1e-8 in rescaled units (row norm 1, widest box
+half-width 1) at the returned u, checked after the cast to the output dtype (float32 outputs are
+solved against rows tightened by their rounding), and the box exactly; any result that does not is
+reported FAILED. Every output is finite. The optimum is exact to the rounding of the inputs:
+a nominal far outside the box (|v_nom| ≫ 1) costs |v_nom|·1e-16 of accuracy. Outputs are detached:
+the filter is not differentiable.
 """
 
 from __future__ import annotations
@@ -40,22 +51,20 @@ import daqp
 import numpy as np
 import proxsuite
 import torch
+import warp as wp
+
+from .kernels import qp as qpk
 
 __all__ = ["FilterInfo", "SafetyFilter", "BACKENDS", "SOLVED", "SLACK", "FAILED"]
 
 SOLVED, SLACK, FAILED = 0, 1, 2
+_REDO = 3  # a backend's world without a verified optimum: re-solved by DAQP
 
-_ROW_TOL = 1e-8  # accepted row violation in normalised units (row norm 1, widest box half-width 1)
-_KKT_TOL = 1e-7  # accepted stationarity / complementarity residual of a ProxSuite result
+_ROW_TOL = 1e-8  # accepted row violation in rescaled units (row norm 1, widest box half-width 1)
+_KKT_TOL = 1e-7  # accepted stationarity / complementarity residual (rescaled units)
 _DAQP_SETTINGS = {"primal_tol": 1e-12, "dual_tol": 1e-12}
-# the slack problem weighs s by ρ against u: with a long row (ρ‖a‖² ~ 1e12) DAQP's default
-# singularity test rejects the box-bound + row active set and reports a feasible problem infeasible
-_DAQP_SLACK_SETTINGS = {**_DAQP_SETTINGS, "sing_tol": 1e-20}
-# beyond ρ‖a‖² ~ 1e11 (rescaled units) even that fails: the active set {box bound, row} is then
-# numerically dependent. DAQP then retries with the weight ρ‖a_j‖² of each unit row capped at these
-# values in turn; where the box decides the slack (the usual case there) u is unchanged, else it
-# moves by O(1/cap) relative to the box size.
-_SLACK_WEIGHT_CAPS = (math.inf, 1e8, 1e6)
+_POLISH_TOL = 1e-11  # primal / dual residual accepted from a polished ProxSuite result (rescaled units)
+_DUAL_TOL, _ACTIVE_TOL = 1e-10, 1e-6  # ProxSuite's active set: |z| above, gap below (rescaled units)
 _PARALLEL_MIN_WORLDS = 64  # below this ProxSuite runs on one thread (PLATFORM.md)
 
 
@@ -65,15 +74,15 @@ class FilterInfo:
     input device.
 
     status: int8, 0 = SOLVED (rows and box satisfied), 1 = SLACK (rows infeasible together with the
-        box; the slack-relaxed problem was solved), 2 = FAILED (no trustworthy solution; ``u`` is
-        the backend's best effort, always finite and inside the box).
+        box; the slack problem was solved), 2 = FAILED (no trustworthy solution; ``u`` is the
+        backend's best effort, always finite and inside the box).
     solved: bool, ``status == 0``.
-    infeasible: bool, rows and box have no common point (slack was needed).
+    infeasible: bool, ``status == 1``: rows and box have no common point (slack was needed).
     slack: input dtype, max row violation ``max_j (l_j − a_jᵀu)⁺`` at the returned ``u``, in the
         rows' units (zero up to rounding when solved).
     iterations: int32, solver iterations (0 for the closed form).
-    exact_fallback: bool, the world was re-solved by the exact DAQP path because ProxSuite did not
-        return a verified optimum (always False for the other backends).
+    exact_fallback: bool, the world was re-solved by the exact DAQP path because the backend did not
+        return a certified optimum (always False for ``daqp`` and ``closed_form``).
     """
 
     status: torch.Tensor
@@ -86,46 +95,134 @@ class FilterInfo:
 
 @dataclass
 class _Scaled:
-    """One batch in the rescaled variable v, u = center + sigma·v (float64, shapes as noted).
+    """One batch in rescaled units (float64 views into the workspace): vn [N,n] nominal, lo/hi
+    [N,n] box (widest half-width 1), a_hat [N,c,n] unit rows, l_hat [N,c] bounds (-inf: inactive or
+    zero row; for float32 outputs tightened by the rounding of u), pre_infeasible [N] bool (a zero
+    row with l > 0, or a row the box alone cannot meet)."""
 
-    vn [N,n] nominal, lo/hi [N,n] box (widest half-width 1), a_hat [N,c,n] unit rows, l_hat [N,c]
-    normalised bounds (-inf: inactive or zero row), a [N,c,n] original rows and b [N,c] = (l −
-    a·center)/sigma for the slack problem (a·v + s' ≥ b, s = sigma·s'; -inf: inactive or zero row),
-    pre_infeasible [N] bool: infeasibility already certain (a zero row with l > 0, or one row that
-    the box alone cannot satisfy).
-    """
-
-    center: torch.Tensor
-    sigma: torch.Tensor
     vn: torch.Tensor
     lo: torch.Tensor
     hi: torch.Tensor
     a_hat: torch.Tensor
     l_hat: torch.Tensor
-    a: torch.Tensor
-    b: torch.Tensor
     pre_infeasible: torch.Tensor
 
 
-def _scale(u_nom, A, l, u_min, u_max) -> _Scaled:
-    center = 0.5 * (u_min + u_max)
-    sigma = (0.5 * (u_max - u_min)).amax(dim=1, keepdim=True)
-    sigma = torch.where(sigma > 0, sigma, torch.ones_like(sigma))
-    vn = (u_nom - center) / sigma
-    lo, hi = (u_min - center) / sigma, (u_max - center) / sigma
-    active = torch.isfinite(l)
-    norm = torch.linalg.vector_norm(A, dim=2)
-    zero = norm == 0
-    b = (l - torch.einsum("icn,in->ic", A, center)) / sigma[:, :1]
-    b = torch.where(active, b, torch.full_like(b, -math.inf))
-    zero_violated = (zero & active & (b > 0)).any(dim=1)
-    b = torch.where(zero, torch.full_like(b, -math.inf), b)
-    safe_norm = torch.where(zero, torch.ones_like(norm), norm)
-    a_hat = A / safe_norm[..., None]
-    l_hat = b / safe_norm
-    box_max = torch.maximum(a_hat * lo[:, None, :], a_hat * hi[:, None, :]).sum(dim=2)
-    row_unreachable = (box_max < l_hat - 1e-12).any(dim=1)
-    return _Scaled(center, sigma, vn, lo, hi, a_hat, l_hat, A, b, zero_violated | row_unreachable)
+class _Workspace:
+    """Warp arrays of one (N, n, c, device) shape, aliased by torch tensors, with the recorded
+    kernel launches (so a call costs a few copies and one launch, no allocation beyond outputs)."""
+
+    def __init__(self, N: int, n: int, c: int, device: torch.device):
+        wp.init()
+        K = n + c
+        f64 = dict(dtype=torch.float64, device=device)
+        t = self.t = {
+            "u_nom": torch.zeros(N, n, **f64), "A": torch.zeros(N, c, n, **f64), "l": torch.zeros(N, c, **f64),
+            "u_min": torch.zeros(N, n, **f64), "u_max": torch.zeros(N, n, **f64), "scale": torch.ones(N, n, **f64),
+            "center": torch.zeros(N, n, **f64), "sigma": torch.zeros(N, **f64), "x0": torch.zeros(N, K, **f64),
+            "lo": torch.zeros(N, n, **f64), "hi": torch.zeros(N, n, **f64), "ah": torch.zeros(N, c, n, **f64),
+            "lh": torch.zeros(N, c, **f64), "lt": torch.zeros(N, c, **f64), "x": torch.zeros(N, K, **f64),
+            "J": torch.zeros(N, K, K, **f64), "R": torch.zeros(N, K, K, **f64),
+            "act": torch.zeros(N, K, dtype=torch.int32, device=device), "lam": torch.zeros(N, K, **f64),
+            "d": torch.zeros(N, K, **f64), "z": torch.zeros(N, K, **f64), "r": torch.zeros(N, K, **f64),
+            "info": torch.zeros(N, 4, dtype=torch.int32, device=device), "v": torch.zeros(N, K, **f64),
+            "prestatus": torch.zeros(N, dtype=torch.int32, device=device), "u_out": torch.zeros(N, n, **f64),
+            "status": torch.zeros(N, dtype=torch.int8, device=device),
+            "solved": torch.zeros(N, dtype=torch.bool, device=device),
+            "infeasible": torch.zeros(N, dtype=torch.bool, device=device), "slack": torch.zeros(N, **f64),
+            "iterations": torch.zeros(N, dtype=torch.int32, device=device),
+            "bad": torch.zeros(1, dtype=torch.int32, device=device), "redo": torch.zeros(1, dtype=torch.int32, device=device),
+        }
+        w = {k: wp.from_torch(v) for k, v in t.items()}
+        self.w = w  # keeps the Warp arrays alive for the recorded launches
+        dev = str(device)
+        self.counters = t["bad"].numpy() if device.type == "cpu" else None
+        self.redo_count = t["redo"].numpy() if device.type == "cpu" else None
+        inputs = ["u_nom", "A", "l", "u_min", "u_max", "scale"]
+        self.solve = wp.launch(qpk.solve_kernel, dim=N, device=dev, record_cmd=True, inputs=[
+            n, c, 1.0, 0, 10 * (2 * c + 2 * n) + 20, *(w[k] for k in inputs + [
+                "center", "sigma", "x0", "lo", "hi", "ah", "lh", "lt", "x", "J", "R", "act", "lam", "d", "z", "r",
+                "info", "v", "prestatus", "u_out", "status", "solved", "infeasible", "slack", "iterations",
+                "bad", "redo"])])
+        self.rescale = wp.launch(qpk.rescale_kernel, dim=N, device=dev, record_cmd=True, inputs=[
+            n, c, 0, *(w[k] for k in inputs + ["center", "sigma", "x0", "lo", "hi", "ah", "lh", "lt", "prestatus",
+                                               "bad"])])
+        self.finish = wp.launch(qpk.finish_kernel, dim=N, device=dev, record_cmd=True, inputs=[
+            n, c, 0, *(w[k] for k in ["v", "prestatus", "A", "l", "u_min", "u_max", "scale", "center", "sigma",
+                                      "ah", "lh", "u_out", "status", "solved", "infeasible", "slack", "z", "redo"])])
+        self.params = (1.0, 0)  # (rho, out_f32) the recorded launches hold
+        self.scaled_input = False  # whether "scale" holds a caller's scale (else ones)
+        self.n, self.c = n, c
+        self.raw = ()
+
+    def set_params(self, rho: float, out_f32: int):
+        if self.params != (rho, out_f32):
+            self.solve.set_param_at_index(2, rho)
+            self.solve.set_param_at_index(3, out_f32)
+            self.finish.set_param_at_index(2, out_f32)
+            self.rescale.set_param_at_index(2, out_f32)
+            self.params = (rho, out_f32)
+
+    def load(self, u_nom, A, l, u_min, u_max, scale):
+        """Copy one batch in (float64, boxes broadcast to [N,n]) and zero the counters."""
+        self.raw = (u_nom, A, l, u_min, u_max, scale)
+        t = self.t
+        for name, x in (("u_nom", u_nom), ("A", A), ("l", l), ("u_min", u_min), ("u_max", u_max)):
+            t[name].copy_(x.detach() if x.requires_grad else x)
+        if scale is not None:
+            t["scale"].copy_(scale.detach() if scale.requires_grad else scale)
+            self.scaled_input = True
+        elif self.scaled_input:
+            t["scale"].fill_(1.0)
+            self.scaled_input = False
+        if self.counters is not None:
+            self.counters[0] = 0
+            self.redo_count[0] = 0
+        else:
+            t["bad"].zero_()
+            t["redo"].zero_()
+
+    def counts(self) -> tuple[int, int]:
+        """(invalid-input worlds, worlds to re-solve) of the last launch (a host sync on CUDA)."""
+        if self.counters is not None:
+            return int(self.counters[0]), int(self.redo_count[0])
+        return int(self.t["bad"][0]), int(self.t["redo"][0])
+
+    def check_input(self):
+        """Raise the ValueError naming the invalid input if the last launch counted one."""
+        if self.counts()[0]:
+            _check_values(*self.raw)
+
+    def scaled(self) -> _Scaled:
+        t, n = self.t, self.n
+        return _Scaled(t["x0"][:, :n], t["lo"], t["hi"], t["ah"], t["lt"], t["prestatus"] == 1)
+
+    def rescaled(self) -> _Scaled:
+        """Run the rescaling kernel alone (for the torch / numpy backends) and return its views."""
+        self.rescale.launch()
+        self.check_input()
+        return self.scaled()
+
+    def store(self, v, status, iterations):
+        """A backend's rescaled solution v [N,n], status [N] and iterations into the outputs."""
+        t = self.t
+        t["v"][:, : self.n].copy_(v)
+        t["prestatus"].copy_(status)
+        t["iterations"].copy_(iterations)
+        self.finish.launch()
+
+    def redo_by_daqp(self, filt: "SafetyFilter") -> torch.Tensor:
+        """Re-solve the worlds marked REDO with DAQP; returns their mask [N] bool."""
+        t = self.t
+        redo = t["prestatus"] == _REDO
+        worlds = torch.nonzero(redo).flatten().tolist()
+        v, status, iterations = _daqp_loop(filt, self.scaled(), worlds)
+        idx = torch.tensor(worlds, dtype=torch.int64, device=redo.device)
+        t["v"][idx, : self.n] = torch.from_numpy(v).to(redo.device)
+        t["prestatus"][idx] = torch.from_numpy(status).to(redo.device)
+        t["iterations"][idx] += torch.from_numpy(iterations).to(redo.device)
+        self.finish.launch()
+        return redo
 
 
 # ----------------------------------------------------------------------------- closed form
@@ -164,109 +261,83 @@ def _one_row_root(vn, a, b, lo, hi, w):
     return torch.where(k == 0, torch.zeros_like(lam), lam)
 
 
-def _solve_closed_form(filt: "SafetyFilter", p: _Scaled):
-    active = torch.isfinite(p.l_hat) | torch.isfinite(p.b)
-    if p.l_hat.shape[1] > 0 and int(active.sum(1).max()) > 1:
+def _solve_closed_form(filt: "SafetyFilter", ws: _Workspace):
+    p = ws.rescaled()
+    active = torch.isfinite(p.l_hat)
+    N, c, n = p.a_hat.shape
+    if c > 0 and int(active.sum(1).max()) > 1:
         raise ValueError(
             "l: backend 'closed_form' accepts at most one active row (finite l, nonzero a) per world; "
-            f"got up to {int(active.sum(1).max())}; use backend 'proxsuite', 'daqp' or 'auto'"
+            f"got up to {int(active.sum(1).max())}; use backend 'qp_kernel', 'proxsuite', 'daqp' or 'auto'"
         )
-    N, n = p.vn.shape
-    if p.l_hat.shape[1] == 0:
-        a_hat = a = torch.zeros_like(p.vn)
-        l_hat = b = torch.full_like(p.vn[:, 0], -math.inf)
+    if c == 0:
+        a = torch.zeros_like(p.vn)
+        b = torch.full_like(p.vn[:, 0], -math.inf)
     else:
         j = active.to(torch.int64).argmax(dim=1)[:, None]
-        a_hat = p.a_hat.gather(1, j[..., None].expand(N, 1, n))[:, 0]
-        a = p.a.gather(1, j[..., None].expand(N, 1, n))[:, 0]
-        l_hat, b = p.l_hat.gather(1, j)[:, 0], p.b.gather(1, j)[:, 0]
-    box_max = torch.maximum(a_hat * p.lo, a_hat * p.hi).sum(1)
-    infeasible = p.pre_infeasible | (box_max < l_hat)
-    zero_w = torch.zeros_like(l_hat)
-    lam = _one_row_root(p.vn, a_hat, l_hat, p.lo, p.hi, zero_w)
-    v_hard = (p.vn + lam[:, None] * a_hat).clamp(p.lo, p.hi)
-    w_slack = torch.full_like(l_hat, 1.0 / filt.slack_penalty)
-    lam_s = _one_row_root(p.vn, a, b, p.lo, p.hi, w_slack)
-    v_slack = (p.vn + lam_s[:, None] * a).clamp(p.lo, p.hi)
-    v = torch.where(infeasible[:, None], v_slack, v_hard)
-    status = torch.where(infeasible, SLACK, SOLVED).to(torch.int8)
-    zeros = torch.zeros(N, dtype=torch.int32, device=v.device)
-    return v, status, zeros, torch.zeros(N, dtype=torch.bool, device=v.device)
+        a = p.a_hat.gather(1, j[..., None].expand(N, 1, n))[:, 0]
+        b = p.l_hat.gather(1, j)[:, 0]
+    box_max = torch.maximum(a * p.lo, a * p.hi).sum(1)
+    infeasible = p.pre_infeasible | (box_max < b)
+    w = torch.where(infeasible, 1.0 / filt.slack_penalty, 0.0).to(b.dtype)
+    lam = _one_row_root(p.vn, a, b, p.lo, p.hi, w)
+    v = (p.vn + lam[:, None] * a).clamp(p.lo, p.hi)
+    ws.store(v, torch.where(infeasible, SLACK, SOLVED), 0)
 
 
 # ----------------------------------------------------------------------------- DAQP
 
 
-def _daqp_world(vn, a_hat, l_hat, a, b, lo, hi, rho, known_infeasible):
+def _daqp_world(vn, a_hat, l_hat, lo, hi, rho, known_infeasible):
     """Solve one rescaled world with DAQP (numpy float64). Returns (v [n], status, iterations).
 
-    Coordinates with lo == hi are fixed and eliminated first (DAQP can cycle on equal bounds).
+    Coordinates with lo == hi are fixed and eliminated first (DAQP can cycle on equal bounds). The
+    slack problem is the QP in (v, s') with s' = √ρ s ≥ 0, rows â v + s'/√ρ ≥ l̂ and H = I.
     """
     v = np.clip(vn, lo, hi)
     free = lo < hi
-    shift = a_hat[:, ~free] @ lo[~free]
-    A_f, vn_f, lo_f, hi_f = np.ascontiguousarray(a_hat[:, free]), vn[free], lo[free], hi[free]
-    n = int(free.sum())
+    act = np.isfinite(l_hat)
+    A_f = np.ascontiguousarray(a_hat[act][:, free])
+    b = l_hat[act] - a_hat[act][:, ~free] @ lo[~free]
+    vn_f, lo_f, hi_f = vn[free], lo[free], hi[free]
+    n, m = int(free.sum()), int(act.sum())
+    if n == 0:  # every coordinate fixed by the box
+        return v, (SLACK if known_infeasible or (b > _ROW_TOL).any() else SOLVED), 0
     iterations = 0
     if not known_infeasible:
-        act = np.isfinite(l_hat)
-        m = int(act.sum())
-        x, _, flag, info = daqp.solve(
-            np.eye(n), -vn_f, np.ascontiguousarray(A_f[act]),
-            np.concatenate([hi_f, np.full(m, np.inf)]), np.concatenate([lo_f, l_hat[act] - shift[act]]),
-            **_DAQP_SETTINGS,
-        )
+        x, _, flag, info = daqp.solve(np.eye(n), -vn_f, A_f, np.r_[hi_f, np.full(m, np.inf)], np.r_[lo_f, b],
+                                      **_DAQP_SETTINGS)
         iterations = int(info["iterations"])
-        if flag == 1:
+        if flag == 1 and np.isfinite(x).all():
             v[free] = np.clip(x, lo_f, hi_f)
             return v, SOLVED, iterations
         if flag != -1:  # anything but a certificate of infeasibility: no trustworthy answer
             return v, FAILED, iterations
-    # slack rows on the unit rows: â·v + ŝ ≥ l̂ with s' = ‖a‖ŝ, so the weight of ŝ is ρ‖a‖²
-    act = np.isfinite(b) & np.isfinite(l_hat)
-    m = int(act.sum())
-    rows = np.ascontiguousarray(np.hstack([A_f[act], np.eye(m)]))
-    bounds = np.concatenate([hi_f, np.full(2 * m, np.inf)]), np.concatenate([lo_f, np.zeros(m), l_hat[act] - shift[act]])
-    weight = rho * (a[act] ** 2).sum(1)
-    for cap in _SLACK_WEIGHT_CAPS:
-        H = np.diag(np.concatenate([np.ones(n), np.minimum(weight, cap)]))
-        x, _, flag, info = daqp.solve(H, np.concatenate([-vn_f, np.zeros(m)]), rows, *bounds, **_DAQP_SLACK_SETTINGS)
-        iterations += int(info["iterations"])
-        if flag == 1:
-            v[free] = np.clip(x[:n], lo_f, hi_f)
-            return v, SLACK, iterations
+    rows = np.ascontiguousarray(np.hstack([A_f, np.eye(m) / math.sqrt(rho)]))
+    x, _, flag, info = daqp.solve(
+        np.eye(n + m), np.r_[-vn_f, np.zeros(m)], rows,
+        np.r_[hi_f, np.full(2 * m, np.inf)], np.r_[lo_f, np.zeros(m), b], **_DAQP_SETTINGS,
+    )
+    iterations += int(info["iterations"])
+    if flag == 1 and np.isfinite(x).all():
+        v[free] = np.clip(x[:n], lo_f, hi_f)
+        return v, SLACK, iterations
     return v, FAILED, iterations
 
 
-def _numpy(p: _Scaled):
-    return [t.detach().cpu().numpy() for t in (p.vn, p.a_hat, p.l_hat, p.a, p.b, p.lo, p.hi, p.pre_infeasible)]
+def _daqp_loop(filt: "SafetyFilter", p: _Scaled, worlds) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """DAQP on the given worlds of p: (v [k,n], status [k], iterations [k]) numpy."""
+    arrays = [t.cpu().numpy() for t in (p.vn, p.a_hat, p.l_hat, p.lo, p.hi, p.pre_infeasible)]
+    out = [_daqp_world(*(x[i] for x in arrays[:5]), filt.slack_penalty, bool(arrays[5][i])) for i in worlds]
+    k, n = len(out), p.vn.shape[1]
+    v = np.stack([o[0] for o in out]) if k else np.zeros((0, n))
+    return v, np.array([o[1] for o in out], dtype=np.int32), np.array([o[2] for o in out], dtype=np.int32)
 
 
-def _daqp_loop(filt, arrays, worlds, v, status, iterations):
-    vn, a_hat, l_hat, a, b, lo, hi, pre = arrays
-    for i in worlds:
-        v[i], status[i], iterations[i] = _daqp_world(
-            vn[i], a_hat[i], l_hat[i], a[i], b[i], lo[i], hi[i], filt.slack_penalty, bool(pre[i])
-        )
-
-
-def _from_numpy(p: _Scaled, v, status, iterations, fallback):
-    dev = p.vn.device
-    return (
-        torch.from_numpy(v).to(dev),
-        torch.from_numpy(status).to(dev),
-        torch.from_numpy(iterations).to(dev),
-        torch.from_numpy(fallback).to(dev),
-    )
-
-
-def _solve_daqp(filt: "SafetyFilter", p: _Scaled):
-    N, n = p.vn.shape
-    v = np.empty((N, n))
-    status = np.empty(N, dtype=np.int8)
-    iterations = np.zeros(N, dtype=np.int32)
-    _daqp_loop(filt, _numpy(p), range(N), v, status, iterations)
-    return _from_numpy(p, v, status, iterations, np.zeros(N, dtype=bool))
+def _solve_daqp(filt: "SafetyFilter", ws: _Workspace):
+    p = ws.rescaled()
+    v, status, iterations = _daqp_loop(filt, p, range(p.vn.shape[0]))
+    ws.store(torch.from_numpy(v), torch.from_numpy(status), torch.from_numpy(iterations))
 
 
 # ----------------------------------------------------------------------------- ProxSuite
@@ -280,98 +351,116 @@ def _proxsuite_settings(s, max_iter: int):
     s.eps_duality_gap_rel = 0.0
     s.eps_primal_inf = 1e-12
     s.max_iter = max_iter
+    s.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
 
 
-def _solve_proxsuite(filt: "SafetyFilter", p: _Scaled):
-    arrays = _numpy(p)
-    vn, a_hat, l_hat, _, _, lo, hi, pre = arrays
+def _polish_on_active_set(x, z, vn, C, lower, upper):
+    """Exact re-solve of ``min ½‖v − vn‖², lower ≤ C v ≤ upper`` on the active set that ProxSuite's
+    duals z name (z < 0: lower bound, z > 0: upper; at the bound by x), with its KKT certificate. numpy, batched:
+    x, vn [N,n]; z, lower, upper [N,m]; C [N,m,n]. Returns (v [N,n], ok [N] bool)."""
+    Cx = np.einsum("imn,in->im", C, x)
+    with np.errstate(invalid="ignore"):  # inf - inf on unbounded sides
+        at_lower = (z < -_DUAL_TOL) & (Cx - lower <= _ACTIVE_TOL)
+        at_upper = (z > _DUAL_TOL) & (upper - Cx <= _ACTIVE_TOL)
+    sign = np.where(at_lower, 1.0, np.where(at_upper, -1.0, 0.0))
+    bound = np.where(at_lower, lower, np.where(at_upper, -upper, 0.0))
+    G = C * sign[..., None]  # active constraints as G v ≥ bound (inactive: zero rows)
+    active = (sign != 0).astype(float)
+    gram = G @ np.swapaxes(G, 1, 2) + np.eye(G.shape[1]) * (1.0 - active)[:, None, :]
+    rhs = (np.nan_to_num(bound, posinf=0.0, neginf=0.0) - np.einsum("imn,in->im", G, vn)) * active
+    mu = np.einsum("imk,ik->im", np.linalg.pinv(gram), rhs)
+    v = vn + np.einsum("imn,im->in", G, mu)
+    Cv = np.einsum("imn,in->im", C, v)
+    with np.errstate(invalid="ignore"):
+        primal = np.maximum(lower - Cv, Cv - upper).max(1)
+        on_face = np.abs(np.einsum("imn,in->im", G, v) - bound) * active
+    # tight: on the right active set both hold to rounding; a wrong set within looser tolerances
+    # can sit far from the optimum when rows are nearly parallel
+    ok = np.isfinite(v).all(1) & (primal <= _POLISH_TOL) & (mu.min(1, initial=0.0) >= -_POLISH_TOL)
+    ok &= np.nan_to_num(on_face, nan=np.inf).max(1, initial=0.0) <= _POLISH_TOL
+    return np.where(ok[:, None], v, x), ok
+
+
+def _solve_proxsuite(filt: "SafetyFilter", ws: _Workspace):
+    p = ws.rescaled()
+    vn, a_hat, l_hat, lo, hi, pre = (t.cpu().numpy() for t in (p.vn, p.a_hat, p.l_hat, p.lo, p.hi, p.pre_infeasible))
     N, c, n = a_hat.shape
-    # known-infeasible worlds get a trivial problem (no rows) and go to the slack path below
+    # known-infeasible worlds get a trivial problem (no rows) and go to DAQP's slack path below
     l_rows = np.where(pre[:, None], -np.inf, l_hat)
-    C = np.concatenate([np.where(np.isfinite(l_rows)[..., None], a_hat, 0.0), np.broadcast_to(np.eye(n), (N, n, n))], 1)
-    C = np.ascontiguousarray(C)
+    C = np.ascontiguousarray(np.concatenate(
+        [np.where(np.isfinite(l_rows)[..., None], a_hat, 0.0), np.broadcast_to(np.eye(n), (N, n, n))], 1))
     lower = np.ascontiguousarray(np.concatenate([l_rows, lo], 1))
     upper = np.ascontiguousarray(np.concatenate([np.full((N, c), np.inf), hi], 1))
     key = (N, n, c)
-    fresh = filt._batch_key != key
-    if fresh:
-        filt._batch, filt._batch_key = proxsuite.proxqp.dense.BatchQP(N), key
+    batch = filt._batches.get(key)
+    if batch is None:
+        batch = filt._batches[key] = proxsuite.proxqp.dense.BatchQP(N)
         eye = np.eye(n)
         for i in range(N):
-            qp = filt._batch.init_qp_in_place(n, 0, c + n)
+            qp = batch.init_qp_in_place(n, 0, c + n)
             _proxsuite_settings(qp.settings, filt.max_iter)
             qp.init(eye, -vn[i], None, None, C[i], lower[i], upper[i])
     else:
         for i in range(N):
-            filt._batch.get(i).update(g=-vn[i], C=C[i], l=lower[i], u=upper[i])
+            batch.get(i).update(g=-vn[i], C=C[i], l=lower[i], u=upper[i])
     # the process's thread budget (torch follows OMP_NUM_THREADS): OpenMP threads spinning on a
     # core another process needs stalled a contended run 10-20x
     cores = min(len(os.sched_getaffinity(0)), torch.get_num_threads())
     threads = filt.num_threads or (1 if N < _PARALLEL_MIN_WORLDS else cores)
-    proxsuite.proxqp.dense.solve_in_parallel(filt._batch, threads)
+    proxsuite.proxqp.dense.solve_in_parallel(batch, threads)
     x = np.empty((N, n))
     z = np.empty((N, c + n))
-    ok = np.empty(N, dtype=bool)
     iterations = np.empty(N, dtype=np.int32)
-    solved = proxsuite.proxqp.PROXQP_SOLVED
     for i in range(N):
-        r = filt._batch.get(i).results
-        x[i], z[i], ok[i], iterations[i] = r.x, r.z, r.info.status == solved, r.info.iter
-    ok &= ~pre & _kkt_ok(x, z, vn, C, lower, upper)
-    v = np.clip(x, lo, hi)
-    status = np.zeros(N, dtype=np.int8)
-    redo = np.flatnonzero(~ok)
-    _daqp_loop(filt, arrays, redo, v, status, iterations)
-    fallback = ~ok & ~pre  # known-infeasible worlds were never ProxSuite's to solve
-    return _from_numpy(p, v, status, iterations, fallback)
+        r = batch.get(i).results
+        x[i], z[i], iterations[i] = r.x, r.z, r.info.iter
+    v, ok = _polish_on_active_set(x, z, vn, C, lower, upper)
+    status = np.where(ok, SOLVED, _REDO).astype(np.int32)
+    known = np.flatnonzero(pre)
+    v[known], status[known], iterations[known] = _daqp_loop(filt, p, known)
+    ws.store(torch.from_numpy(np.clip(v, lo, hi)), torch.from_numpy(status), torch.from_numpy(iterations))
 
 
-def _kkt_ok(x, z, vn, C, lower, upper):
-    """KKT check of ProxSuite results for min ½‖x − vn‖², lower ≤ Cx ≤ upper (z < 0: lower active)."""
-    stationarity = np.abs(x - vn + np.einsum("imn,im->in", C, z)).max(1)
-    Cx = np.einsum("imn,in->im", C, x)
-    primal = np.maximum(lower - Cx, Cx - upper).max(1)
-    # a multiplier on an infinite bound must vanish: measure it against a unit distance there
-    dist_lo = np.where(np.isfinite(lower), Cx - np.where(np.isfinite(lower), lower, 0.0), 1.0)
-    dist_hi = np.where(np.isfinite(upper), np.where(np.isfinite(upper), upper, 0.0) - Cx, 1.0)
-    complementarity = np.maximum(np.maximum(-z, 0) * np.abs(dist_lo), np.maximum(z, 0) * np.abs(dist_hi)).max(1)
-    finite = np.isfinite(x).all(1) & np.isfinite(z).all(1)
-    return finite & (stationarity <= _KKT_TOL) & (primal <= _ROW_TOL) & (complementarity <= _KKT_TOL)
+# ----------------------------------------------------------------------------- Warp kernel and registry
 
 
-# ----------------------------------------------------------------------------- registry
+def _solve_kernel(filt: "SafetyFilter", ws: _Workspace):
+    ws.solve.launch()
+    ws.check_input()
 
 
-def _solve_auto(filt: "SafetyFilter", p: _Scaled):
-    active = torch.isfinite(p.l_hat) | torch.isfinite(p.b)
-    if p.l_hat.shape[1] == 0 or int(active.sum(1).max()) <= 1:
-        return _solve_closed_form(filt, p)
-    return _solve_proxsuite(filt, p)
+def _solve_auto(filt: "SafetyFilter", ws: _Workspace):
+    fits = ws.n <= qpk.MAX_CONTROLS and ws.c <= qpk.MAX_ROWS
+    (_solve_kernel if fits else _solve_proxsuite)(filt, ws)
 
 
 BACKENDS: dict[str, Callable] = {
+    "qp_kernel": _solve_kernel,
     "proxsuite": _solve_proxsuite,
     "closed_form": _solve_closed_form,
     "daqp": _solve_daqp,
     "auto": _solve_auto,
 }
+"""name -> backend(filter, workspace): fills the workspace's outputs for the loaded batch."""
 
 
 # ----------------------------------------------------------------------------- public class
 
 
-def _check(u_nom, A, l, u_min, u_max):
-    named = {"u_nom": u_nom, "A": A, "l": l, "u_min": u_min, "u_max": u_max}
-    for name, t in named.items():
+def _check_structure(u_nom, A, l, u_min, u_max, scale):
+    """Types, dtypes, devices and shapes (cheap); values are checked in the kernels."""
+    named = (("u_nom", u_nom), ("A", A), ("l", l), ("u_min", u_min), ("u_max", u_max))
+    for name, t in named:
         if not isinstance(t, torch.Tensor):
             raise ValueError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
-    if u_nom.dtype not in (torch.float32, torch.float64):
-        raise ValueError(f"u_nom: dtype must be torch.float32 or torch.float64, got {u_nom.dtype}")
-    for name, t in named.items():
-        if t.dtype != u_nom.dtype:
-            raise ValueError(f"{name}: dtype {t.dtype} differs from u_nom's {u_nom.dtype}; use one dtype")
-        if t.device != u_nom.device:
-            raise ValueError(f"{name}: device {t.device} differs from u_nom's {u_nom.device}; use one device")
+    dtype, dev = u_nom.dtype, u_nom.device
+    if dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"u_nom: dtype must be torch.float32 or torch.float64, got {dtype}")
+    for name, t in named:
+        if t.dtype != dtype:
+            raise ValueError(f"{name}: dtype {t.dtype} differs from u_nom's {dtype}; use one dtype")
+        if t.device != dev:
+            raise ValueError(f"{name}: device {t.device} differs from u_nom's {dev}; use one device")
     if u_nom.dim() != 2:
         raise ValueError(f"u_nom: expected shape [N, n], got {tuple(u_nom.shape)}")
     N, n = u_nom.shape
@@ -380,46 +469,38 @@ def _check(u_nom, A, l, u_min, u_max):
     if A.dim() != 3 or A.shape[0] != N or A.shape[2] != n:
         raise ValueError(f"A: expected shape [N={N}, c, n={n}], got {tuple(A.shape)}")
     c = A.shape[1]
-    if tuple(l.shape) != (N, c):
+    if l.shape != (N, c):
         raise ValueError(f"l: expected shape [N={N}, c={c}], got {tuple(l.shape)}")
-    bounds = []
     for name, t in (("u_min", u_min), ("u_max", u_max)):
-        if tuple(t.shape) not in ((n,), (N, n)):
+        if t.shape != (n,) and t.shape != (N, n):
             raise ValueError(f"{name}: expected shape [n={n}] or [N={N}, n={n}], got {tuple(t.shape)}")
-        bounds.append(t.expand(N, n))
+    if scale is not None:
+        if not isinstance(scale, torch.Tensor) or scale.dtype != dtype or scale.device != dev:
+            raise ValueError(f"scale: expected a torch.Tensor of u_nom's dtype {dtype} on {dev}")
+        if scale.shape != (n,) and scale.shape != (N, n):
+            raise ValueError(f"scale: expected shape [n={n}] or [N={N}, n={n}], got {tuple(scale.shape)}")
+    return N, n, c
+
+
+def _check_values(u_nom, A, l, u_min, u_max, scale):
+    """The ValueError naming the first invalid input (run when a kernel counted one)."""
     for name, t in (("u_nom", u_nom), ("A", A), ("u_min", u_min), ("u_max", u_max)):
         if not torch.isfinite(t).all():
             raise ValueError(f"{name}: must be finite (no NaN or inf)")
     if torch.isnan(l).any() or (l == math.inf).any():
         raise ValueError("l: must be finite or -inf (an inactive row); got NaN or +inf")
-    if (bounds[0] > bounds[1]).any():
-        raise ValueError("u_min, u_max: need u_min <= u_max elementwise")
-    return bounds
-
-
-def _check_scale(scale, u_nom) -> torch.Tensor:
-    """``scale`` as ``[N, n]`` in u_nom's dtype and device, or a ValueError naming the problem."""
-    N, n = u_nom.shape
-    if not isinstance(scale, torch.Tensor) or scale.dtype != u_nom.dtype or scale.device != u_nom.device:
-        raise ValueError(f"scale: expected a torch.Tensor of u_nom's dtype {u_nom.dtype} on {u_nom.device}")
-    if tuple(scale.shape) not in ((n,), (N, n)):
-        raise ValueError(f"scale: expected shape [n={n}] or [N={N}, n={n}], got {tuple(scale.shape)}")
-    if not (torch.isfinite(scale).all() and (scale > 0).all()):
+    if scale is not None and not (torch.isfinite(scale).all() and (scale > 0).all()):
         raise ValueError("scale: must be finite and > 0")
-    return scale.expand(N, n)
-
-
-def _row_gap(A, l, u) -> torch.Tensor:
-    """``[N]``: the largest row violation ``max_j (l_j − a_jᵀu)⁺`` (0 without active rows)."""
-    gap = torch.where(torch.isfinite(l), l - torch.einsum("icn,in->ic", A, u), torch.zeros_like(l))
-    return gap.clamp_min(0).amax(1) if gap.shape[1] else torch.zeros(u.shape[0], dtype=u.dtype, device=u.device)
+    if (u_min > u_max).any():
+        raise ValueError("u_min, u_max: need u_min <= u_max elementwise")
+    raise ValueError("u_min, u_max, scale: u_min/scale and u_max/scale must be finite")
 
 
 class SafetyFilter:
     """Batched projection of nominal controls onto ``{u : A u ≥ l, u_min ≤ u ≤ u_max}``.
 
-    backend: a key of :data:`BACKENDS` ("auto", "proxsuite", "closed_form", "daqp").
-    slack_penalty: ρ > 0 of the slack-relaxed problem used for infeasible worlds.
+    backend: a key of :data:`BACKENDS` ("auto", "qp_kernel", "proxsuite", "closed_form", "daqp").
+    slack_penalty: ρ > 0 of the slack problem used for infeasible worlds (module docstring).
     num_threads: ProxSuite threads; None: 1 below 64 worlds, else the process's thread budget
         (the available cores, capped by ``torch.get_num_threads()``, which follows OMP_NUM_THREADS).
     max_iter: ProxSuite iteration cap per QP (a world that hits it is re-solved exactly by DAQP).
@@ -439,45 +520,34 @@ class SafetyFilter:
         self.slack_penalty = float(slack_penalty)
         self.num_threads = num_threads
         self.max_iter = max_iter
-        self._batch = None
-        self._batch_key = None
+        self._batches = {}  # (N, n, c) -> ProxSuite BatchQP, kept across calls (warm starts)
+        self._workspaces = {}  # (N, n, c, device) -> _Workspace
 
     def solve(self, u_nom, A, l, u_min, u_max, scale=None) -> tuple[torch.Tensor, FilterInfo]:
         """Filter a batch. u_nom [N,n], A [N,c,n], l [N,c] (-inf: inactive row), u_min/u_max [n] or
         [N,n], all one float dtype and device; scale [n] or [N,n] > 0 (optional): the unit of each
         input's change in the objective. Returns u [N,n] (input dtype) and a :class:`FilterInfo`.
         """
-        lo, hi = _check(u_nom, A, l, u_min, u_max)
-        if scale is not None:
-            s = _check_scale(scale, u_nom)
-            u, info = self.solve(u_nom / s, A * s[:, None, :], l, lo / s, hi / s)
-            return torch.minimum(torch.maximum(u * s, lo), hi), info  # the box exactly, after rounding u·s
-        dtype = u_nom.dtype
-        f64 = [t.detach().to(torch.float64) for t in (u_nom, A, l, lo, hi)]
-        u_nom64, A64, l64, lo64, hi64 = f64
-        N = u_nom.shape[0]
-        dev = u_nom.device
+        N, n, c = _check_structure(u_nom, A, l, u_min, u_max, scale)
+        dtype, dev = u_nom.dtype, u_nom.device
         if N == 0:
             empty = torch.zeros(0, device=dev)
             return u_nom.detach().clone(), FilterInfo(
                 empty.to(torch.int8), empty.bool(), empty.bool(), empty.to(dtype), empty.to(torch.int32), empty.bool()
             )
-        p = _scale(u_nom64, A64, l64, lo64, hi64)
-        v, status, iterations, fallback = BACKENDS[self.backend](self, p)
-        u64 = torch.minimum(torch.maximum(p.center + p.sigma * v, lo64), hi64)
-        # truthfulness guard: SOLVED must satisfy every row to tolerance
-        residual = torch.einsum("icn,in->ic", p.a_hat, (u64 - p.center) / p.sigma) - p.l_hat
-        worst = torch.where(torch.isfinite(p.l_hat), -residual, torch.zeros_like(residual))
-        worst = worst.amax(1) if worst.shape[1] else torch.zeros(N, dtype=torch.float64, device=dev)
-        status = torch.where((status == SOLVED) & (worst > _ROW_TOL), FAILED, status).to(torch.int8)
-        u = u64.to(dtype)
-        slack = _row_gap(A64, l64, u.to(torch.float64))
-        info = FilterInfo(
-            status=status,
-            solved=status == SOLVED,
-            infeasible=status == SLACK,
-            slack=slack.to(dtype),
-            iterations=iterations.to(torch.int32),
-            exact_fallback=fallback,
+        key = (N, n, c, dev)
+        ws = self._workspaces.get(key)
+        if ws is None:
+            ws = self._workspaces[key] = _Workspace(N, n, c, dev)
+        ws.load(u_nom, A, l, u_min, u_max, scale)
+        ws.set_params(self.slack_penalty, int(dtype == torch.float32))
+        BACKENDS[self.backend](self, ws)
+        if ws.counts()[1]:
+            fallback = ws.redo_by_daqp(self)
+        else:
+            fallback = torch.zeros(N, dtype=torch.bool, device=dev)
+        t = ws.t
+        return t["u_out"].to(dtype, copy=True), FilterInfo(
+            status=t["status"].clone(), solved=t["solved"].clone(), infeasible=t["infeasible"].clone(),
+            slack=t["slack"].to(dtype, copy=True), iterations=t["iterations"].clone(), exact_fallback=fallback,
         )
-        return u, info

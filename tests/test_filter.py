@@ -103,7 +103,7 @@ def kkt_residual(u, u_nom, A, l, lo, hi, active_tol=1e-7):
 
 BACKEND_CASES = [
     (backend, n, c)
-    for backend in ("proxsuite", "daqp", "closed_form", "auto")
+    for backend in ("qp_kernel", "proxsuite", "daqp", "closed_form", "auto")
     for n in (4, 7)
     for c in (1, 4, 8)
     if not (backend == "closed_form" and c > 1)
@@ -115,7 +115,7 @@ def test_backend_matches_exact_reference(backend, n, c):
     args, u_ref = reference_case(n, c)
     u, info = SafetyFilter(backend).solve(*args)
     assert info.solved.all()
-    assert (u - u_ref).abs().max() < 1e-6
+    assert (u - u_ref).abs().max() < 1e-9
     assert not info.infeasible.any()
 
 
@@ -161,14 +161,16 @@ def test_closed_form_rejects_two_active_rows():
         SafetyFilter("closed_form").solve(*args)
 
 
-def test_auto_uses_closed_form_for_one_row_and_proxsuite_for_more():
-    args1 = feasible_batch(8, 4, 1, seed=1)
-    _, info1 = SafetyFilter("auto").solve(*args1)
-    assert (info1.iterations == 0).all()
-    args4 = feasible_batch(8, 4, 4, seed=1)
-    u_auto, info4 = SafetyFilter("auto").solve(*args4)
-    u_px, _ = SafetyFilter("proxsuite").solve(*args4)
-    assert (info4.iterations > 0).all() and torch.equal(u_auto, u_px)
+def test_auto_uses_the_kernel_within_its_sizes_and_proxsuite_beyond():
+    args = feasible_batch(8, 4, 4, seed=1)
+    u_auto, info = SafetyFilter("auto").solve(*args)
+    u_kernel, _ = SafetyFilter("qp_kernel").solve(*args)
+    assert info.solved.all() and torch.equal(u_auto, u_kernel)
+    wide = feasible_batch(4, 3, 17, seed=1)  # 17 rows: beyond the kernel
+    u_auto, info = SafetyFilter("auto").solve(*wide)
+    u_px, _ = SafetyFilter("proxsuite").solve(*wide)
+    assert info.solved.all() and torch.equal(u_auto, u_px)
+    assert (u_auto - SafetyFilter("daqp").solve(*wide)[0]).abs().max() < 1e-9
 
 
 def infeasible_batch(N, n, c, seed):
@@ -212,7 +214,7 @@ def test_infeasible_worlds_get_slack_and_all_backends_agree(n, c):
         assert info_ref.status[i] == (SLACK if m > 1e-6 else SOLVED), (i, m)
     for b, (u, info) in results.items():
         assert torch.equal(info.status, info_ref.status), b
-        assert (u - u_ref).abs().max() < 1e-6, b
+        assert (u - u_ref).abs().max() < 1e-9, b
         assert torch.isfinite(u).all() and (info.slack[info.infeasible] > 0).all()
 
 
@@ -239,18 +241,19 @@ def test_slack_solution_is_the_penalised_optimum():
 
 
 def test_slack_penalty_trades_control_against_violation():
-    # one row u1 + u2 >= 8 over the box [-1, 3]^2 (at most 6) at u_nom = (0, 0): infeasible; a small ρ
-    # keeps u nearer u_nom and leaves more slack than a large one.
+    # one row u1 + u2 >= 8 over the box [-1, 3]^2 (at most 6) at u_nom = (0, 0): infeasible. The slack
+    # problem weighs the unit row's violation: min 2t² + ρ (8 − 2t)²/2 at u = (t, t). ρ = 0.5:
+    # 4t = 8 − 2t, t = 4/3, slack 8 − 8/3 = 16/3. A large ρ pushes u to the box corner (3, 3).
     u_nom = torch.zeros(1, 2, dtype=F64)
     A = torch.tensor([[[1.0, 1.0]]], dtype=F64)
     lo, hi = -torch.ones(2, dtype=F64), 3 * torch.ones(2, dtype=F64)
+    l = torch.tensor([[8.0]], dtype=F64)
     for backend in BACKENDS:
-        u_small, info_small = SafetyFilter(backend, slack_penalty=0.5).solve(u_nom, A, torch.tensor([[8.0]], dtype=F64), lo, hi)
-        u_big, _ = SafetyFilter(backend, slack_penalty=1e6).solve(u_nom, A, torch.tensor([[8.0]], dtype=F64), lo, hi)
-        # ρ = 0.5: u = λ(1,1) with 2λ + λ/0.5 = 8 -> λ = 2, s = 4
-        torch.testing.assert_close(u_small, torch.tensor([[2.0, 2.0]], dtype=F64), atol=1e-8, rtol=0)
-        torch.testing.assert_close(info_small.slack, torch.tensor([4.0], dtype=F64), atol=1e-8, rtol=0)
-        torch.testing.assert_close(u_big, torch.tensor([[3.0, 3.0]], dtype=F64), atol=1e-6, rtol=0)
+        u_small, info_small = SafetyFilter(backend, slack_penalty=0.5).solve(u_nom, A, l, lo, hi)
+        u_big, _ = SafetyFilter(backend, slack_penalty=1e6).solve(u_nom, A, l, lo, hi)
+        torch.testing.assert_close(u_small, torch.full((1, 2), 4 / 3, dtype=F64), atol=1e-9, rtol=0)
+        torch.testing.assert_close(info_small.slack, torch.tensor([16 / 3], dtype=F64), atol=1e-9, rtol=0)
+        torch.testing.assert_close(u_big, torch.tensor([[3.0, 3.0]], dtype=F64), atol=1e-9, rtol=0)
 
 
 def test_zero_rows_are_ignored_or_force_slack():
@@ -258,7 +261,7 @@ def test_zero_rows_are_ignored_or_force_slack():
     A[:, 1] = 0.0
     l[:2, 1] = -0.5  # 0 ≥ -0.5 always holds
     l[2:, 1] = 0.25  # 0 ≥ 0.25 never holds
-    for backend in ("proxsuite", "daqp", "auto"):
+    for backend in ("qp_kernel", "proxsuite", "daqp", "auto"):
         u, info = SafetyFilter(backend).solve(u_nom, A, l, lo, hi)
         assert info.status.tolist() == [SOLVED, SOLVED, SLACK, SLACK], backend
         torch.testing.assert_close(info.slack[2:], torch.full((2,), 0.25, dtype=F64), atol=1e-9, rtol=0)
@@ -268,18 +271,17 @@ def test_zero_rows_are_ignored_or_force_slack():
         assert (A[2:, 0] * u[2:]).sum(1).ge(l[2:, 0] - 1e-6).all()
 
 
-def test_batchqp_is_reused_and_updated_in_place():
+def test_batchqp_is_kept_per_shape_and_updated_in_place():
     f = SafetyFilter("proxsuite")
-    first = feasible_batch(16, 7, 4, seed=21)
-    f.solve(*first)
-    batch = f._batch
+    f.solve(*feasible_batch(16, 7, 4, seed=21))
+    batch = f._batches[(16, 7, 4)]
     second = feasible_batch(16, 7, 4, seed=22)
     u, info = f.solve(*second)
-    assert f._batch is batch
+    assert f._batches[(16, 7, 4)] is batch
     assert info.solved.all() and not info.exact_fallback.any()
-    assert (u - reference(*second)).abs().max() < 1e-6
+    assert (u - reference(*second)).abs().max() < 1e-9
     f.solve(*feasible_batch(8, 7, 4, seed=23))
-    assert f._batch is not batch  # new shape, new batch
+    assert f._batches[(16, 7, 4)] is batch and (8, 7, 4) in f._batches  # a new shape adds a batch
 
 
 def test_float32_in_float32_out_and_shared_box():
@@ -289,11 +291,13 @@ def test_float32_in_float32_out_and_shared_box():
     u64_rows, _ = SafetyFilter("proxsuite").solve(u_nom, A, l, box_lo.expand(16, 4), box_hi.expand(16, 4))
     assert (u64 - u64_rows).abs().max() < 1e-9
     args32 = [t.float() for t in (u_nom, A, l, box_lo, box_hi)]
-    for backend in ("proxsuite", "daqp", "auto"):
+    for backend in ("qp_kernel", "proxsuite", "daqp", "auto"):
         u32, info32 = SafetyFilter(backend).solve(*args32)
         assert u32.dtype == torch.float32 and info32.slack.dtype == torch.float32
         assert info32.status.dtype == torch.int8 and info32.iterations.dtype == torch.int32
-        assert (u32.double() - SafetyFilter(backend).solve(*[t.double() for t in args32])[0]).abs().max() < 1e-6
+        # float32 rounding of the inputs, and (kernel) rows tightened by the rounding of u
+        assert (u32.double() - SafetyFilter(backend).solve(*[t.double() for t in args32])[0]).abs().max() < 1e-5
+        assert info32.solved.all(), backend
 
 
 def test_filter_info_fields_are_per_world_tensors():
@@ -342,7 +346,7 @@ def test_bad_settings_raise_value_error(kwargs, name):
 
 
 def test_unknown_backend_message_lists_accepted_names():
-    with pytest.raises(ValueError, match="closed_form.*daqp.*proxsuite"):
+    with pytest.raises(ValueError, match="closed_form.*daqp.*proxsuite.*qp_kernel"):
         SafetyFilter("osqp")
 
 
@@ -444,7 +448,8 @@ def weighted_by_daqp(u_nom, A, l, lo, hi, s):
     return x
 
 
-@pytest.mark.parametrize("backend,c", [("closed_form", 1), ("proxsuite", 1), ("proxsuite", 4), ("daqp", 4), ("auto", 4)])
+@pytest.mark.parametrize("backend,c", [("closed_form", 1), ("proxsuite", 1), ("proxsuite", 4), ("daqp", 4),
+                                       ("qp_kernel", 4), ("auto", 4)])
 def test_scaled_objective_matches_a_direct_weighted_solve(backend, c):
     u_nom, A, l, lo, hi = feasible_batch(16, 4, c, seed=31 + c)
     s = torch.tensor([70.0, 1.0, 5.0, 0.2], dtype=F64)  # inputs in very different units
@@ -454,7 +459,7 @@ def test_scaled_objective_matches_a_direct_weighted_solve(backend, c):
     assert info.solved.all()
     ref = torch.from_numpy(np.stack([weighted_by_daqp(*(t[i].numpy() for t in (u_nom, A, l, lo, hi)), s.numpy())
                                      for i in range(16)]))
-    assert ((u - ref) / s).abs().max() < 1e-6
+    assert ((u - ref) / s).abs().max() < 1e-9
     # the unweighted projection is a different point: the scale matters
     u_plain, _ = SafetyFilter(backend).solve(u_nom, A, l, lo, hi)
     assert ((u_plain - ref) / s).abs().max() > 1e-2
@@ -469,3 +474,88 @@ def test_bad_scale_raises_value_error(scale, match):
     u_nom, A, l, lo, hi = feasible_batch(2, 4, 1, seed=0)
     with pytest.raises(ValueError, match=match):
         SafetyFilter().solve(u_nom, A, l, lo, hi, scale=scale)
+
+
+# ----------------------------------------------------------------------------- regressions (issue #11)
+
+MULTI_ROW = [b for b in BACKENDS if b != "closed_form"]
+
+
+def one_world(u_nom, A, l, lo, hi, dtype=F64):
+    return [torch.tensor(x, dtype=dtype)[None] for x in (u_nom, A, l)] + [torch.tensor(x, dtype=dtype) for x in (lo, hi)]
+
+
+@pytest.mark.parametrize("backend", MULTI_ROW)
+def test_slack_weighs_unit_rows_whatever_their_length(backend):
+    # n = 1, box [-10, 10], u_nom = 0, rows 1e6 u >= 1e6 (u >= 1) and -u >= 0 (u <= 0): infeasible.
+    # The slack problem u² + ρ (1 − u)² + ρ u² has its minimum at u = ρ / (1 + 2ρ); a cap on the
+    # weight of the long row (the old behaviour) gave 0.990099 at every ρ.
+    rho = 1e6
+    args = one_world([0.0], [[1e6], [-1.0]], [1e6, 0.0], [-10.0], [10.0])
+    u, info = SafetyFilter(backend, slack_penalty=rho).solve(*args)
+    assert info.status.tolist() == [SLACK]
+    assert abs(float(u[0, 0]) - rho / (1 + 2 * rho)) < 1e-12
+    assert abs(float(info.slack[0]) - 1e6 * (1 - rho / (1 + 2 * rho))) < 1e-3
+
+
+@pytest.mark.parametrize("backend", MULTI_ROW)
+def test_tiny_rows_give_a_finite_slack_optimum(backend):
+    # rows of norm ~1e-7 (DAQP once returned x = NaN with "solved" on the capped slack weight)
+    args = one_world([0.0, 0.0], [[1e-7, 0.0], [-1e-7, 0.0]], [2e-7, 0.5e-7], [-1.0, -1.0], [1.0, 1.0])
+    u, info = SafetyFilter(backend, slack_penalty=1e6).solve(*args)
+    # unit rows u1 >= 2 and u1 <= -0.5, box [-1, 1]: min u1² + ρ (2 − u1)² + ρ (u1 + 0.5)² over the box
+    rho = 1e6
+    assert info.status.tolist() == [SLACK] and torch.isfinite(u).all()
+    assert abs(float(u[0, 0]) - 1.5 * rho / (1 + 2 * rho)) < 1e-12 and float(u[0, 1]) == 0.0
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("magnitude", [1e200, 1e-200])
+def test_row_norms_neither_overflow_nor_underflow(backend, magnitude):
+    # the same half-space u1 + u2 >= 1 written with huge or tiny coefficients: the same answer
+    plain = one_world([-2.0, 0.0], [[1.0, 1.0]], [1.0], [-1.0, -1.0], [1.0, 1.0])
+    scaled = one_world([-2.0, 0.0], [[magnitude, magnitude]], [magnitude], [-1.0, -1.0], [1.0, 1.0])
+    u, info = SafetyFilter(backend).solve(*scaled)
+    assert info.status.tolist() == [SOLVED]
+    torch.testing.assert_close(u, SafetyFilter(backend).solve(*plain)[0], atol=1e-12, rtol=0)
+    torch.testing.assert_close(u, torch.tensor([[0.0, 1.0]], dtype=F64), atol=1e-12, rtol=0)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_far_nominal_is_projected_to_rounding_of_its_size(backend):
+    # u_nom 1e12 box widths away: the answer is exact up to |u_nom|·eps (the rounding of the input)
+    u_nom = np.array([1e12, 3e12])
+    args = one_world(u_nom, [[1.0, -1.0]], [0.5], [-1.0, -1.0], [1.0, 1.0])
+    u, info = SafetyFilter(backend).solve(*args)
+    exact = exact_by_enumeration(u_nom, np.array([[1.0, -1.0]]), np.array([0.5]), -np.ones(2), np.ones(2))
+    assert info.status.tolist() == [SOLVED]
+    assert np.abs(u[0].numpy() - exact).max() <= 4e12 * np.finfo(float).eps
+    assert float(u[0, 0] - u[0, 1]) >= 0.5 - 1e-8
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_float32_solved_worlds_hold_their_rows_after_the_cast(backend):
+    c = 1 if backend == "closed_form" else 4
+    u_nom, A, l, lo, hi = (t.float() for t in feasible_batch(256, 7, c, seed=41))
+    lo, hi = lo + 100.0, hi + 100.0  # a box away from zero: float32 rounding of u is ~1e-5 there
+    l = l + torch.einsum("icn,n->ic", A, torch.full((7,), 100.0))
+    u, info = SafetyFilter(backend).solve(u_nom, A, l, lo, hi)
+    assert u.dtype == torch.float32 and info.solved.any()
+    A64, u64, l64 = A.double(), u.double(), l.double()
+    gap = (l64 - torch.einsum("icn,in->ic", A64, u64)) / A64.norm(dim=2)
+    sigma = 0.5 * (hi - lo).double().amax(1, keepdim=True)
+    assert ((gap / sigma)[info.solved] <= 1e-8).all()
+    assert ((u >= lo) & (u <= hi)).all()
+
+
+@pytest.mark.parametrize("backend", MULTI_ROW)
+def test_nearly_parallel_rows_and_scale_are_exact(backend):
+    u_nom, A, l, lo, hi = feasible_batch(32, 7, 4, seed=43)
+    A[:, 1] = A[:, 0] + 1e-7 * torch.randn(32, 7, generator=torch.Generator().manual_seed(0), dtype=F64)
+    l[:, 1] = l[:, 0]
+    s = torch.tensor([70.0, 1.0, 5.0, 0.2, 1.0, 3.0, 0.5], dtype=F64)
+    args = (u_nom * s, A / s, l, lo * s, hi * s)
+    u, info = SafetyFilter(backend).solve(*args, scale=s)
+    ref, _ = SafetyFilter("daqp").solve(*args, scale=s)
+    assert info.solved.all()
+    assert ((u - ref) / s).abs().max() < 1e-9

@@ -1,0 +1,559 @@
+"""Batched exact small QPs, one world per thread: the safety filter's projection
+
+    minimise ‖w − w_nom‖²  subject to  a_j·w ≥ l_j (c rows),  w_lo ≤ w ≤ w_hi,   w = u / scale,
+
+solved by the Goldfarb–Idnani dual active-set method (H = I, so J is orthogonal; rank-one QR
+updates by Givens rotations), in float64, on a per-world rescaled problem (box centred, widest
+half-width 1, rows of unit norm computed safely: divided by max |a| before the norm).
+
+When the rows and the box have no common point (certified by a Farkas combination of the rows),
+the world gets the slack problem instead,
+
+    minimise ‖v − v_nom‖² + ρ Σ_j max(0, l̂_j − â_j·v)²  over the box,
+
+solved as the same QP in (v, s') with s' = √ρ s ≥ 0 and rows â_j·v + s'_j/√ρ ≥ l̂_j (H stays I).
+
+Every world ends with an exact KKT certificate (primal feasibility, dual feasibility,
+complementarity, stationarity in rescaled units); a world whose certificate fails gets status
+REDO (for the caller's reference path) and is counted in ``redo[0]``. A world with invalid input
+(NaN, +inf in l, u_min > u_max, scale ≤ 0) is counted in ``bad[0]``.
+
+Array shapes below: N worlds, n controls, c rows, K = n + c (the slack problem's dimension). The
+``*_u`` arrays are in the caller's units; v, â, l̂ are dimensionless (rescaled units).
+"""
+
+import warp as wp
+
+MAX_CONTROLS = 16  # n the kernel accepts (beyond: the filter's general backend)
+MAX_ROWS = 16  # c the kernel accepts
+
+SOLVED = wp.constant(0)
+SLACK = wp.constant(1)
+FAILED = wp.constant(2)
+REDO = wp.constant(3)  # certificate failed: re-solve by the reference path
+
+ROW_TOL = wp.constant(wp.float64(1e-8))  # accepted row violation, rescaled units
+KKT_TOL = wp.constant(wp.float64(1e-7))  # accepted stationarity / complementarity residual
+ADD_TOL = wp.constant(wp.float64(1e-13))  # a constraint violated by more than this enters
+DEP_TOL = wp.constant(wp.float64(1e-24))  # ‖J₂ᵀn‖² below this: n depends on the active normals
+STEP_TOL = wp.constant(wp.float64(1e-14))  # dual direction entries above this limit the step
+FARKAS_TOL = wp.constant(wp.float64(1e-12))  # certified infeasibility margin per unit multiplier
+F32_EPS = wp.constant(wp.float64(2.0**-23))  # float32 rounding bound (relative), with margin 2x
+
+
+@wp.func
+def _ndot(i: int, j: int, n: int, c: int, w: wp.float64, ah: wp.array3d(dtype=wp.float64),
+          x: wp.array2d(dtype=wp.float64)):
+    """n_j · x[i] for constraint j: rows [â_j, w e_j] (j < c), +e (box low), −e (box high), e_{n+j} (s' ≥ 0)."""
+    if j < c:
+        s = wp.float64(0.0)
+        for m in range(n):
+            s += ah[i, j, m] * x[i, m]
+        if w > wp.float64(0.0):
+            s += w * x[i, n + j]
+        return s
+    if j < c + n:
+        return x[i, j - c]
+    if j < c + 2 * n:
+        return -x[i, j - c - n]
+    return x[i, n + j - c - 2 * n]
+
+
+@wp.func
+def _bound(i: int, j: int, n: int, c: int, lh: wp.array2d(dtype=wp.float64),
+           lo: wp.array2d(dtype=wp.float64), hi: wp.array2d(dtype=wp.float64)):
+    """Right-hand side b_j of constraint j (−inf: inactive)."""
+    INF = wp.float64(wp.inf)
+    if j < c:
+        return lh[i, j]
+    if j < c + n:
+        return lo[i, j - c]
+    if j < c + 2 * n:
+        return -hi[i, j - c - n]
+    if lh[i, j - c - 2 * n] == -INF:
+        return -INF
+    return wp.float64(0.0)
+
+
+@wp.func
+def _jtn(i: int, j: int, n: int, c: int, K: int, w: wp.float64, ah: wp.array3d(dtype=wp.float64),
+         J: wp.array3d(dtype=wp.float64), d: wp.array2d(dtype=wp.float64)):
+    """d[i] = Jᵀ n_j."""
+    for k in range(K):
+        if j < c:
+            s = wp.float64(0.0)
+            for m in range(n):
+                s += J[i, m, k] * ah[i, j, m]
+            if w > wp.float64(0.0):
+                s += w * J[i, n + j, k]
+            d[i, k] = s
+        elif j < c + n:
+            d[i, k] = J[i, j - c, k]
+        elif j < c + 2 * n:
+            d[i, k] = -J[i, j - c - n, k]
+        else:
+            d[i, k] = J[i, n + j - c - 2 * n, k]
+
+
+@wp.func
+def _rotate_J(i: int, K: int, k1: int, k2: int, cg: wp.float64, sg: wp.float64, J: wp.array3d(dtype=wp.float64)):
+    for m in range(K):
+        a = J[i, m, k1]
+        b = J[i, m, k2]
+        J[i, m, k1] = cg * a + sg * b
+        J[i, m, k2] = -sg * a + cg * b
+
+
+@wp.func
+def _goldfarb_idnani(i: int, n: int, c: int, K: int, w: wp.float64, max_iter: int,
+                     ah: wp.array3d(dtype=wp.float64), lh: wp.array2d(dtype=wp.float64),
+                     lo: wp.array2d(dtype=wp.float64), hi: wp.array2d(dtype=wp.float64),
+                     x0: wp.array2d(dtype=wp.float64), x: wp.array2d(dtype=wp.float64),
+                     J: wp.array3d(dtype=wp.float64), R: wp.array3d(dtype=wp.float64),
+                     act: wp.array2d(dtype=wp.int32), lam: wp.array2d(dtype=wp.float64),
+                     d: wp.array2d(dtype=wp.float64), z: wp.array2d(dtype=wp.float64),
+                     r: wp.array2d(dtype=wp.float64), info: wp.array2d(dtype=wp.int32)):
+    """min ½‖x − x0‖² s.t. n_j·x ≥ b_j over the constraints of _ndot (the slack set when w > 0).
+
+    Writes x[i], the active set act[i, :q] with multipliers lam[i, :q] and info[i] = (outcome,
+    q, iterations, p): outcome 0 optimal, 1 infeasible (n_p = Σ r_k n_act_k with r ≤ 0 in r[i]),
+    2 iteration limit.
+    """
+    INF = wp.float64(wp.inf)
+    M = c + 2 * n
+    if w > wp.float64(0.0):
+        M = 2 * c + 2 * n
+    for a in range(K):
+        x[i, a] = x0[i, a]
+        for e in range(K):
+            J[i, a, e] = wp.float64(0.0)
+        J[i, a, a] = wp.float64(1.0)
+    q = int(0)
+    it = int(0)
+    outcome = int(-1)
+    p = int(-1)
+    while outcome < 0:
+        p = int(-1)
+        sp = wp.float64(-ADD_TOL)
+        for j in range(M):
+            b = _bound(i, j, n, c, lh, lo, hi)
+            if b > -INF:
+                s = _ndot(i, j, n, c, w, ah, x) - b
+                if s < sp:
+                    sp = s
+                    p = j
+        if p < 0:
+            outcome = 0
+            break
+        lp = wp.float64(0.0)
+        added = int(0)
+        while added == 0:
+            it += 1
+            if it > max_iter:
+                outcome = 2
+                break
+            _jtn(i, p, n, c, K, w, ah, J, d)
+            zn = wp.float64(0.0)
+            for k in range(q, K):
+                zn += d[i, k] * d[i, k]
+            for kk in range(q):
+                k = q - 1 - kk
+                s = d[i, k]
+                for m in range(k + 1, q):
+                    s -= R[i, k, m] * r[i, m]
+                r[i, k] = s / R[i, k, k]
+            t1 = wp.float64(INF)
+            drop = int(-1)
+            for k in range(q):
+                if r[i, k] > STEP_TOL:
+                    tk = lam[i, k] / r[i, k]
+                    if tk < t1:
+                        t1 = tk
+                        drop = k
+            t2 = wp.float64(INF)
+            if zn > DEP_TOL:
+                t2 = wp.max(-sp / zn, wp.float64(0.0))
+            t = wp.min(t1, t2)
+            if t == INF:
+                outcome = 1
+                break
+            for k in range(q):
+                lam[i, k] = lam[i, k] - t * r[i, k]
+            lp += t
+            if t2 < INF:
+                for a in range(K):
+                    za = wp.float64(0.0)
+                    for k in range(q, K):
+                        za += J[i, a, k] * d[i, k]
+                    x[i, a] = x[i, a] + t * za
+            if t2 <= t1:  # full step: p joins the active set
+                for kk in range(K - 1 - q):
+                    k = K - 1 - kk
+                    ga = d[i, k - 1]
+                    gb = d[i, k]
+                    if gb != wp.float64(0.0):
+                        h = wp.sqrt(ga * ga + gb * gb)
+                        _rotate_J(i, K, k - 1, k, ga / h, gb / h, J)
+                        d[i, k - 1] = h
+                        d[i, k] = wp.float64(0.0)
+                for m in range(q + 1):
+                    R[i, m, q] = d[i, m]
+                act[i, q] = p
+                lam[i, q] = lp
+                q += 1
+                added = 1
+            else:  # partial step: drop the blocking constraint, restore R's triangle
+                for k in range(drop, q - 1):
+                    for m in range(k + 2):
+                        R[i, m, k] = R[i, m, k + 1]
+                    act[i, k] = act[i, k + 1]
+                    lam[i, k] = lam[i, k + 1]
+                q -= 1
+                for k in range(drop, q):
+                    ga = R[i, k, k]
+                    gb = R[i, k + 1, k]
+                    if gb != wp.float64(0.0):
+                        h = wp.sqrt(ga * ga + gb * gb)
+                        cg = ga / h
+                        sg = gb / h
+                        for col in range(k, q):
+                            r1 = R[i, k, col]
+                            r2 = R[i, k + 1, col]
+                            R[i, k, col] = cg * r1 + sg * r2
+                            R[i, k + 1, col] = -sg * r1 + cg * r2
+                        _rotate_J(i, K, k, k + 1, cg, sg, J)
+                sp = _ndot(i, p, n, c, w, ah, x) - _bound(i, p, n, c, lh, lo, hi)
+        if outcome >= 0:
+            break
+    info[i, 0] = outcome
+    info[i, 1] = q
+    info[i, 2] = it
+    info[i, 3] = p
+
+
+@wp.func
+def _kkt_ok(i: int, n: int, c: int, K: int, w: wp.float64, q: int,
+            ah: wp.array3d(dtype=wp.float64), lh: wp.array2d(dtype=wp.float64),
+            lo: wp.array2d(dtype=wp.float64), hi: wp.array2d(dtype=wp.float64),
+            x0: wp.array2d(dtype=wp.float64), x: wp.array2d(dtype=wp.float64),
+            act: wp.array2d(dtype=wp.int32), lam: wp.array2d(dtype=wp.float64), z: wp.array2d(dtype=wp.float64)):
+    """KKT certificate of x[i] with active set act[i, :q], multipliers lam[i, :q] (z[i]: scratch)."""
+    INF = wp.float64(wp.inf)
+    M = c + 2 * n
+    if w > wp.float64(0.0):
+        M = 2 * c + 2 * n
+    ok = bool(True)
+    for j in range(M):
+        b = _bound(i, j, n, c, lh, lo, hi)
+        if b > -INF:
+            if _ndot(i, j, n, c, w, ah, x) - b < -ROW_TOL:
+                ok = False
+    scale = wp.float64(1.0)
+    for a in range(K):
+        z[i, a] = x[i, a] - x0[i, a]
+        scale = wp.max(scale, wp.abs(x0[i, a]))
+    for k in range(q):
+        j = act[i, k]
+        mu = lam[i, k]
+        if mu < -KKT_TOL:
+            ok = False
+        gap = _ndot(i, j, n, c, w, ah, x) - _bound(i, j, n, c, lh, lo, hi)
+        if wp.abs(mu * gap) > KKT_TOL:
+            ok = False
+        # subtract mu n_j from the stationarity residual
+        if j < c:
+            for m in range(n):
+                z[i, m] = z[i, m] - mu * ah[i, j, m]
+            if w > wp.float64(0.0):
+                z[i, n + j] = z[i, n + j] - mu * w
+        elif j < c + n:
+            z[i, j - c] = z[i, j - c] - mu
+        elif j < c + 2 * n:
+            z[i, j - c - n] = z[i, j - c - n] + mu
+        else:
+            z[i, n + j - c - 2 * n] = z[i, n + j - c - 2 * n] - mu
+    for a in range(K):
+        if not (wp.abs(z[i, a]) <= KKT_TOL * scale):  # also catches NaN
+            ok = False
+    return ok
+
+
+@wp.func
+def _farkas_ok(i: int, n: int, c: int, q: int, p: int, ah: wp.array3d(dtype=wp.float64),
+               lh: wp.array2d(dtype=wp.float64), lo: wp.array2d(dtype=wp.float64),
+               hi: wp.array2d(dtype=wp.float64), act: wp.array2d(dtype=wp.int32),
+               r: wp.array2d(dtype=wp.float64), g: wp.array2d(dtype=wp.float64)):
+    """Certified infeasibility: row multipliers y ≥ 0 (1 for p, −r for the active rows) with
+    Σ y_j l̂_j − max over the box of (Σ y_j â_j)·v > FARKAS_TOL Σ y_j (g[i]: scratch)."""
+    for m in range(n):
+        g[i, m] = wp.float64(0.0)
+    total = wp.float64(0.0)
+    rhs = wp.float64(0.0)
+    for k in range(q + 1):
+        j = int(p)
+        y = wp.float64(1.0)
+        if k < q:
+            j = act[i, k]
+            y = -r[i, k]
+        if j < c:
+            y = wp.max(y, wp.float64(0.0))
+            total += y
+            rhs += y * lh[i, j]
+            for m in range(n):
+                g[i, m] = g[i, m] + y * ah[i, j, m]
+    box = wp.float64(0.0)
+    for m in range(n):
+        box += wp.max(g[i, m] * lo[i, m], g[i, m] * hi[i, m])
+    return total > wp.float64(0.0) and rhs - box > FARKAS_TOL * total
+
+
+@wp.func
+def _rescale(i: int, n: int, c: int, out_f32: int, u_nom: wp.array2d(dtype=wp.float64), A: wp.array3d(dtype=wp.float64),
+             l: wp.array2d(dtype=wp.float64), u_min: wp.array2d(dtype=wp.float64),
+             u_max: wp.array2d(dtype=wp.float64), scale: wp.array2d(dtype=wp.float64),
+             center: wp.array2d(dtype=wp.float64), sigma: wp.array1d(dtype=wp.float64),
+             x0: wp.array2d(dtype=wp.float64), lo: wp.array2d(dtype=wp.float64),
+             hi: wp.array2d(dtype=wp.float64), ah: wp.array3d(dtype=wp.float64),
+             lh: wp.array2d(dtype=wp.float64), lt: wp.array2d(dtype=wp.float64)):
+    """World i in rescaled units: w = u/scale = center + sigma v; lt = lh, or with out_f32 the rows
+    tightened by the float32 rounding of u (so that they hold after the cast). Returns 0 valid
+    input, 1 invalid, 2 infeasible already (a zero row with l > 0, or a row the box alone cannot meet)."""
+    INF = wp.float64(wp.inf)
+    valid = bool(True)
+    half = wp.float64(0.0)
+    for m in range(n):
+        s = scale[i, m]
+        a = u_min[i, m] / s
+        b = u_max[i, m] / s
+        if not (wp.isfinite(u_nom[i, m]) and wp.isfinite(s) and s > wp.float64(0.0) and wp.isfinite(a)
+                and wp.isfinite(b) and a <= b):
+            valid = False
+        center[i, m] = wp.float64(0.5) * a + wp.float64(0.5) * b
+        half = wp.max(half, wp.float64(0.5) * b - wp.float64(0.5) * a)
+    if half <= wp.float64(0.0):
+        half = wp.float64(1.0)
+    sigma[i] = half
+    for m in range(n):
+        s = scale[i, m]
+        x0[i, m] = (u_nom[i, m] / s - center[i, m]) / half
+        lo[i, m] = (u_min[i, m] / s - center[i, m]) / half
+        hi[i, m] = (u_max[i, m] / s - center[i, m]) / half
+    pre = bool(False)
+    for j in range(c):
+        if wp.isnan(l[i, j]) or l[i, j] == INF:
+            valid = False
+        big = wp.float64(0.0)
+        for m in range(n):
+            if not wp.isfinite(A[i, j, m]):
+                valid = False
+            big = wp.max(big, wp.abs(A[i, j, m] * scale[i, m]))
+        if l[i, j] == -INF or not (big > wp.float64(0.0)) or not wp.isfinite(big):
+            if big == wp.float64(0.0) and l[i, j] > wp.float64(0.0):
+                pre = True
+            lh[i, j] = -INF
+            for m in range(n):
+                ah[i, j, m] = wp.float64(0.0)
+        else:
+            norm2 = wp.float64(0.0)
+            dot = wp.float64(0.0)
+            for m in range(n):
+                a = A[i, j, m] * scale[i, m] / big
+                ah[i, j, m] = a
+                norm2 += a * a
+                dot += a * center[i, m]
+            norm = wp.sqrt(norm2)
+            reach = wp.float64(0.0)
+            for m in range(n):
+                a = ah[i, j, m] / norm
+                ah[i, j, m] = a
+                reach += wp.max(a * lo[i, m], a * hi[i, m])
+            lh[i, j] = (l[i, j] / big - dot) / (half * norm)
+            if reach < lh[i, j] - FARKAS_TOL:
+                pre = True
+        lt[i, j] = lh[i, j]
+        if out_f32 != 0 and lh[i, j] > -INF:
+            for m in range(n):
+                lt[i, j] = lt[i, j] + wp.abs(ah[i, j, m]) * F32_EPS * wp.max(
+                    wp.abs(u_min[i, m]), wp.abs(u_max[i, m])) / (scale[i, m] * half)
+    if not valid:
+        return 1
+    if pre:
+        return 2
+    return 0
+
+
+@wp.func
+def _finish(i: int, n: int, c: int, out_f32: int, prestatus: int, v: wp.array2d(dtype=wp.float64),
+            A: wp.array3d(dtype=wp.float64), l: wp.array2d(dtype=wp.float64),
+            u_min: wp.array2d(dtype=wp.float64), u_max: wp.array2d(dtype=wp.float64),
+            scale: wp.array2d(dtype=wp.float64), center: wp.array2d(dtype=wp.float64),
+            sigma: wp.array1d(dtype=wp.float64), ah: wp.array3d(dtype=wp.float64),
+            lh: wp.array2d(dtype=wp.float64), u_out: wp.array2d(dtype=wp.float64),
+            status: wp.array1d(dtype=wp.int8), solved: wp.array1d(dtype=wp.bool),
+            infeasible: wp.array1d(dtype=wp.bool), slack: wp.array1d(dtype=wp.float64),
+            vr: wp.array2d(dtype=wp.float64), redo: wp.array1d(dtype=wp.int32)):
+    """u = scale (center + sigma v) in the box, rounded to the output dtype (float32 when out_f32),
+    then checked AFTER the rounding: SOLVED needs every row to ROW_TOL (else FAILED); a non-finite
+    v gives FAILED with u the box centre. slack[i]: max_j (l_j − a_j·u)⁺ in the rows' units.
+    A world with prestatus REDO keeps that status and is counted in redo[0]."""
+    INF = wp.float64(wp.inf)
+    st = int(prestatus)
+    finite = bool(True)
+    for m in range(n):
+        if not wp.isfinite(v[i, m]):
+            finite = False
+    if not finite:
+        st = FAILED
+    for m in range(n):
+        vm = wp.float64(0.0)
+        if finite:
+            vm = v[i, m]
+        u = scale[i, m] * (center[i, m] + sigma[i] * vm)
+        if out_f32 != 0:
+            u = wp.float64(wp.float32(u))
+        u = wp.min(wp.max(u, u_min[i, m]), u_max[i, m])
+        u_out[i, m] = u
+        vr[i, m] = (u / scale[i, m] - center[i, m]) / sigma[i]
+    worst = wp.float64(0.0)
+    for j in range(c):
+        if lh[i, j] > -INF:
+            s = wp.float64(0.0)
+            for m in range(n):
+                s += ah[i, j, m] * vr[i, m]
+            worst = wp.max(worst, lh[i, j] - s)
+        if l[i, j] > -INF:
+            s = wp.float64(0.0)
+            for m in range(n):
+                s += A[i, j, m] * u_out[i, m]
+            slack[i] = wp.max(slack[i], l[i, j] - s)
+    if st == SOLVED and worst > ROW_TOL:
+        st = FAILED
+    if st == REDO:
+        wp.atomic_add(redo, 0, 1)
+    status[i] = wp.int8(st)
+    solved[i] = st == SOLVED
+    infeasible[i] = st == SLACK
+
+
+@wp.func
+def _hard(i: int, n: int, c: int, max_iter: int, ah: wp.array3d(dtype=wp.float64),
+          lb: wp.array2d(dtype=wp.float64), lo: wp.array2d(dtype=wp.float64), hi: wp.array2d(dtype=wp.float64),
+          x0: wp.array2d(dtype=wp.float64), x: wp.array2d(dtype=wp.float64),
+          J: wp.array3d(dtype=wp.float64), R: wp.array3d(dtype=wp.float64),
+          act: wp.array2d(dtype=wp.int32), lam: wp.array2d(dtype=wp.float64),
+          d: wp.array2d(dtype=wp.float64), z: wp.array2d(dtype=wp.float64),
+          r: wp.array2d(dtype=wp.float64), info: wp.array2d(dtype=wp.int32)):
+    """The hard problem with row bounds lb[i]: SOLVED (certified optimum), SLACK (certified
+    infeasible) or REDO."""
+    zero = wp.float64(0.0)
+    _goldfarb_idnani(i, n, c, n, zero, max_iter, ah, lb, lo, hi, x0, x, J, R, act, lam, d, z, r, info)
+    if info[i, 0] == 0:
+        if _kkt_ok(i, n, c, n, zero, info[i, 1], ah, lb, lo, hi, x0, x, act, lam, z):
+            return SOLVED
+    elif info[i, 0] == 1:
+        if _farkas_ok(i, n, c, info[i, 1], info[i, 3], ah, lb, lo, hi, act, r, z):
+            return SLACK
+    return REDO
+
+
+@wp.kernel(enable_backward=False)
+def solve_kernel(n: int, c: int, rho: wp.float64, out_f32: int, max_iter: int,
+                 u_nom: wp.array2d(dtype=wp.float64), A: wp.array3d(dtype=wp.float64),
+                 l: wp.array2d(dtype=wp.float64), u_min: wp.array2d(dtype=wp.float64),
+                 u_max: wp.array2d(dtype=wp.float64), scale: wp.array2d(dtype=wp.float64),
+                 center: wp.array2d(dtype=wp.float64), sigma: wp.array1d(dtype=wp.float64),
+                 x0: wp.array2d(dtype=wp.float64), lo: wp.array2d(dtype=wp.float64),
+                 hi: wp.array2d(dtype=wp.float64), ah: wp.array3d(dtype=wp.float64),
+                 lh: wp.array2d(dtype=wp.float64), lt: wp.array2d(dtype=wp.float64),
+                 x: wp.array2d(dtype=wp.float64), J: wp.array3d(dtype=wp.float64), R: wp.array3d(dtype=wp.float64),
+                 act: wp.array2d(dtype=wp.int32), lam: wp.array2d(dtype=wp.float64),
+                 d: wp.array2d(dtype=wp.float64), z: wp.array2d(dtype=wp.float64),
+                 r: wp.array2d(dtype=wp.float64), info: wp.array2d(dtype=wp.int32),
+                 v: wp.array2d(dtype=wp.float64), prestatus: wp.array1d(dtype=wp.int32),
+                 u_out: wp.array2d(dtype=wp.float64), status: wp.array1d(dtype=wp.int8),
+                 solved: wp.array1d(dtype=wp.bool), infeasible: wp.array1d(dtype=wp.bool),
+                 slack: wp.array1d(dtype=wp.float64), iterations: wp.array1d(dtype=wp.int32),
+                 bad: wp.array1d(dtype=wp.int32), redo: wp.array1d(dtype=wp.int32)):
+    """Rescale, solve (hard, else certified-infeasible slack), certify and finish world i.
+
+    Inputs (caller's units, float64): u_nom, u_min, u_max, scale [N,n]; A [N,c,n]; l [N,c]
+    (−inf: inactive); rho: slack penalty ρ > 0; out_f32: round u to float32 before the final check.
+    Workspace: center, x0, lo, hi [N,n]; sigma [N]; ah [N,c,n]; lh, lt [N,c]; x, lam, d, z, r, v [N,K];
+    J, R [N,K,K]; act [N,K]; info [N,4]; prestatus [N]. Outputs: u_out [N,n], status/solved/
+    infeasible/slack/iterations [N]; bad[0], redo[0] counters (zeroed by the caller).
+    """
+    INF = wp.float64(wp.inf)
+    i = wp.tid()
+    slack[i] = wp.float64(0.0)
+    kind = _rescale(i, n, c, out_f32, u_nom, A, l, u_min, u_max, scale, center, sigma, x0, lo, hi, ah, lh, lt)
+    if kind == 1:
+        wp.atomic_add(bad, 0, 1)
+        for m in range(n):
+            u_out[i, m] = wp.float64(0.0)
+        status[i] = wp.int8(FAILED)
+        solved[i] = False
+        infeasible[i] = False
+        iterations[i] = 0
+        return
+    K = n + c
+    st = int(SLACK)  # kind 2: infeasible already
+    iters = int(0)
+    if kind == 0:
+        st = -1
+        if out_f32 != 0:  # first against the rows tightened by the float32 rounding of u
+            st = _hard(i, n, c, max_iter, ah, lt, lo, hi, x0, x, J, R, act, lam, d, z, r, info)
+            iters = info[i, 2]
+            if st != SOLVED:
+                st = -1
+        if st < 0:
+            st = _hard(i, n, c, max_iter, ah, lh, lo, hi, x0, x, J, R, act, lam, d, z, r, info)
+            iters += info[i, 2]
+    if st == SLACK:
+        for j in range(c):
+            x0[i, n + j] = wp.float64(0.0)
+        w = wp.float64(1.0) / wp.sqrt(rho)
+        _goldfarb_idnani(i, n, c, K, w, max_iter, ah, lh, lo, hi, x0, x, J, R, act, lam, d, z, r, info)
+        iters += info[i, 2]
+        if info[i, 0] != 0 or not _kkt_ok(i, n, c, K, w, info[i, 1], ah, lh, lo, hi, x0, x, act, lam, z):
+            st = REDO
+    iterations[i] = iters
+    for m in range(n):
+        v[i, m] = x[i, m]
+    prestatus[i] = st
+    _finish(i, n, c, out_f32, st, v, A, l, u_min, u_max, scale, center, sigma, ah, lh, u_out, status,
+            solved, infeasible, slack, z, redo)
+
+
+@wp.kernel(enable_backward=False)
+def rescale_kernel(n: int, c: int, out_f32: int, u_nom: wp.array2d(dtype=wp.float64), A: wp.array3d(dtype=wp.float64),
+                   l: wp.array2d(dtype=wp.float64), u_min: wp.array2d(dtype=wp.float64),
+                   u_max: wp.array2d(dtype=wp.float64), scale: wp.array2d(dtype=wp.float64),
+                   center: wp.array2d(dtype=wp.float64), sigma: wp.array1d(dtype=wp.float64),
+                   x0: wp.array2d(dtype=wp.float64), lo: wp.array2d(dtype=wp.float64),
+                   hi: wp.array2d(dtype=wp.float64), ah: wp.array3d(dtype=wp.float64),
+                   lh: wp.array2d(dtype=wp.float64), lt: wp.array2d(dtype=wp.float64),
+                   prestatus: wp.array1d(dtype=wp.int32), bad: wp.array1d(dtype=wp.int32)):
+    """The rescaled problem alone, for the other backends (arrays as in solve_kernel; they solve
+    against lt); prestatus[i] = 1 where infeasibility is already certain, else 0."""
+    i = wp.tid()
+    kind = _rescale(i, n, c, out_f32, u_nom, A, l, u_min, u_max, scale, center, sigma, x0, lo, hi, ah, lh, lt)
+    if kind == 1:
+        wp.atomic_add(bad, 0, 1)
+    prestatus[i] = wp.where(kind == 2, 1, 0)
+
+
+@wp.kernel(enable_backward=False)
+def finish_kernel(n: int, c: int, out_f32: int, v: wp.array2d(dtype=wp.float64), prestatus: wp.array1d(dtype=wp.int32),
+                  A: wp.array3d(dtype=wp.float64), l: wp.array2d(dtype=wp.float64),
+                  u_min: wp.array2d(dtype=wp.float64), u_max: wp.array2d(dtype=wp.float64),
+                  scale: wp.array2d(dtype=wp.float64), center: wp.array2d(dtype=wp.float64),
+                  sigma: wp.array1d(dtype=wp.float64), ah: wp.array3d(dtype=wp.float64),
+                  lh: wp.array2d(dtype=wp.float64), u_out: wp.array2d(dtype=wp.float64),
+                  status: wp.array1d(dtype=wp.int8), solved: wp.array1d(dtype=wp.bool),
+                  infeasible: wp.array1d(dtype=wp.bool), slack: wp.array1d(dtype=wp.float64),
+                  z: wp.array2d(dtype=wp.float64), redo: wp.array1d(dtype=wp.int32)):
+    """u, status and slack from another backend's rescaled solution v [N,n] and status (prestatus)."""
+    i = wp.tid()
+    slack[i] = wp.float64(0.0)
+    _finish(i, n, c, out_f32, prestatus[i], v, A, l, u_min, u_max, scale, center, sigma, ah, lh, u_out,
+            status, solved, infeasible, slack, z, redo)
