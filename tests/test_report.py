@@ -140,6 +140,30 @@ def test_plot_writes_a_png_with_drawn_content(tmp_path):
     assert os.listdir(tmp_path) == ["traj.png"]
 
 
+def test_plot_draws_every_obstacle_and_the_floor(tmp_path):
+    """K spheres per trial and the floor line each add ink (same axes: the extra sphere lies
+    inside the trajectories' extent)."""
+    import numpy as np
+    from PIL import Image
+
+    pos, goal, centre, radius, start = scene_batch()
+
+    def ink(name, centres, radii, floor):
+        path = tmp_path / name
+        report.plot_trajectories(path, pos, goal, centres, radii, start, max_trials=3, floor=floor)
+        return (np.asarray(Image.open(path).convert("L")) < 200).sum()
+
+    second = centre + torch.tensor([0.0, 0.25, 0.2])
+    one = ink("one.png", centre[:, None], radius[:, None], None)
+    two = ink("two.png", torch.stack([centre, second], 1), torch.stack([radius, radius], 1), None)
+    assert two > one * 1.05
+    assert ink("floor.png", centre[:, None], radius[:, None], 0.0) > one
+    with pytest.raises(ValueError, match="obstacle_radii"):
+        report.plot_trajectories(tmp_path / "x.png", pos, goal, torch.stack([centre, second], 1), radius, start)
+    with pytest.raises(ValueError, match="floor"):
+        report.plot_trajectories(tmp_path / "x.png", pos, goal, centre, radius, start, floor=float("nan"))
+
+
 @pytest.mark.parametrize("change, match", [
     (lambda a: a.update(goal=torch.zeros(4, 2)), "goal"),
     (lambda a: a.update(start=torch.zeros(3, 3)), "start"),

@@ -143,14 +143,17 @@ def _check(name: str, t, shape: tuple) -> torch.Tensor:
 
 def plot_trajectories(path_png: str | os.PathLike, pos: Mapping[str, torch.Tensor], goal: torch.Tensor,
                       obstacle_centres: torch.Tensor, obstacle_radii: torch.Tensor, start: torch.Tensor,
-                      margin: float = 0.0, max_trials: int = 6, title: str | None = None) -> None:
+                      margin: float = 0.0, max_trials: int = 6, title: str | None = None,
+                      floor: float | None = 0.0) -> None:
     """Plot trajectories to a PNG: per method a top view (x–y) and a side view (x–z).
 
     pos: ``{method: [T+1, N, 3]}`` positions (m); T may differ between methods, N may not.
-    goal, start, obstacle_centres: ``[N, 3]`` (m); obstacle_radii: ``[N]`` (m), one sphere per
-    trial, drawn as its true outline (solid) and, when ``margin > 0``, the outline grown by the
-    safety margin (dashed). Trial i keeps one colour in every panel. Only the first
-    ``max_trials`` trials are drawn. Uses matplotlib's Agg canvas (no global backend change).
+    goal, start: ``[N, 3]`` (m). obstacle_centres ``[N, 3]`` or ``[N, K, 3]`` (m) and
+    obstacle_radii ``[N]`` or ``[N, K]`` (m): K spheres per trial, each drawn as its true outline
+    (solid) and, when ``margin > 0``, the outline grown by the safety margin (dashed). floor: the
+    height (m) of the arena floor, drawn in the side views (``None``: no floor). Trial i keeps one
+    colour in every panel. Only the first ``max_trials`` trials are drawn. Uses matplotlib's Agg
+    canvas (no global backend change).
     """
     try:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -172,12 +175,15 @@ def plot_trajectories(path_png: str | os.PathLike, pos: Mapping[str, torch.Tenso
         paths[method] = p.detach().cpu().double().numpy()
     goal = _check("goal", goal, (n, 3))
     start = _check("start", start, (n, 3))
-    centres = _check("obstacle_centres", obstacle_centres, (n, 3))
-    radii = _check("obstacle_radii", obstacle_radii, (n,))
+    k = obstacle_centres.shape[1] if isinstance(obstacle_centres, torch.Tensor) and obstacle_centres.ndim == 3 else 0
+    centres = _check("obstacle_centres", obstacle_centres, (n, k, 3) if k else (n, 3)).reshape(n, -1, 3)
+    radii = _check("obstacle_radii", obstacle_radii, (n, k) if k else (n,)).reshape(n, -1)
     if not isinstance(max_trials, int) or max_trials < 1:
         raise ValueError(f"max_trials: got {max_trials!r}; accepted: an int >= 1")
     if not math.isfinite(margin) or margin < 0:
         raise ValueError(f"margin: got {margin!r}; accepted: a finite number >= 0 (m)")
+    if floor is not None and not math.isfinite(floor):
+        raise ValueError(f"floor: got {floor!r}; accepted: a finite height (m) or None")
 
     shown = min(n, max_trials)
     colours = [f"C{i % 10}" for i in range(shown)]
@@ -187,14 +193,18 @@ def plot_trajectories(path_png: str | os.PathLike, pos: Mapping[str, torch.Tenso
     for row, (method, p) in zip(axes, paths.items()):
         for ax, (j, view) in zip(row, [(1, "top view (x–y)"), (2, "side view (x–z)")]):
             for i, c in enumerate(colours):
-                ax.add_patch(Circle((centres[i, 0], centres[i, j]), radii[i], facecolor=to_rgba(c, 0.2),
-                                    edgecolor=c, linewidth=1.2))
-                if margin > 0:
-                    ax.add_patch(Circle((centres[i, 0], centres[i, j]), radii[i] + margin, fill=False,
-                                        edgecolor=c, linestyle="--", linewidth=1.0))
+                for centre, radius in zip(centres[i], radii[i]):
+                    ax.add_patch(Circle((centre[0], centre[j]), radius, facecolor=to_rgba(c, 0.2),
+                                        edgecolor=c, linewidth=1.2))
+                    if margin > 0:
+                        ax.add_patch(Circle((centre[0], centre[j]), radius + margin, fill=False,
+                                            edgecolor=c, linestyle="--", linewidth=1.0))
                 ax.plot(p[:, i, 0], p[:, i, j], color=c, linewidth=1.6)
                 ax.plot(start[i, 0], start[i, j], "o", color=c, markeredgecolor="k", markersize=7)
                 ax.plot(goal[i, 0], goal[i, j], "*", color=c, markeredgecolor="k", markersize=13)
+            if j == 2 and floor is not None:
+                ax.axhline(floor, color="0.25", linewidth=2.0)
+                ax.axhspan(floor - 0.05, floor, facecolor="none", edgecolor="0.5", hatch="///", linewidth=0)
             ax.set_aspect("equal", adjustable="datalim")
             ax.set_xlabel("x (m)")
             ax.set_ylabel("y (m)" if j == 1 else "z (m)")
@@ -207,6 +217,8 @@ def plot_trajectories(path_png: str | os.PathLike, pos: Mapping[str, torch.Tenso
                Patch(facecolor=to_rgba("0.3", 0.2), edgecolor="0.3", label="obstacle")]
     if margin > 0:
         handles.append(Line2D([], [], color="0.3", linestyle="--", label=f"obstacle + {margin:g} m margin"))
+    if floor is not None:
+        handles.append(Line2D([], [], color="0.25", linewidth=2.0, label=f"floor (z = {floor:g} m)"))
     fig.legend(handles=handles, loc="outside lower center", ncols=len(handles), frameon=False)
     fig.suptitle(title or f"Trajectories (first {shown} of {n} trials; one colour per trial)")
     write_atomic(path_png, lambda f: fig.savefig(f, format="png", dpi=110), binary=True)
