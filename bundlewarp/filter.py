@@ -138,18 +138,13 @@ class _Workspace:
         dev = str(device)
         self.counters = t["bad"].numpy() if device.type == "cpu" else None
         self.redo_count = t["redo"].numpy() if device.type == "cpu" else None
-        inputs = ["u_nom", "A", "l", "u_min", "u_max", "scale"]
-        self.solve = wp.launch(qpk.solve_kernel, dim=N, device=dev, record_cmd=True, inputs=[
-            n, c, 1.0, 0, 10 * (2 * c + 2 * n) + 20, *(w[k] for k in inputs + [
-                "center", "sigma", "x0", "lo", "hi", "ah", "lh", "lt", "x", "J", "R", "act", "lam", "d", "z", "r",
-                "info", "v", "prestatus", "u_out", "status", "solved", "infeasible", "slack", "iterations",
-                "bad", "redo"])])
-        self.rescale = wp.launch(qpk.rescale_kernel, dim=N, device=dev, record_cmd=True, inputs=[
-            n, c, 0, *(w[k] for k in inputs + ["center", "sigma", "x0", "lo", "hi", "ah", "lh", "lt", "prestatus",
-                                               "bad"])])
-        self.finish = wp.launch(qpk.finish_kernel, dim=N, device=dev, record_cmd=True, inputs=[
-            n, c, 0, *(w[k] for k in ["v", "prestatus", "A", "l", "u_min", "u_max", "scale", "center", "sigma",
-                                      "ah", "lh", "u_out", "status", "solved", "infeasible", "slack", "z", "redo"])])
+        batch = qpk.Batch()
+        for k, arr in w.items():
+            setattr(batch, k, arr)
+        self.solve = wp.launch(qpk.solve_kernel, dim=N, device=dev, record_cmd=True,
+                               inputs=[n, c, 1.0, 0, 10 * (2 * c + 2 * n) + 20, batch])
+        self.rescale = wp.launch(qpk.rescale_kernel, dim=N, device=dev, record_cmd=True, inputs=[n, c, 0, batch])
+        self.finish = wp.launch(qpk.finish_kernel, dim=N, device=dev, record_cmd=True, inputs=[n, c, 0, batch])
         self.params = (1.0, 0)  # (rho, out_f32) the recorded launches hold
         self.scaled_input = False  # whether "scale" holds a caller's scale (else ones)
         self.n, self.c = n, c

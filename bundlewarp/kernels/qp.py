@@ -123,12 +123,35 @@ def _goldfarb_idnani(i: int, n: int, c: int, K: int, w: wp.float64, max_iter: in
     M = c + 2 * n
     if w > wp.float64(0.0):
         M = 2 * c + 2 * n
+    # start from the box-only optimum clip(x0): its violated bounds are active with multipliers
+    # |x0 − clip(x0)| (dual feasible), J a signed permutation with them first, R = I
+    q = int(0)
     for a in range(K):
         x[i, a] = x0[i, a]
         for e in range(K):
             J[i, a, e] = wp.float64(0.0)
-        J[i, a, a] = wp.float64(1.0)
-    q = int(0)
+    for m in range(n):
+        if x0[i, m] < lo[i, m] or x0[i, m] > hi[i, m]:
+            if x0[i, m] < lo[i, m]:
+                act[i, q] = c + m
+                lam[i, q] = lo[i, m] - x0[i, m]
+                x[i, m] = lo[i, m]
+                J[i, m, q] = wp.float64(1.0)
+            else:
+                act[i, q] = c + n + m
+                lam[i, q] = x0[i, m] - hi[i, m]
+                x[i, m] = hi[i, m]
+                J[i, m, q] = wp.float64(-1.0)
+            q += 1
+    col = int(q)
+    for a in range(K):
+        if a >= n or (x0[i, a] >= lo[i, a] and x0[i, a] <= hi[i, a]):
+            J[i, a, col] = wp.float64(1.0)
+            col += 1
+    for a in range(q):
+        for e in range(q):
+            R[i, a, e] = wp.float64(0.0)
+        R[i, a, a] = wp.float64(1.0)
     it = int(0)
     outcome = int(-1)
     p = int(-1)
@@ -456,44 +479,68 @@ def _hard(i: int, n: int, c: int, max_iter: int, ah: wp.array3d(dtype=wp.float64
     return REDO
 
 
-@wp.kernel(enable_backward=False)
-def solve_kernel(n: int, c: int, rho: wp.float64, out_f32: int, max_iter: int,
-                 u_nom: wp.array2d(dtype=wp.float64), A: wp.array3d(dtype=wp.float64),
-                 l: wp.array2d(dtype=wp.float64), u_min: wp.array2d(dtype=wp.float64),
-                 u_max: wp.array2d(dtype=wp.float64), scale: wp.array2d(dtype=wp.float64),
-                 center: wp.array2d(dtype=wp.float64), sigma: wp.array1d(dtype=wp.float64),
-                 x0: wp.array2d(dtype=wp.float64), lo: wp.array2d(dtype=wp.float64),
-                 hi: wp.array2d(dtype=wp.float64), ah: wp.array3d(dtype=wp.float64),
-                 lh: wp.array2d(dtype=wp.float64), lt: wp.array2d(dtype=wp.float64),
-                 x: wp.array2d(dtype=wp.float64), J: wp.array3d(dtype=wp.float64), R: wp.array3d(dtype=wp.float64),
-                 act: wp.array2d(dtype=wp.int32), lam: wp.array2d(dtype=wp.float64),
-                 d: wp.array2d(dtype=wp.float64), z: wp.array2d(dtype=wp.float64),
-                 r: wp.array2d(dtype=wp.float64), info: wp.array2d(dtype=wp.int32),
-                 v: wp.array2d(dtype=wp.float64), prestatus: wp.array1d(dtype=wp.int32),
-                 u_out: wp.array2d(dtype=wp.float64), status: wp.array1d(dtype=wp.int8),
-                 solved: wp.array1d(dtype=wp.bool), infeasible: wp.array1d(dtype=wp.bool),
-                 slack: wp.array1d(dtype=wp.float64), iterations: wp.array1d(dtype=wp.int32),
-                 bad: wp.array1d(dtype=wp.int32), redo: wp.array1d(dtype=wp.int32)):
-    """Rescale, solve (hard, else certified-infeasible slack), certify and finish world i.
+@wp.struct
+class Batch:
+    """Every array of one batch shape. Inputs (caller's units, float64): u_nom, u_min, u_max,
+    scale [N,n]; A [N,c,n]; l [N,c] (−inf: inactive). Rescaled problem: center, x0 (v_nom, then
+    zeros for the slack variables), lo, hi [N,n] / [N,K]; sigma [N]; ah [N,c,n]; lh, lt [N,c].
+    Solver workspace: x, lam, d, z, r, v [N,K]; J, R [N,K,K]; act [N,K]; info [N,4]; prestatus [N].
+    Outputs: u_out [N,n], status, solved, infeasible, slack, iterations [N]; counters bad[0]
+    (invalid input) and redo[0] (certificate failed), zeroed by the caller."""
 
-    Inputs (caller's units, float64): u_nom, u_min, u_max, scale [N,n]; A [N,c,n]; l [N,c]
-    (−inf: inactive); rho: slack penalty ρ > 0; out_f32: round u to float32 before the final check.
-    Workspace: center, x0, lo, hi [N,n]; sigma [N]; ah [N,c,n]; lh, lt [N,c]; x, lam, d, z, r, v [N,K];
-    J, R [N,K,K]; act [N,K]; info [N,4]; prestatus [N]. Outputs: u_out [N,n], status/solved/
-    infeasible/slack/iterations [N]; bad[0], redo[0] counters (zeroed by the caller).
-    """
-    INF = wp.float64(wp.inf)
+    u_nom: wp.array2d(dtype=wp.float64)
+    A: wp.array3d(dtype=wp.float64)
+    l: wp.array2d(dtype=wp.float64)
+    u_min: wp.array2d(dtype=wp.float64)
+    u_max: wp.array2d(dtype=wp.float64)
+    scale: wp.array2d(dtype=wp.float64)
+    center: wp.array2d(dtype=wp.float64)
+    sigma: wp.array1d(dtype=wp.float64)
+    x0: wp.array2d(dtype=wp.float64)
+    lo: wp.array2d(dtype=wp.float64)
+    hi: wp.array2d(dtype=wp.float64)
+    ah: wp.array3d(dtype=wp.float64)
+    lh: wp.array2d(dtype=wp.float64)
+    lt: wp.array2d(dtype=wp.float64)
+    x: wp.array2d(dtype=wp.float64)
+    J: wp.array3d(dtype=wp.float64)
+    R: wp.array3d(dtype=wp.float64)
+    act: wp.array2d(dtype=wp.int32)
+    lam: wp.array2d(dtype=wp.float64)
+    d: wp.array2d(dtype=wp.float64)
+    z: wp.array2d(dtype=wp.float64)
+    r: wp.array2d(dtype=wp.float64)
+    info: wp.array2d(dtype=wp.int32)
+    v: wp.array2d(dtype=wp.float64)
+    prestatus: wp.array1d(dtype=wp.int32)
+    u_out: wp.array2d(dtype=wp.float64)
+    status: wp.array1d(dtype=wp.int8)
+    solved: wp.array1d(dtype=wp.bool)
+    infeasible: wp.array1d(dtype=wp.bool)
+    slack: wp.array1d(dtype=wp.float64)
+    iterations: wp.array1d(dtype=wp.int32)
+    bad: wp.array1d(dtype=wp.int32)
+    redo: wp.array1d(dtype=wp.int32)
+
+
+@wp.kernel(enable_backward=False)
+def solve_kernel(n: int, c: int, rho: wp.float64, out_f32: int, max_iter: int, b: Batch):
+    """Rescale, solve (hard, else certified-infeasible slack), certify and finish world i.
+    rho: slack penalty ρ > 0; out_f32: round u to float32 before the final check (and solve
+    against the rows tightened by that rounding first); max_iter: active-set iterations per solve."""
     i = wp.tid()
-    slack[i] = wp.float64(0.0)
-    kind = _rescale(i, n, c, out_f32, u_nom, A, l, u_min, u_max, scale, center, sigma, x0, lo, hi, ah, lh, lt)
+    INF = wp.float64(wp.inf)
+    b.slack[i] = wp.float64(0.0)
+    kind = _rescale(i, n, c, out_f32, b.u_nom, b.A, b.l, b.u_min, b.u_max, b.scale, b.center, b.sigma, b.x0,
+                    b.lo, b.hi, b.ah, b.lh, b.lt)
     if kind == 1:
-        wp.atomic_add(bad, 0, 1)
+        wp.atomic_add(b.bad, 0, 1)
         for m in range(n):
-            u_out[i, m] = wp.float64(0.0)
-        status[i] = wp.int8(FAILED)
-        solved[i] = False
-        infeasible[i] = False
-        iterations[i] = 0
+            b.u_out[i, m] = wp.float64(0.0)
+        b.status[i] = wp.int8(FAILED)
+        b.solved[i] = False
+        b.infeasible[i] = False
+        b.iterations[i] = 0
         return
     K = n + c
     st = int(SLACK)  # kind 2: infeasible already
@@ -501,59 +548,49 @@ def solve_kernel(n: int, c: int, rho: wp.float64, out_f32: int, max_iter: int,
     if kind == 0:
         st = -1
         if out_f32 != 0:  # first against the rows tightened by the float32 rounding of u
-            st = _hard(i, n, c, max_iter, ah, lt, lo, hi, x0, x, J, R, act, lam, d, z, r, info)
-            iters = info[i, 2]
+            st = _hard(i, n, c, max_iter, b.ah, b.lt, b.lo, b.hi, b.x0, b.x, b.J, b.R, b.act, b.lam, b.d, b.z,
+                       b.r, b.info)
+            iters = b.info[i, 2]
             if st != SOLVED:
                 st = -1
         if st < 0:
-            st = _hard(i, n, c, max_iter, ah, lh, lo, hi, x0, x, J, R, act, lam, d, z, r, info)
-            iters += info[i, 2]
+            st = _hard(i, n, c, max_iter, b.ah, b.lh, b.lo, b.hi, b.x0, b.x, b.J, b.R, b.act, b.lam, b.d, b.z,
+                       b.r, b.info)
+            iters += b.info[i, 2]
     if st == SLACK:
         for j in range(c):
-            x0[i, n + j] = wp.float64(0.0)
+            b.x0[i, n + j] = wp.float64(0.0)
         w = wp.float64(1.0) / wp.sqrt(rho)
-        _goldfarb_idnani(i, n, c, K, w, max_iter, ah, lh, lo, hi, x0, x, J, R, act, lam, d, z, r, info)
-        iters += info[i, 2]
-        if info[i, 0] != 0 or not _kkt_ok(i, n, c, K, w, info[i, 1], ah, lh, lo, hi, x0, x, act, lam, z):
+        _goldfarb_idnani(i, n, c, K, w, max_iter, b.ah, b.lh, b.lo, b.hi, b.x0, b.x, b.J, b.R, b.act, b.lam,
+                         b.d, b.z, b.r, b.info)
+        iters += b.info[i, 2]
+        if b.info[i, 0] != 0 or not _kkt_ok(i, n, c, K, w, b.info[i, 1], b.ah, b.lh, b.lo, b.hi, b.x0, b.x,
+                                            b.act, b.lam, b.z):
             st = REDO
-    iterations[i] = iters
+    b.iterations[i] = iters
     for m in range(n):
-        v[i, m] = x[i, m]
-    prestatus[i] = st
-    _finish(i, n, c, out_f32, st, v, A, l, u_min, u_max, scale, center, sigma, ah, lh, u_out, status,
-            solved, infeasible, slack, z, redo)
+        b.v[i, m] = b.x[i, m]
+    b.prestatus[i] = st
+    _finish(i, n, c, out_f32, st, b.v, b.A, b.l, b.u_min, b.u_max, b.scale, b.center, b.sigma, b.ah, b.lh,
+            b.u_out, b.status, b.solved, b.infeasible, b.slack, b.z, b.redo)
 
 
 @wp.kernel(enable_backward=False)
-def rescale_kernel(n: int, c: int, out_f32: int, u_nom: wp.array2d(dtype=wp.float64), A: wp.array3d(dtype=wp.float64),
-                   l: wp.array2d(dtype=wp.float64), u_min: wp.array2d(dtype=wp.float64),
-                   u_max: wp.array2d(dtype=wp.float64), scale: wp.array2d(dtype=wp.float64),
-                   center: wp.array2d(dtype=wp.float64), sigma: wp.array1d(dtype=wp.float64),
-                   x0: wp.array2d(dtype=wp.float64), lo: wp.array2d(dtype=wp.float64),
-                   hi: wp.array2d(dtype=wp.float64), ah: wp.array3d(dtype=wp.float64),
-                   lh: wp.array2d(dtype=wp.float64), lt: wp.array2d(dtype=wp.float64),
-                   prestatus: wp.array1d(dtype=wp.int32), bad: wp.array1d(dtype=wp.int32)):
-    """The rescaled problem alone, for the other backends (arrays as in solve_kernel; they solve
-    against lt); prestatus[i] = 1 where infeasibility is already certain, else 0."""
+def rescale_kernel(n: int, c: int, out_f32: int, b: Batch):
+    """The rescaled problem alone, for the other backends (they solve against lt);
+    prestatus[i] = 1 where infeasibility is already certain, else 0."""
     i = wp.tid()
-    kind = _rescale(i, n, c, out_f32, u_nom, A, l, u_min, u_max, scale, center, sigma, x0, lo, hi, ah, lh, lt)
+    kind = _rescale(i, n, c, out_f32, b.u_nom, b.A, b.l, b.u_min, b.u_max, b.scale, b.center, b.sigma, b.x0,
+                    b.lo, b.hi, b.ah, b.lh, b.lt)
     if kind == 1:
-        wp.atomic_add(bad, 0, 1)
-    prestatus[i] = wp.where(kind == 2, 1, 0)
+        wp.atomic_add(b.bad, 0, 1)
+    b.prestatus[i] = wp.where(kind == 2, 1, 0)
 
 
 @wp.kernel(enable_backward=False)
-def finish_kernel(n: int, c: int, out_f32: int, v: wp.array2d(dtype=wp.float64), prestatus: wp.array1d(dtype=wp.int32),
-                  A: wp.array3d(dtype=wp.float64), l: wp.array2d(dtype=wp.float64),
-                  u_min: wp.array2d(dtype=wp.float64), u_max: wp.array2d(dtype=wp.float64),
-                  scale: wp.array2d(dtype=wp.float64), center: wp.array2d(dtype=wp.float64),
-                  sigma: wp.array1d(dtype=wp.float64), ah: wp.array3d(dtype=wp.float64),
-                  lh: wp.array2d(dtype=wp.float64), u_out: wp.array2d(dtype=wp.float64),
-                  status: wp.array1d(dtype=wp.int8), solved: wp.array1d(dtype=wp.bool),
-                  infeasible: wp.array1d(dtype=wp.bool), slack: wp.array1d(dtype=wp.float64),
-                  z: wp.array2d(dtype=wp.float64), redo: wp.array1d(dtype=wp.int32)):
-    """u, status and slack from another backend's rescaled solution v [N,n] and status (prestatus)."""
+def finish_kernel(n: int, c: int, out_f32: int, b: Batch):
+    """u, status and slack from another backend's rescaled solution v[:, :n] and status (prestatus)."""
     i = wp.tid()
-    slack[i] = wp.float64(0.0)
-    _finish(i, n, c, out_f32, prestatus[i], v, A, l, u_min, u_max, scale, center, sigma, ah, lh, u_out,
-            status, solved, infeasible, slack, z, redo)
+    b.slack[i] = wp.float64(0.0)
+    _finish(i, n, c, out_f32, b.prestatus[i], b.v, b.A, b.l, b.u_min, b.u_max, b.scale, b.center, b.sigma,
+            b.ah, b.lh, b.u_out, b.status, b.solved, b.infeasible, b.slack, b.z, b.redo)
