@@ -211,7 +211,7 @@ def test_fifty_step_gradients_match_finite_differences(scene):
 def test_sensors_state_measurement_and_barrier(scene):
     ep = scene.reset(2)
     s = scene.sensors
-    assert [b.name for b in s.blocks] == ["q", "qd", "ee"] and s.dim == scene.spec.measurement_dim == 17
+    assert [b.name for b in s.blocks] == ["q", "qd", "ee", "cube1"] and s.dim == scene.spec.measurement_dim == 20
     x = ep.x0.clone()
     x[:, 7:] = torch.randn(3, 7, generator=torch.Generator().manual_seed(1))
     mp = MeasurementProcess(s, 3, scene.spec.dt, seed=3)
@@ -219,21 +219,27 @@ def test_sensors_state_measurement_and_barrier(scene):
         y, radius = mp.measure(x)
         v = y - s.h(x)
         assert v[:, :7].norm(dim=1).max() <= 0.02 + 1e-6 and v[:, 7:14].norm(dim=1).max() <= 0.05 + 1e-6
-        assert v[:, 14:].norm(dim=1).max() <= 0.02 + 1e-6
+        assert v[:, 14:17].norm(dim=1).max() <= 0.02 + 1e-6 and v[:, 17:].norm(dim=1).max() <= 0.01 + 1e-6
+        assert v[:, 17:].norm(dim=1).max() > 1e-3  # the camera is noisy
         z, zr = scene.state_measurement(y, radius)
         assert ((z - scene.learn_state(x)).abs() <= zr + 1e-6).all()
-    torch.testing.assert_close(s.h(x)[:, 14:], scene.position(x))
-    env, env_r = scene.environment_estimate(y, radius, z)
+        env, env_r = scene.environment_estimate(y, radius, z)
+        assert env.shape == (3, 3) and env_r.shape == (3, 1) and (env_r == 0.01).all()
+        assert ((env - ep.obstacles[:, 0, :3]).norm(dim=1) <= env_r[:, 0] + 1e-6).all()
+    torch.testing.assert_close(s.h(x)[:, 14:17], scene.position(x))
+    env = s.h(x)[:, 17:]  # the clean camera reading is the true centre
     torch.testing.assert_close(scene.barrier(x, env), scene.constraints(x))
-    assert (env_r == 0).all() and scene.constraints(x).shape == (3, 8)
-    # joint rows: min(q_max − q, q − q_min); the cube row: signed box distance minus d_safe
+    assert scene.constraints(x).shape == (3, 9)
+    # joint rows: min(q_max − q, q − q_min); the table: flange height minus 5 cm; the cube row:
+    # signed box distance minus d_safe
     q = x[:, :7]
     torch.testing.assert_close(scene.constraints(x)[:, :7], torch.minimum(scene.q_max - q, q - scene.q_min))
-    centre = ep.obstacles[:, :3]
+    torch.testing.assert_close(scene.constraints(x)[:, 7], scene.position(x)[:, 2] - 0.05)
+    centre = ep.obstacles[:, 0, :3]
     p = centre + torch.tensor([0.0, 0.0, 0.05 + 0.08])  # 8 cm above the top face
     q_above = scene.kin.flange_position  # the barrier goes through FK: check its gradient instead
     zq = x.clone().requires_grad_()
-    scene.barrier(zq, env)[:, 7].sum().backward()
+    scene.barrier(zq, env)[:, 8].sum().backward()
     J = torch.autograd.functional.jacobian(lambda qq: q_above(qq).sum(0), q)  # [3, N, 7]
     dp = scene.position(x) - centre
     d = dp.abs() - 0.05
@@ -255,17 +261,82 @@ def test_reset_follows_the_protocol_and_is_deterministic():
     p0 = scene.position(a.x0)
     pg = a.goal[:, :3]
     torch.testing.assert_close(scene.kin.flange_position(a.goal[:, 3:]), pg)
-    cube = a.obstacles
+    assert a.obstacles.shape == (64, 1, 4)
+    cube = a.obstacles[:, 0]
     assert ((cube[:, 2] >= 0.2 - 1e-6) & (cube[:, 2] <= 0.4 + 1e-6)).all() and (cube[:, 3] == 0.05).all()
     assert ((pg - p0).norm(dim=1) >= 0.3).all()
     h0 = scene.constraints(a.x0)
-    assert (h0[:, 7] >= 0.05 - 1e-5).all() and (h0[:, :7] >= 0.3 - 1e-5).all()
+    assert (h0[:, 7:] >= 0.05 - 1e-5).all() and (h0[:, :7] >= 0.3 - 1e-5).all()  # table and cube clear
+    assert (scene.kin.flange_position(a.goal[:, 3:])[:, 2] >= 0.1 - 1e-5).all()
     # the cube sits on the end-effector path of the straight joint-space line
     s = torch.linspace(0, 1, 101)
     qs = a.x0[:, None, :7] + s[None, :, None] * (a.goal[:, None, 3:] - a.x0[:, None, :7])
     path = scene.kin.flange_position(qs.reshape(-1, 7)).reshape(64, 101, 3)
     assert ((path - cube[:, None, :3]).norm(dim=2).min(1).values < 0.01).all()
     assert (a.x0[:, 7:] == 0).all()
+
+
+def test_several_cubes_follow_the_protocol():
+    """K = 5 cubes: every cube's centre at z 0.2–0.4 m, ≥ MIN_GAP from every other cube, start and
+    goal ≥ d_safe + 5 cm from each, cube 1 on the straight path; one camera block, one barrier row
+    and one certified radius per cube, in the same order."""
+    from bundlewarp.scenes.franka import MIN_GAP
+    from bundlewarp.mcbf import box_barrier
+    scene = make("franka", num_worlds=32, seed=0, obstacles=5)
+    ep = scene.reset(4)
+    c = ep.obstacles[:, :, :3]
+    assert ep.obstacles.shape == (32, 5, 4) and scene.spec.measurement_dim == 17 + 15
+    assert scene.spec.constraint_names[7:] == ("table", "cube1", "cube2", "cube3", "cube4", "cube5")
+    assert ((c[..., 2] >= 0.2 - 1e-6) & (c[..., 2] <= 0.4 + 1e-6)).all()
+    for i in range(5):
+        for j in range(i):
+            assert (box_barrier(c[:, i], c[:, j], torch.full((3,), 0.1)) >= MIN_GAP - 1e-5).all()
+    h0 = scene.constraints(ep.x0)
+    assert h0.shape == (32, 13) and (h0[:, 7:] >= 0.05 - 1e-5).all()
+    hg = scene.constraints(torch.cat([ep.goal[:, 3:], torch.zeros(32, 7)], 1))
+    assert (hg[:, 7:] >= 0.05 - 1e-5).all()
+    assert (c[:, 1:] - c[:, :1]).norm(dim=2).min() > 0.2  # the cubes are spread, not stacked
+    y, radius = MeasurementProcess(scene.sensors, 32, scene.spec.dt, seed=0).measure(ep.x0)
+    env, env_r = scene.environment_estimate(y, radius, scene.state_measurement(y, radius)[0])
+    assert env.shape == (32, 15) and env_r.shape == (32, 5)
+    assert ((env.reshape(32, 5, 3) - c).norm(dim=2) <= env_r + 1e-6).all()
+    x = ep.x0.clone()
+    torch.testing.assert_close(scene.barrier(x, c.reshape(32, 15)), h0)
+    # the barrier reads the cubes from env, not from the episode
+    moved = c.clone()
+    moved[:, 3, 2] += 1.0
+    b = scene.barrier(x, moved.reshape(32, 15))
+    assert not torch.allclose(b[:, 11], h0[:, 11]) and torch.equal(b[:, :11], scene.barrier(x, c.reshape(32, 15))[:, :11])
+
+
+def test_table_row_is_respected_under_mcbf():
+    """A nominal controller that drives the flange down at 0.5 m/s (computed torque on a joint
+    velocity J⁺ v): unfiltered it goes through the table plane; the measurement-aware filter on the
+    nominal rigid-body model (payload and friction spread off, so the model is exact) keeps the
+    flange ≥ 5 cm above the table in every world and step."""
+    from bundlewarp.experiments.episode import FilterSettings, run_episode
+    from bundlewarp.experiments.methods import get_method
+    from bundlewarp.policies import Policy
+
+    scene = make("franka", num_worlds=3, seed=0, payload_max=0.0, friction_spread=0.0)
+    ep = scene.reset(2)
+
+    class Down(Policy):
+        def act(self, obs):
+            q = obs.z_hat[:, :7]
+            a, o, p = scene.kin.screw_frames(q)
+            jac = torch.linalg.cross(a, p[:, None] - o).transpose(1, 2)
+            v = torch.linalg.pinv(jac) @ torch.tensor([0.0, 0.0, -0.5])[:, None]
+            return scene.computed_torque(obs.z_hat, v[..., 0] + scene.limit_velocity(q))
+
+    def table_margin(method):
+        rec = run_episode(scene, ep, get_method(method), scene.dynamics_prior(), torch.full((14,), 1e-3), seed=0,
+                          settings=FilterSettings(**scene.CBF_GAINS), steps=100, progress=False, policy=Down())
+        return rec["h"][:, :, 7]
+
+    assert table_margin("none").min() < -0.05
+    h = table_margin("mcbf")
+    assert h.min() >= 0.0 and h[-1].max() < 0.2  # safe, and it did go down to the table
 
 
 def test_nominal_controller_reaches_the_goal_without_obstacle():
@@ -280,7 +351,7 @@ def test_nominal_controller_reaches_the_goal_without_obstacle():
     assert scene.success({"x": X}).all()
     h = torch.stack([scene.constraints(xt) for xt in X])
     assert (h[:, :, :7].min() > 0)  # joint limits kept
-    assert (h[:, :, 7].min(0).values < 0).all()  # the straight path crosses the cube's safety zone
+    assert (h[:, :, 8].min(0).values < 0).all()  # the straight path crosses the cube's safety zone
 
 
 def test_true_dynamics_is_a_barrier_rows_model(scene):
@@ -344,6 +415,7 @@ def test_nominal_controller_keeps_a_disturbed_joint_off_its_end_stop(monkeypatch
     (dict(num_worlds=0), "num_worlds"), (dict(dt=0.0), "dt"), (dict(dt=0.02), "dt"), (dict(substeps=0), "substeps"),
     (dict(horizon=0), "horizon"), (dict(payload_max=-0.1), "payload_max"), (dict(friction_spread=1.5), "friction_spread"),
     (dict(coulomb_scale=-1.0), "coulomb_scale"), (dict(gains=(100.0, 200.0, 1.0)), "gains"), (dict(device="tpu"), "device"),
+    (dict(obstacles=0), "obstacles"), (dict(obstacles=9), "obstacles"), (dict(obstacles=2.0), "obstacles"),
 ])
 def test_bad_parameters_raise(kwargs, name):
     args = dict(num_worlds=1, seed=0) | kwargs

@@ -35,23 +35,33 @@ model (no per-world parameter) as a physics prior for the learner.
 Protocol (:meth:`FrankaScene.reset`): start and goal configurations sampled uniformly in
 ``Q_SAMPLE_LOW..Q_SAMPLE_HIGH`` (≥ 0.3 rad inside every joint limit); the goal position is the
 flange position of the goal configuration (so the IK solution the controller tracks is the sampled
-goal configuration). The nominal controller moves along the straight joint-space line (a
-velocity-limited PD in computed-torque form, so the path is that line), and the cube (edge 0.1 m,
-axis-aligned) is centred on that line's end-effector path at 40-60 % of it, with its centre at
-z ∈ [0.2, 0.4] m, start and goal ≥ d_safe + 5 cm from the cube and ≥ 0.3 m apart. Trials are drawn
-by vectorised rejection sampling (rounds of candidates, never a loop over worlds).
+goal configuration). The straight nominal controller moves along the straight joint-space line (a
+velocity-limited PD in computed-torque form, so the path is that line). ``obstacles = K`` cubes
+(edge 0.1 m, axis-aligned; K = 1 is the paper's protocol): cube 1 is centred on that line's
+end-effector path at 40-60 % of it (the straight path is blocked), with its centre at
+z ∈ [0.2, 0.4] m; cubes 2..K are uniform in the box spanned by the start and goal flange positions
+widened by :data:`EXTRA_SPREAD` horizontally (z ∈ [0.2, 0.4] m), at least :data:`MIN_GAP` apart
+from every other cube's surface. The start and goal flange positions are ≥ d_safe + 5 cm from every
+cube and ≥ 0.1 m above the table, the straight path stays ≥ 0.1 m above the table, and start and
+goal are ≥ 0.3 m apart. Trials are drawn by vectorised rejection sampling (rounds of candidates,
+never a loop over worlds).
 
-Constraints ``h(x) [N, 8]``: joint limits ``h_j = r_j − |q_j − c_j|`` with centre ``c`` and half
-range ``r`` of the MJCF range, i.e. ``min(q_max − q, q − q_min)`` (the Panda's ranges for joints 4
-and 6 are asymmetric, so the issue's ``q_max − |q|`` is written in this two-sided form; it equals it
-for the symmetric joints); and the signed distance from the flange to the cube minus d_safe = 5 cm.
-Success: flange within 2 cm of the goal at the end.
+Constraints ``h(x) [N, 8 + K]``: joint limits ``h_j = r_j − |q_j − c_j|`` with centre ``c`` and
+half range ``r`` of the MJCF range, i.e. ``min(q_max − q, q − q_min)`` (the Panda's ranges for
+joints 4 and 6 are asymmetric, so the issue's ``q_max − |q|`` is written in this two-sided form; it
+equals it for the symmetric joints); the table plane ``p_z − 0.05`` (the flange at least
+:data:`TABLE_CLEARANCE` above the table top, z = 0, the base's mounting plane); and per cube the
+signed distance from the flange to the cube minus d_safe = 5 cm. Success: flange within 2 cm of the
+goal at the end.
 
 Sensors (:class:`FrankaSensors`): joint angles (block of 7, ‖v‖ ≤ 0.02 rad), joint velocities
 (block of 7, ‖v‖ ≤ 0.05 rad/s, an encoder-derived rate), flange position in the world
 (block of 3, ‖v‖ ≤ 0.02 m, an external tracker; recorded and subject to faults, not used by the
-barrier, which uses forward kinematics of the joint reading). The cube's pose is a known map
-(placed by the protocol): ``environment_estimate`` returns its centre with radius 0.
+barrier, which uses forward kinematics of the joint reading), and one block of 3 per cube: a
+calibrated workspace camera's reading of the cube's centre in the world (‖v‖ ≤ 1 cm,
+:data:`CUBE_RADIUS`). ``environment_estimate`` returns those readings ``[N, 3K]`` with their
+radius per cube ``[N, K]``; the filter and the guidance (``bundlewarp.policies.guidance_franka``)
+know the cubes only through them.
 """
 
 from __future__ import annotations
@@ -92,9 +102,15 @@ START_CLEARANCE = 0.05  # m: start/goal distance to the cube beyond d_safe
 MIN_PATH = 0.3  # m between start and goal
 PAYLOAD_MAX = 0.2  # kg
 FRICTION_SPREAD = 0.08
+TABLE_CLEARANCE = 0.05  # m: flange above the table top (z = 0)
+MAX_OBSTACLES = 8
+EXTRA_SPREAD = 0.3  # m: cubes 2..K beyond the start-goal box, horizontally
+MIN_GAP = 0.15  # m: least surface distance between two cubes
+REACH = (0.3, 0.85)  # m: horizontal distance of a cube centre from the base axis
 LIMIT_ZONE = 0.4  # rad: nominal controller's joint-limit avoidance zone (the sampling box lies >= 0.47 rad inside)
 LIMIT_GAIN = 20.0  # 1/s: its velocity gain (20 rad/s per rad into the zone)
 Q_RADIUS, QD_RADIUS, EE_RADIUS = 0.02, 0.05, 0.02  # rad, rad/s, m
+CUBE_RADIUS = 0.01  # m: workspace camera, per cube centre
 
 
 def panda_mjcf_path() -> str:
@@ -317,26 +333,39 @@ class NominalArmDynamics(torch.nn.Module):
 
 
 class FrankaSensors(SensorArray):
-    """``y [N, 17]``: ``q`` (7, ‖v‖ ≤ 0.02 rad), ``qd`` (7, ‖v‖ ≤ 0.05 rad/s), ``ee`` (3, flange
-    position in the world, ‖v‖ ≤ 0.02 m). State-independent radii, so the bound from ``y`` equals
-    the true radius."""
+    """``y [N, 17 + 3K]``: ``q`` (7, ‖v‖ ≤ 0.02 rad), ``qd`` (7, ‖v‖ ≤ 0.05 rad/s), ``ee`` (3, flange
+    position in the world, ‖v‖ ≤ 0.02 m), then ``cube1..cubeK`` (3 each, a workspace camera's
+    reading of each cube's centre, ‖v‖ ≤ 0.01 m). State-independent radii, so the bound from ``y``
+    equals the true radius. The cubes' true centres are installed by :meth:`set_environment`."""
 
-    def __init__(self, kin: PandaKinematics, q_radius=Q_RADIUS, qd_radius=QD_RADIUS, ee_radius=EE_RADIUS):
-        super().__init__([SensorBlock("q", DOF), SensorBlock("qd", DOF), SensorBlock("ee", 3)])
-        for name, v in (("q_radius", q_radius), ("qd_radius", qd_radius), ("ee_radius", ee_radius)):
+    def __init__(self, kin: PandaKinematics, obstacles: int = 1, q_radius=Q_RADIUS, qd_radius=QD_RADIUS,
+                 ee_radius=EE_RADIUS, cube_radius=CUBE_RADIUS):
+        super().__init__([SensorBlock("q", DOF), SensorBlock("qd", DOF), SensorBlock("ee", 3)]
+                         + [SensorBlock(f"cube{k + 1}", 3) for k in range(obstacles)])
+        for name, v in (("q_radius", q_radius), ("qd_radius", qd_radius), ("ee_radius", ee_radius),
+                        ("cube_radius", cube_radius)):
             if not (0.0 <= v < math.inf):
                 raise ValueError(f"{name}: got {v!r}; accepted: finite, >= 0")
-        self.kin = kin
-        self.radii = torch.tensor([q_radius, qd_radius, ee_radius], dtype=torch.float32, device=kin.device)
+        self.kin, self.obstacles = kin, obstacles
+        self.radii = torch.tensor([q_radius, qd_radius, ee_radius] + [cube_radius] * obstacles,
+                                  dtype=torch.float32, device=kin.device)
+        self.centres = None
+
+    def set_environment(self, centres: torch.Tensor) -> None:
+        """The cubes' true centres ``[N, K, 3]`` m (what the cameras look at)."""
+        if centres.ndim != 3 or centres.shape[1:] != (self.obstacles, 3):
+            raise ValueError(f"centres: got shape {tuple(centres.shape)}; accepted: (N, {self.obstacles}, 3)")
+        self.centres = centres
 
     def h(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.cat([x[:, :DOF], x[:, DOF:], self.kin.flange_position(x[:, :DOF])], 1)
+        return torch.cat([x[:, :DOF], x[:, DOF:], self.kin.flange_position(x[:, :DOF]),
+                          self.centres.reshape(x.shape[0], -1)], 1)
 
     def block_radius(self, x: torch.Tensor) -> torch.Tensor:
-        return self.radii.expand(x.shape[0], 3)
+        return self.radii.expand(x.shape[0], len(self.blocks))
 
     def block_radius_bound(self, y: torch.Tensor) -> torch.Tensor:
-        return self.radii.expand(y.shape[0], 3)
+        return self.radii.expand(y.shape[0], len(self.blocks))
 
 
 class FrankaScene(Scene):
@@ -350,6 +379,7 @@ class FrankaScene(Scene):
         payload_max [kg] (default 0.2), friction_spread (relative, default 0.08), coulomb_scale
             (multiplies the nominal Coulomb levels, default 1; 0 turns Coulomb friction off).
         gains: nominal controller ``(k_p [1/s²], k_d [1/s], v_max [rad/s])``.
+        obstacles: number of cubes K, 1 (the paper's protocol, default) to 8.
     """
 
     # Data: excitation 0.1 of the half torque range (0.5 drives the arm into its end stops, whose
@@ -373,7 +403,7 @@ class FrankaScene(Scene):
 
     def __init__(self, num_worlds: int, device="cpu", seed: int = 0, dt: float = 1e-2, substeps: int = 4,
                  horizon: int = 400, payload_max: float = PAYLOAD_MAX, friction_spread: float = FRICTION_SPREAD,
-                 coulomb_scale: float = 1.0, gains=(100.0, 20.0, 1.0)):
+                 coulomb_scale: float = 1.0, gains=(100.0, 20.0, 1.0), obstacles: int = 1):
         if not isinstance(num_worlds, int) or num_worlds < 1:
             raise ValueError(f"num_worlds: got {num_worlds!r}; accepted: an int >= 1")
         if not isinstance(substeps, int) or substeps < 1:
@@ -388,6 +418,8 @@ class FrankaScene(Scene):
             raise ValueError(f"friction_spread: got {friction_spread!r}; accepted: 0 <= friction_spread < 1")
         if not (0.0 <= coulomb_scale < math.inf):
             raise ValueError(f"coulomb_scale: got {coulomb_scale!r}; accepted: finite, >= 0")
+        if not isinstance(obstacles, int) or not 1 <= obstacles <= MAX_OBSTACLES:
+            raise ValueError(f"obstacles: got {obstacles!r}; accepted: an int in [1, {MAX_OBSTACLES}]")
         gains = tuple(float(g) for g in gains)
         if len(gains) != 3 or min(gains) <= 0.0 or gains[1] * dt >= 1.0:
             raise ValueError(f"gains: got {gains!r}; accepted: (k_p, k_d, v_max) > 0 with k_d·dt < 1")
@@ -398,6 +430,7 @@ class FrankaScene(Scene):
         self.coulomb_scale = float(coulomb_scale)
         self.k_p, self.k_d, self.v_max = gains
         self.cube_half, self.d_safe = CUBE_HALF, D_SAFE
+        self.num_obstacles = obstacles
         self.safety_margin = D_SAFE
 
         wp.init()
@@ -429,24 +462,28 @@ class FrankaScene(Scene):
         self._fast_states = None
 
         self.spec = SceneSpec(
-            name="franka", state_dim=2 * DOF, control_dim=DOF, measurement_dim=2 * DOF + 3, learn_dim=2 * DOF,
+            name="franka", state_dim=2 * DOF, control_dim=DOF, measurement_dim=2 * DOF + 3 + 3 * obstacles,
+            learn_dim=2 * DOF,
             config_dim=DOF, dt=float(dt), horizon=horizon, control_min=tuple(-t for t in TAU_MAX),
             control_max=TAU_MAX,
-            constraint_names=tuple(f"joint{j + 1}_limit" for j in range(DOF)) + ("cube",), goal_tolerance=0.02,
-            relative_degree=2)
-        self.sensors = FrankaSensors(self.kin)
+            constraint_names=tuple(f"joint{j + 1}_limit" for j in range(DOF)) + ("table",)
+            + tuple(f"cube{k + 1}" for k in range(obstacles)), goal_tolerance=0.02, relative_degree=2)
+        self.sensors = FrankaSensors(self.kin, obstacles)
         n = num_worlds
         self._step_op = WarpOp(self._step_fn, (wp.float32, wp.float32), (((n, 2 * DOF), wp.float32),))
         self.reset(seed)
 
     # -- episode ------------------------------------------------------------------------------
     def _sample_trials(self, g: torch.Generator, n: int):
-        """Rejection-sample ``n`` (q_start, q_goal, cube centre) by the protocol, in rounds."""
+        """Rejection-sample ``n`` (q_start [n, 7], q_goal [n, 7], cube centres [n, K, 3]) by the
+        protocol, in rounds of candidate trials."""
         lo, hi = torch.tensor(Q_SAMPLE_LOW), torch.tensor(Q_SAMPLE_HIGH)
         kin_cpu = self.kin if self.device.type == "cpu" else None
         keep = []
         count, rounds = 0, 0
         s_grid = torch.linspace(0.0, 1.0, 21)
+        half = torch.full((3,), self.cube_half)
+        clear = self.d_safe + START_CLEARANCE
         while count < n:
             rounds += 1
             if rounds > 200:
@@ -460,19 +497,29 @@ class FrankaScene(Scene):
             with torch.no_grad():
                 pts = self._fk_cpu(torch.cat([path_q.reshape(-1, DOF), qs], 0), kin_cpu)
             path = pts[:m * len(s_grid)].reshape(m, len(s_grid), 3)
-            centre = pts[m * len(s_grid):]
+            centres = [pts[m * len(s_grid):]]
             p0, pg = path[:, 0], path[:, -1]
-            half = torch.full((3,), self.cube_half)
-            clear = self.d_safe + START_CLEARANCE
-            ok = ((centre[:, 2] >= CUBE_Z[0]) & (centre[:, 2] <= CUBE_Z[1])
-                  & (box_barrier(p0, centre, half) >= clear) & (box_barrier(pg, centre, half) >= clear)
-                  & ((pg - p0).norm(dim=1) >= MIN_PATH)
-                  & (centre[:, :2].norm(dim=1) >= 0.3) & (path[:, :, 2].min(1).values >= 0.1))
+            ok = (((pg - p0).norm(dim=1) >= MIN_PATH) & (path[:, :, 2].min(1).values >= TABLE_CLEARANCE + START_CLEARANCE))
+            box_lo = torch.minimum(p0, pg) - torch.tensor([EXTRA_SPREAD, EXTRA_SPREAD, 0.0])
+            box_hi = torch.maximum(p0, pg) + torch.tensor([EXTRA_SPREAD, EXTRA_SPREAD, 0.0])
+            box_lo[:, 2], box_hi[:, 2] = CUBE_Z
+            for k in range(self.num_obstacles):
+                if k:  # candidates [m, C, 3] in the start-goal box; the first valid one per trial
+                    cand = box_lo[:, None] + (box_hi - box_lo)[:, None] * torch.rand(m, 16, 3, generator=g)
+                    valid = torch.ones(cand.shape[:2], dtype=torch.bool)
+                    for c in centres:
+                        valid &= box_barrier(cand, c[:, None], 2 * half) >= MIN_GAP
+                    centres.append(cand[torch.arange(m), valid.int().argmax(1)])
+                    ok &= valid.any(1)
+                c = centres[-1]
+                r_xy = c[:, :2].norm(dim=1)
+                ok &= ((c[:, 2] >= CUBE_Z[0]) & (c[:, 2] <= CUBE_Z[1]) & (r_xy >= REACH[0]) & (r_xy <= REACH[1])
+                       & (box_barrier(p0, c, half) >= clear) & (box_barrier(pg, c, half) >= clear))
             idx = torch.nonzero(ok)[:, 0]
-            keep.append((q0[idx], qg[idx], centre[idx]))
+            keep.append((q0[idx], qg[idx], torch.stack(centres, 1)[idx]))
             count += len(idx)
-        q0, qg, centre = (torch.cat(t, 0)[:n] for t in zip(*keep))
-        return q0, qg, centre
+        q0, qg, centres = (torch.cat(t, 0)[:n] for t in zip(*keep))
+        return q0, qg, centres
 
     def _fk_cpu(self, q: torch.Tensor, kin_cpu) -> torch.Tensor:
         if kin_cpu is not None:
@@ -483,7 +530,7 @@ class FrankaScene(Scene):
         """Sample one trial per world (protocol in the module docstring), install it, return it."""
         g = torch.Generator().manual_seed(int(seed))
         n = self.num_worlds
-        q0, qg, centre = self._sample_trials(g, n)
+        q0, qg, centres = self._sample_trials(g, n)
 
         def U(lo, hi, *shape):
             return lo + (hi - lo) * torch.rand(n, *shape, generator=g)
@@ -499,7 +546,8 @@ class FrankaScene(Scene):
             p_goal = self._fk_cpu(qg, self.kin if dev.type == "cpu" else None)
         x0 = torch.cat([q0, torch.zeros(n, DOF)], 1)
         episode = Episode(x0=x0.to(dev), goal=torch.cat([p_goal, qg], 1).to(dev),
-                          obstacles=torch.cat([centre, torch.full((n, 1), self.cube_half)], 1).to(dev),
+                          obstacles=torch.cat([centres, torch.full((n, self.num_obstacles, 1), self.cube_half)],
+                                              2).to(dev),
                           params={k: v.to(dev).float().contiguous() for k, v in params.items()}, seed=int(seed))
         self.set_episode(episode)
         return episode
@@ -514,9 +562,11 @@ class FrankaScene(Scene):
         for k, t in params.items():
             if (t < 0).any():
                 raise ValueError(f"params[{k!r}]: got a negative value; accepted: >= 0")
-        if episode.x0.shape != (n, 2 * DOF) or episode.goal.shape != (n, 3 + DOF) or episode.obstacles.shape != (n, 4):
-            raise ValueError(f"episode: x0, goal and obstacles need shapes ({n}, 14), ({n}, 10), ({n}, 4)")
+        k = self.num_obstacles
+        if episode.x0.shape != (n, 2 * DOF) or episode.goal.shape != (n, 3 + DOF) or episode.obstacles.shape != (n, k, 4):
+            raise ValueError(f"episode: x0, goal and obstacles need shapes ({n}, 14), ({n}, 10), ({n}, {k}, 4)")
         self.episode = episode
+        self.sensors.set_environment(episode.obstacles[:, :, :3])
         self.params = params
         mass, com, inertia = self.kin.link_params(self.params["payload"])
         self.link_params = (mass, com, inertia)
@@ -607,14 +657,17 @@ class FrankaScene(Scene):
         c, r = 0.5 * (self.q_max + self.q_min), 0.5 * (self.q_max - self.q_min)
         return r - (q - c).abs()
 
-    def _cube_margin(self, q: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
+    def _margins(self, q: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
+        """``[N, 8 + K]``: joint margins [rad], the flange's height above the table minus
+        :data:`TABLE_CLEARANCE` and its signed distance to each cube (``centres [N, K, 3]``)
+        minus d_safe [m]."""
         p = self.kin.flange_position(q)
-        return box_barrier(p, centre, torch.full((3,), self.cube_half, device=q.device), self.d_safe)
+        cubes = box_barrier(p[:, None], centres, torch.full((3,), self.cube_half, device=q.device), self.d_safe)
+        return torch.cat([self._joint_margin(q), p[:, 2:] - TABLE_CLEARANCE, cubes], 1)
 
     def constraints(self, x: torch.Tensor) -> torch.Tensor:
-        """``h [N, 8]``: joint-limit margins [rad] and flange-to-cube distance minus d_safe [m]."""
-        q = x[:, :DOF]
-        return torch.cat([self._joint_margin(q), self._cube_margin(q, self.episode.obstacles[:, :3])[:, None]], 1)
+        """``h [N, 8 + K]``: joint-limit margins [rad], table and cube clearances [m] (true cubes)."""
+        return self._margins(x[:, :DOF], self.episode.obstacles[:, :, :3])
 
     def dynamics_prior(self) -> NominalArmDynamics:
         """The nominal rigid-body model (:class:`NominalArmDynamics`) as a prior for the learner."""
@@ -633,32 +686,43 @@ class FrankaScene(Scene):
         return self.kin.flange_position(x[:, :DOF])
 
     def obstacle_spheres(self, episode: Episode):
-        """The cube drawn as its circumscribed sphere: ``(centres [N, 3], radii [N])`` m."""
-        return episode.obstacles[:, :3], episode.obstacles[:, 3] * math.sqrt(3.0)
+        """Cube 1 (the one on the straight path) drawn as its circumscribed sphere:
+        ``(centres [N, 3], radii [N])`` m."""
+        return episode.obstacles[:, 0, :3], episode.obstacles[:, 0, 3] * math.sqrt(3.0)
 
-    def nominal_controller(self, z_hat: torch.Tensor, episode: Episode) -> torch.Tensor:
-        """Computed torque with NOMINAL constants (no payload, nominal friction) toward the goal
-        configuration ``episode.goal[:, 3:]``: ``q̇_des = (k_p/k_d) e`` scaled uniformly so that
-        ``‖q̇_des‖_∞ ≤ v_max`` (the path stays on the joint-space line), plus a per-joint
-        limit-avoidance velocity ``k_lim [(ε − (q − q_min))₊ − (ε − (q_max − q))₊]`` (``ε =``
-        :data:`LIMIT_ZONE`, ``k_lim =`` :data:`LIMIT_GAIN`; zero on the sampling box, which lies
-        ≥ 0.3 rad > ε inside every limit, so the protocol's path is unchanged), then
-        ``q̈_des = k_d(q̇_des − q̇)``, ``τ = M(q) q̈_des + h(q, q̇) + b q̇ + f_c tanh(q̇_des / v_s)``
-        [N m], clamped to ±τ_max. The uniform scaling alone leaves a joint with a small error
-        almost no restoring action while others move, so a disturbance (the filter's
-        correction, the data's excitation) could push it into its end stop."""
-        q, qd = z_hat[:, :DOF], z_hat[:, DOF:]
-        e = episode.goal[:, 3:] - q
-        v_des = (self.k_p / self.k_d) * e
-        scale = (self.v_max / v_des.abs().max(dim=1, keepdim=True).values.clamp_min(1e-9)).clamp_max(1.0)
-        v_des = v_des * scale + LIMIT_GAIN * ((LIMIT_ZONE - (q - self.q_min)).clamp_min(0.0)
-                                              - (LIMIT_ZONE - (self.q_max - q)).clamp_min(0.0))
+    def goal_velocity(self, q: torch.Tensor, q_goal: torch.Tensor) -> torch.Tensor:
+        """Joint velocity ``[N, 7]`` rad/s along the straight joint-space line to ``q_goal``:
+        ``(k_p/k_d)(q_goal − q)`` scaled uniformly so that its largest entry is ≤ v_max."""
+        v = (self.k_p / self.k_d) * (q_goal - q)
+        return v * (self.v_max / v.abs().max(dim=1, keepdim=True).values.clamp_min(1e-9)).clamp_max(1.0)
+
+    def limit_velocity(self, q: torch.Tensor) -> torch.Tensor:
+        """Per-joint limit-avoidance velocity ``k_lim [(ε − (q − q_min))₊ − (ε − (q_max − q))₊]``
+        ``[N, 7]`` rad/s (``ε =`` :data:`LIMIT_ZONE`, ``k_lim =`` :data:`LIMIT_GAIN`)."""
+        return LIMIT_GAIN * ((LIMIT_ZONE - (q - self.q_min)).clamp_min(0.0)
+                             - (LIMIT_ZONE - (self.q_max - q)).clamp_min(0.0))
+
+    def computed_torque(self, z: torch.Tensor, v_des: torch.Tensor) -> torch.Tensor:
+        """Computed torque with NOMINAL constants (no payload, nominal friction) tracking the joint
+        velocity ``v_des [N, 7]``: ``q̈_des = k_d(v_des − q̇)``, ``τ = M(q) q̈_des + h(q, q̇) + b q̇ +
+        f_c tanh(v_des / v_s)`` [N m] ``[N, 7]``, clamped to ±τ_max. ``z = [q, q̇] [N, 14]``."""
+        q, qd = z[:, :DOF], z[:, DOF:]
         a_des = self.k_d * (v_des - qd)
         params = self.kin.link_params(None)
         tau = (self.kin.mass_matrix(q, params) @ a_des[..., None])[..., 0] + self.kin.bias(q, qd, params)
         v_s = torch.tensor(V_S, device=q.device)
         tau = tau + self.viscous_nominal * qd + self.coulomb_nominal * torch.tanh(v_des / v_s)
         return torch.maximum(torch.minimum(tau, self.tau_max), -self.tau_max)
+
+    def nominal_controller(self, z_hat: torch.Tensor, episode: Episode) -> torch.Tensor:
+        """Straight at the goal configuration ``episode.goal[:, 3:]`` (blind to the cubes):
+        :meth:`computed_torque` of :meth:`goal_velocity` (the path stays on the joint-space line)
+        plus :meth:`limit_velocity` (zero on the sampling box, which lies ≥ 0.3 rad > ε inside
+        every limit, so the protocol's path is unchanged). The uniform scaling alone leaves a joint
+        with a small error almost no restoring action while others move, so a disturbance (the
+        filter's correction, the data's excitation) could push it into its end stop."""
+        q = z_hat[:, :DOF]
+        return self.computed_torque(z_hat, self.goal_velocity(q, episode.goal[:, 3:]) + self.limit_velocity(q))
 
     def success(self, record: dict[str, torch.Tensor]) -> torch.Tensor:
         """Final flange position within ``goal_tolerance`` (2 cm) of the goal. ``record["x"]
@@ -675,12 +739,13 @@ class FrankaScene(Scene):
 
     def environment_estimate(self, y: torch.Tensor, radius: torch.Tensor, z_meas: torch.Tensor
                              ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Cube centre ``[N, 3]`` from the known map (placed by the protocol), radius 0 ``[N]``."""
-        c = self.episode.obstacles[:, :3]
-        return c, torch.zeros(c.shape[0], device=c.device)
+        """The cameras' cube centres ``env [N, 3K]`` m (cube k in columns 3k..3k+2) and their
+        radius bounds ``[N, K]`` m, from the ``cube1..cubeK`` blocks of ``y``."""
+        s = slice(2 * DOF + 3, None)
+        return y[:, s], radius[:, s][:, ::3]
 
     def barrier(self, z: torch.Tensor, env: torch.Tensor) -> torch.Tensor:
-        """``b0 [N, 8]``: joint-limit margins ``r − |q − c|`` [rad] and the flange's signed distance
-        to the cube centred at ``env [N, 3]`` minus d_safe [m] (torch FK of the MJCF kinematics)."""
-        q = z[:, :DOF]
-        return torch.cat([self._joint_margin(q), self._cube_margin(q, env)[:, None]], 1)
+        """``b0 [N, 8 + K]``: joint-limit margins ``r − |q − c|`` [rad], the table clearance and the
+        flange's signed distance to each cube centred at ``env [N, 3K]`` minus d_safe [m] (torch FK
+        of the MJCF kinematics)."""
+        return self._margins(z[:, :DOF], env.reshape(env.shape[0], -1, 3))
