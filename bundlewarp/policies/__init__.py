@@ -19,6 +19,7 @@ __all__ = ["Policy", "StraightPolicy", "policy_observation", "GUIDANCE", "NOMINA
 #: scene name -> ``"module:Class"`` (in this package) of its obstacle-aware guidance, a
 #: ``Policy`` built as ``Class(scene)``; imported when asked for
 GUIDANCE: dict[str, str] = {
+    "franka": "guidance_franka:FrankaGuidance",
 }
 
 NOMINALS = ("straight", "guidance", "sac")

@@ -686,9 +686,8 @@ class FrankaScene(Scene):
         return self.kin.flange_position(x[:, :DOF])
 
     def obstacle_spheres(self, episode: Episode):
-        """Cube 1 (the one on the straight path) drawn as its circumscribed sphere:
-        ``(centres [N, 3], radii [N])`` m."""
-        return episode.obstacles[:, 0, :3], episode.obstacles[:, 0, 3] * math.sqrt(3.0)
+        """The cubes drawn as their circumscribed spheres: ``(centres [N, K, 3], radii [N, K])`` m."""
+        return episode.obstacles[:, :, :3], episode.obstacles[:, :, 3] * math.sqrt(3.0)
 
     def goal_velocity(self, q: torch.Tensor, q_goal: torch.Tensor) -> torch.Tensor:
         """Joint velocity ``[N, 7]`` rad/s along the straight joint-space line to ``q_goal``:
