@@ -25,6 +25,18 @@ worst case ``M_R = Σ_j |∂R/∂z_j|·δz_j + Σ_b ‖∂R/∂env_b‖·δ_b`` 
 ball bound per block of the environment estimate, e.g. per obstacle), taken at the measured point and at the first-order worst
 point, whichever is larger. So ``C_true ≥ κ·b + R − M_R``: the filter's row implies the true
 condition to first order, without counting the barrier's own uncertainty twice.
+
+Two ways to the same rows. The general path (any model, any barrier) takes each row's gradients
+by batched autograd over the rows and evaluates each row's worst point one row at a time. The
+row-stacked path (:func:`_stacked_rows`; taken automatically for a control-affine model, e.g.
+``NeuralODE(control_affine=True)``, whose barrier and model pass a batch-independence probe) treats
+every (row, world) pair as one world of a batch of ``c·N``: the batch item for row ``j`` of world
+``i`` keeps only that row, so every derivative (∇b, ∇ψ1, ∇_z R, ∂C/∂u) is one sum-then-grad
+reverse pass over the whole batch, and all rows' worst points are evaluated together as one more
+such batch: four passes (measured point, b's worst points, R's worst points; the last two only
+with radii) whatever the row count, with no Python loop over rows. Reverse mode, not torch.func:
+scene barriers may use custom ``torch.autograd.Function`` s (the Franka's screw-Jacobian FK) that
+have no forward-mode or vmap rule. Both paths give the same rows (tests: 1e-10 in float64).
 """
 
 from __future__ import annotations
@@ -126,12 +138,142 @@ def _worst_case(fn: Callable, z: torch.Tensor, env: torch.Tensor, z_radius: torc
     return val, torch.maximum(m0, m1).T
 
 
+def _fiber_margin(gz: torch.Tensor, ge: torch.Tensor, z_radius: torch.Tensor, env_radius: torch.Tensor) -> torch.Tensor:
+    """First-order bound ``Σ_j |g_z,j|·δz_j + Σ_b ‖g_env,b‖·δ_b`` for gradients ``gz [..., d]``,
+    ``ge [..., e]`` and radii broadcastable to them (``env_radius [..., B]``)."""
+    gb = ge.reshape(*ge.shape[:-1], env_radius.shape[-1], -1)
+    return (gz.abs() * z_radius).sum(-1) + (gb.norm(dim=-1) * env_radius).sum(-1)
+
+
+def _fiber_worst(z, env, gz, ge, z_radius, env_radius):
+    """The first-order worst point (lowest value) of a function with gradients ``gz``, ``ge`` over
+    the fiber: ``z − sign(g_z)·δz`` and, per env block, ``env_b − δ_b g_b/‖g_b‖``."""
+    gb = ge.reshape(*ge.shape[:-1], env_radius.shape[-1], -1)
+    env_w = env - (gb / gb.norm(dim=-1, keepdim=True).clamp_min(1e-12) * env_radius[..., None]).flatten(-2)
+    return z - torch.sign(gz) * z_radius, env_w
+
+
+class _Unsupported(Exception):
+    """The stacked path cannot be used for these functions (the caller falls back)."""
+
+
+def _batch_independent(barrier: Callable, model: Callable, z: torch.Tensor, env: torch.Tensor,
+                       u: torch.Tensor) -> int | None:
+    """The barrier's row count if ``barrier`` and ``model`` treat the items of a batch
+    independently (read no per-world data beyond their arguments), else ``None``. A cheap probe
+    on the first and last world: alone (a batch of 2, or 1 when N = 1) and then with the pair
+    repeated in reverse order, each item must give the same value (to rounding). A function that
+    holds per-world data ``[N, …]`` fails on a batch of another size (or, for N ≤ 2, on the
+    longer one); with N = 1 any function is batch-independent for the stacked path (every
+    stacked item belongs to that world)."""
+    n = z.shape[0]
+    tol = dict(rtol=1e-4, atol=1e-6) if z.dtype != torch.float64 else dict(rtol=1e-9, atol=1e-11)
+    pick = torch.tensor([0, n - 1] if n > 1 else [0], device=z.device)
+    back = pick.flip(0)
+    c = None
+    try:
+        with torch.no_grad():
+            for fn, a, b in ((barrier, z, env), (model, z, u)):
+                one = fn(a[pick], b[pick])
+                two = fn(torch.cat([a[pick], a[back]]), torch.cat([b[pick], b[back]]))
+                want = torch.cat([one, one.flip(0)])
+                if one.ndim != 2 or one.shape[0] != len(pick) or two.shape != want.shape \
+                        or not torch.allclose(two, want, **tol):
+                    return None
+                c = one.shape[1] if c is None else c
+    except (RuntimeError, IndexError, ValueError):
+        return None
+    return c
+
+
+def _row_terms(barrier, model, z, env, u, row, config_dim, relative_degree, alpha1, alpha2, full=True):
+    """One reverse-mode pass over a stacked batch ``[M, ·]`` whose item ``k`` keeps only row
+    ``row[k]`` of the barrier: every quantity is one scalar per item, so each derivative is one
+    ``grad`` of a sum (the items are independent).
+
+    Returns ``b0 [M]``, ``∇_z b0 [M, d]``, ``∇_env b0 [M, e]`` and, with ``full``, also
+    ``C' [M]`` (the barrier condition at ``u`` with the margin of ``b`` not yet subtracted),
+    ``∇_z R``, ``∇_env R`` of ``R = C' − κ b0`` (the Lie-derivative terms), ``∂C/∂u [M, m]`` and
+    ``∂C/∂ż [M, d]`` (the model-error weights)."""
+    with torch.enable_grad():
+        zz = z.detach().requires_grad_(True)
+        ee = env.detach().requires_grad_(True)
+        val = barrier(zz, ee)
+        if val.ndim != 2 or val.shape[0] != zz.shape[0]:
+            raise _Unsupported(f"barrier returned {tuple(val.shape)} for a batch of {zz.shape[0]}")
+        b = val.gather(1, row[:, None])[:, 0]
+        gz, ge = torch.autograd.grad(b.sum(), (zz, ee), create_graph=full, allow_unused=True)
+        gz = torch.zeros_like(zz) if gz is None else gz
+        ge = torch.zeros_like(ee) if ge is None else ge
+        if not full:
+            return b.detach(), gz.detach(), ge.detach()
+        uu = u.detach().requires_grad_(True)
+        zdot = model(zz, uu)
+        if relative_degree == 1:
+            weight = gz                                               # ∂C/∂ż
+            c_val = (gz * zdot).sum(-1) + alpha1 * b
+            coef = alpha1
+        else:
+            qd = zz[:, config_dim:]
+            psi1 = (gz[:, :config_dim] * qd).sum(-1) + alpha1 * b
+            gpsi = torch.autograd.grad(psi1.sum(), zz, create_graph=True)[0]
+            weight = torch.cat([torch.zeros_like(qd), gpsi[:, config_dim:]], 1)
+            c_val = (gpsi * torch.cat([qd, zdot[:, config_dim:]], 1)).sum(-1) + alpha2 * psi1
+            coef = alpha1 * alpha2
+        rest = c_val - coef * b
+        gRz, gRe, gu = torch.autograd.grad(rest.sum(), (zz, ee, uu), allow_unused=True)
+    zero = lambda g, x: torch.zeros_like(x) if g is None else g  # noqa: E731
+    return (b.detach(), gz.detach(), ge.detach(), c_val.detach(), zero(gRz, zz), zero(gRe, ee), zero(gu, uu),
+            weight.detach())
+
+
+def _stacked_rows(barrier, model, z, env, u0, c, config_dim, relative_degree, alpha1, alpha2,
+                  zr, er, robust, alpha, model_error) -> BarrierRows:
+    """:func:`barrier_rows` by the row-stacked path (see the module docstring): ``c·N`` items, row
+    ``j`` of world ``i`` at item ``j·N + i``; same rows as the general path."""
+    n = z.shape[0]
+    row = torch.arange(c, device=z.device).repeat_interleave(n)
+
+    def rep(t):  # [N, ·] -> [c·N, ·]
+        return t.repeat(c, *([1] * (t.ndim - 1)))
+
+    def rows(t):  # [c·N, ...] -> [N, c, ...]
+        return t.reshape(c, n, *t.shape[1:]).transpose(0, 1)
+
+    zs, es, us, zrs, ers = rep(z), rep(env), rep(u0), rep(zr), rep(er)
+    kw = dict(config_dim=config_dim, relative_degree=relative_degree, alpha1=alpha1, alpha2=alpha2)
+    b0, gbz, gbe, c_val, gRz, gRe, A, weight = _row_terms(barrier, model, zs, es, us, row, **kw)
+    coef = alpha1 if relative_degree == 1 else alpha1 * alpha2
+    if robust:
+        # b's margin: the larger of the first-order bounds at the measured point and at each row's
+        # own worst point (all rows' worst points in one stacked pass)
+        zw, ew = _fiber_worst(zs, es, gbz, gbe, zrs, ers)
+        _, gwz, gwe = _row_terms(barrier, model, zw, ew, us, row, full=False, **kw)
+        b_margin = torch.maximum(_fiber_margin(gbz, gbe, zrs, ers), _fiber_margin(gwz, gwe, zrs, ers))
+        shrink = alpha(rows(b_margin))                                           # [N, c]
+        # R's margin by the same two-point rule
+        zw, ew = _fiber_worst(zs, es, gRz, gRe, zrs, ers)
+        out = _row_terms(barrier, model, zw, ew, us, row, **kw)
+        c_margin = torch.maximum(_fiber_margin(gRz, gRe, zrs, ers), _fiber_margin(out[4], out[5], zrs, ers))
+        c_margin = rows(c_margin)
+        if model_error is not None:
+            c_margin = c_margin + (rows(weight).abs() * (model_error[:, None] if model_error.ndim == 2
+                                                          else model_error)).sum(-1)
+    else:
+        shrink = torch.zeros(n, c, dtype=z.dtype, device=z.device)
+        c_margin = torch.zeros_like(shrink)
+    A = rows(A)
+    c_val = rows(c_val) - coef * shrink
+    l = -(c_val - c_margin) + (A * u0.unsqueeze(1)).sum(-1)
+    return BarrierRows(A=A.detach(), l=l.detach(), b0=rows(b0), margin=c_margin + shrink)
+
+
 def barrier_rows(barrier: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], model: Callable,
                  z: torch.Tensor, env: torch.Tensor, u_nom: torch.Tensor, config_dim: int,
                  relative_degree: int = 2, alpha1: float = 1.0, alpha2: float = 1.0,
                  z_radius: torch.Tensor | None = None, env_radius: torch.Tensor | None = None,
                  class_k: Callable[[torch.Tensor], torch.Tensor] | None = None,
-                 model_error: torch.Tensor | None = None) -> BarrierRows:
+                 model_error: torch.Tensor | None = None, stacked: bool | None = None) -> BarrierRows:
     """Affine CBF rows in u for every world.
 
     Args:
@@ -146,6 +288,11 @@ def barrier_rows(barrier: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], 
         model_error: ``[d]`` or ``[N, d]`` bound on ``|ż − f̂(z, u)|`` per component (the model's
             error, e.g. per-world bias the learner cannot see); lowers the row by
             ``Σ_j |∂C/∂ż_j|·model_error_j``. Only with radii given (the robust filter).
+        stacked: the row-stacked path (module docstring). ``None`` (default): taken when the model
+            says it is control-affine (``model.control_affine``) and the barrier and model pass
+            the batch-independence probe (no per-world data read besides their arguments);
+            ``True``: taken without the probe (the caller vouches for batch independence; any
+            model); ``False``: the general path (the reference).
     """
     n, d = z.shape
     if u_nom.ndim != 2 or u_nom.shape[0] != n:
@@ -167,6 +314,21 @@ def barrier_rows(barrier: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], 
         raise ValueError(f"z_radius/env_radius: shapes {tuple(zr.shape)}, {tuple(er.shape)}; accepted: "
                          f"{tuple(z.shape)}, ({n},) or ({n}, B) with B dividing env's {env.shape[1]} columns")
     alpha = class_k if class_k is not None else (lambda s: s)
+    if stacked is not False:
+        if stacked:
+            with torch.no_grad():
+                c = barrier(z.detach(), env.detach()).shape[-1]
+        else:
+            c = (_batch_independent(barrier, model, z.detach(), env.detach(), u_nom.detach())
+                 if getattr(model, "control_affine", False) is True else None)
+        if c:
+            me = model_error if robust else None
+            try:
+                return _stacked_rows(barrier, model, z.detach(), env.detach(), u_nom.detach(), c, config_dim,
+                                     relative_degree, alpha1, alpha2, zr, er, robust, alpha, me)
+            except _Unsupported:
+                if stacked:
+                    raise
 
     # The robust barrier b = b0 − α(L_b δ), its margin frozen at the measured point.
     b0_val, b_margin = _worst_case(barrier, z, env, zr, er)

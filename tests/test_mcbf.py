@@ -135,3 +135,196 @@ def test_model_error_lowers_the_row_by_its_worst_case():
     tight = barrier_rows(sphere, double_integrator, z, env, u, 3, model_error=rho, **kw)
     nrm = (z[:, :3] - env) / (z[:, :3] - env).norm(dim=1, keepdim=True)
     torch.testing.assert_close(tight.l[:, 0] - base.l[:, 0], (nrm.abs() * rho[3:]).sum(1))
+
+
+# -- the row-stacked path gives the general path's rows ------------------------------------------
+
+from bundlewarp.dynamics import NeuralODE  # noqa: E402
+
+
+def _rows_both(barrier, model, z, env, u, config_dim, relative_degree, **kw):
+    """(general, stacked-auto) rows; records the batch sizes the barrier saw on the auto path."""
+    seen = []
+
+    def spy(zz, ee):
+        seen.append(zz.shape[0])
+        return barrier(zz, ee)
+
+    general = barrier_rows(barrier, model, z, env, u, config_dim, relative_degree, stacked=False, **kw)
+    auto = barrier_rows(spy, model, z, env, u, config_dim, relative_degree, **kw)
+    return general, auto, seen
+
+
+def _assert_same_rows(a, b, tol=1e-10):
+    for name in ("A", "l", "b0", "margin"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.shape == y.shape, name
+        scale = max(x.abs().max().item(), 1.0)
+        assert (x - y).abs().max().item() <= tol * scale, (name, (x - y).abs().max().item())
+
+
+def _robust_kw(z, env, blocks, model_error=True, z_rad=0.02, env_rad=0.01):
+    n, d = z.shape
+    kw = dict(z_radius=torch.full_like(z, z_rad), env_radius=torch.full((n, blocks), env_rad, dtype=z.dtype))
+    if model_error:
+        kw["model_error"] = torch.linspace(0.01, 0.1, d, dtype=z.dtype)
+    return kw
+
+
+class _Affine:
+    """The double integrator as a model that says it is control-affine."""
+    control_affine = True
+
+    def __call__(self, z, u):
+        return double_integrator(z, u)
+
+
+def _neural(state_dim, control_dim, affine=True, prior=None, invariance=None, mask=None, seed=0):
+    torch.manual_seed(seed)
+    return NeuralODE(state_dim, control_dim, hidden=(32, 16), control_affine=affine, prior=prior,
+                     invariance=invariance, input_mask=mask).double().eval()
+
+
+@pytest.mark.parametrize("robust", [False, True])
+def test_stacked_rows_equal_general_double_integrator(robust):
+    z, env, u = sample(64, 5)
+    kw = _robust_kw(z, env, 1, z_rad=0.01) if robust else {}
+    two = lambda zz, ee: torch.cat([sphere(zz, ee), sphere(zz, ee + 0.1)], 1)  # noqa: E731
+    for rd, zz in ((2, z), (1, z[:, :3])):
+        model = _Affine() if rd == 2 else type("M", (), {"control_affine": True, "__call__": lambda s, a, b: b})()
+        k = dict(kw)
+        if robust:
+            k["z_radius"] = k["z_radius"][:, :zz.shape[1]]
+            k["model_error"] = k["model_error"][:zz.shape[1]]
+        g, a, seen = _rows_both(two, model, zz, env, u, 3, rd, alpha1=2.0, alpha2=3.0, **k)
+        _assert_same_rows(g, a)
+        assert 2 * zz.shape[0] in seen  # the stacked batch: 2 rows x N worlds
+
+
+def test_stacked_rows_equal_general_neural_ode_with_env_blocks():
+    """A learned control-affine model with an input mask, two obstacle blocks with their own radii."""
+    n = 48
+    g = torch.Generator().manual_seed(7)
+    z = torch.cat([torch.randn(n, 3, generator=g), 0.5 * torch.randn(n, 3, generator=g)], 1).double()
+    env = (z[:, :3].repeat(1, 2) + 0.4 * torch.randn(n, 6, generator=g).double())
+    u = torch.randn(n, 3, generator=g).double()
+    mask = torch.zeros(6, 3, dtype=torch.bool)
+    mask[3:] = True
+    model = _neural(6, 3, mask=mask)
+
+    def two_spheres(zz, ee):
+        c = ee.reshape(ee.shape[0], 2, 3)
+        return (zz[:, None, :3] - c).norm(dim=-1) - R
+
+    kw = _robust_kw(z, env, 2)
+    kw["env_radius"] = kw["env_radius"] * torch.tensor([1.0, 2.0], dtype=torch.float64)
+    gen, auto, seen = _rows_both(two_spheres, model, z, env, u, 3, 2, alpha1=4.0, alpha2=4.0, **kw)
+    _assert_same_rows(gen, auto)
+    assert 2 * n in seen
+
+
+def test_general_model_keeps_the_general_path():
+    """A model that is not control-affine takes the general path by default; forced onto the
+    stacked path (its linearisation at u_nom is taken the same way) it gives the same rows."""
+    z, env, u = sample(32, 6)
+    model = _neural(6, 3, affine=False)
+    kw = _robust_kw(z, env, 1)
+    gen, auto, seen = _rows_both(sphere, model, z, env, u, 3, 2, alpha1=2.0, alpha2=2.0, **kw)
+    assert set(seen) == {32}  # never stacked (one row: the stacked batch would also be 32; see below)
+    _assert_same_rows(gen, auto, tol=0.0)
+    two = lambda zz, ee: torch.cat([sphere(zz, ee), sphere(zz, ee - 0.1)], 1)  # noqa: E731
+    gen, auto, seen = _rows_both(two, model, z, env, u, 3, 2, alpha1=2.0, alpha2=2.0, **kw)
+    assert set(seen) == {32}
+    forced = barrier_rows(two, model, z, env, u, 3, 2, alpha1=2.0, alpha2=2.0, stacked=True, **kw)
+    _assert_same_rows(gen, forced)
+
+
+def test_per_world_data_falls_back_to_the_general_path():
+    """A barrier that reads per-world data besides (z, env) fails the batch-independence probe
+    (it would be wrong on the stacked batch), so the rows come from the general path."""
+    z, env, u = sample(16, 8)
+    radius = 0.1 + 0.2 * torch.rand(16, 1, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+
+    def per_world(zz, ee):
+        d = (zz[:, :3] - ee).norm(dim=1, keepdim=True)
+        return torch.cat([d - radius, d - 2 * radius], 1)
+
+    gen, auto, seen = _rows_both(per_world, _Affine(), z, env, u, 3, 2, **_robust_kw(z, env, 1))
+    assert 32 not in seen
+    _assert_same_rows(gen, auto, tol=0.0)
+
+
+@pytest.fixture(scope="module")
+def franka():
+    from bundlewarp.scenes import make
+    return make("franka", 6, "cpu", seed=0)
+
+
+def test_stacked_rows_equal_general_franka(franka):
+    """The Franka's rows (joint limits, table, cubes through the screw-Jacobian FK) on a learned
+    model with the nominal rigid-body prior, float64."""
+    from bundlewarp.scenes.franka import DOF
+    scene = franka
+    ep = scene.reset(3)
+    n = scene.num_worlds
+    g = torch.Generator().manual_seed(1)
+    z = scene.learn_state(ep.x0).double().clone()
+    z[:, DOF:] = 0.5 * torch.randn(n, DOF, generator=g, dtype=torch.float64)
+    env = ep.obstacles[..., :3].reshape(n, -1).double()
+    u = 5.0 * torch.randn(n, DOF, generator=g, dtype=torch.float64)
+    import copy
+
+    from bundlewarp.scenes.franka import NominalArmDynamics
+    kin = copy.copy(scene.kin)  # the nominal rigid-body prior in float64
+    for k in ("p_parent", "R_parent", "axis", "_K", "_K2", "mass", "com", "inertia", "armature", "flange"):
+        setattr(kin, k, getattr(kin, k).double())
+    kw = _robust_kw(z, env, env.shape[1] // 3)
+    default = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        prior = NominalArmDynamics(kin, scene.viscous_nominal.double(), scene.coulomb_nominal.double())
+        model = _neural(2 * DOF, DOF, prior=prior, invariance=scene.symmetry(), mask=scene.input_structure())
+        gen, auto, seen = _rows_both(scene.barrier, model, z, env, u, DOF, 2, alpha1=10.0, alpha2=10.0, **kw)
+    finally:
+        torch.set_default_dtype(default)
+    c = gen.l.shape[1]
+    assert c >= 8 and c * n in seen
+    assert (gen.margin > 0).all()
+    _assert_same_rows(gen, auto)
+
+
+def test_stacked_rows_equal_general_quadrotor():
+    from bundlewarp.scenes import make
+    scene = make("quadrotor", 8, "cpu", seed=0)
+    ep = scene.reset(2)
+    n = scene.num_worlds
+    g = torch.Generator().manual_seed(2)
+    z = scene.learn_state(ep.x0).double().clone()
+    z[:, 3:] = 0.3 * torch.randn(n, 3, generator=g, dtype=torch.float64)
+    env = ep.obstacles[..., :3].reshape(n, -1).double()
+    u = torch.randn(n, 3, generator=g, dtype=torch.float64)
+    model = _neural(6, 3, invariance=scene.symmetry(), mask=scene.input_structure())
+    kw = _robust_kw(z, env, env.shape[1] // 3, z_rad=0.005)
+    gen, auto, seen = _rows_both(scene.barrier, model, z, env, u, 3, 2, alpha1=4.0, alpha2=4.0, **kw)
+    c = gen.l.shape[1]
+    assert (c == 1 or c * n in seen)
+    _assert_same_rows(gen, auto)
+
+
+def test_stacked_rows_equal_general_building():
+    """Relative degree 1, twelve band rows on a clock read from z, env the occupancy calendar."""
+    from bundlewarp.scenes import make
+    scene = make("building", 8, "cpu", seed=0)
+    n, spec = scene.num_worlds, scene.spec
+    g = torch.Generator().manual_seed(3)
+    z = torch.cat([22.0 + 3.0 * torch.randn(n, 3, generator=g), 50.0 + 15.0 * torch.randn(n, 3, generator=g),
+                   torch.rand(n, 1, generator=g) * 86400.0, torch.randn(n, spec.learn_dim - 7, generator=g)], 1).double()
+    env = torch.stack([torch.full((n,), 8 * 3600.0), torch.full((n,), 18 * 3600.0)], 1).double()
+    z[:4, 6] = torch.tensor([8 * 3600.0 - 600.0, 8 * 3600.0 - 100.0, 18 * 3600.0 + 200.0, 12 * 3600.0])  # on the ramps
+    u = torch.rand(n, spec.control_dim, generator=g).double()
+    model = _neural(spec.learn_dim, spec.control_dim)
+    kw = dict(z_radius=torch.full_like(z, 0.1), env_radius=torch.full((n,), 30.0, dtype=torch.float64),
+              model_error=torch.full((spec.learn_dim,), 0.01, dtype=torch.float64))
+    gen, auto, seen = _rows_both(scene.barrier, model, z, env, u, spec.config_dim, 1, alpha1=0.01, **kw)
+    assert gen.l.shape[1] * n in seen
+    _assert_same_rows(gen, auto)
