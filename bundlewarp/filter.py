@@ -277,6 +277,12 @@ def _solve_closed_form(filt: "SafetyFilter", ws: _Workspace):
     w = torch.where(infeasible, 1.0 / filt.slack_penalty, 0.0).to(b.dtype)
     lam = _one_row_root(p.vn, a, b, p.lo, p.hi, w)
     v = (p.vn + lam[:, None] * a).clamp(p.lo, p.hi)
+    # one refinement on the free coordinates puts a hard active row back on its bound: with a far
+    # nominal (|v_nom| ≫ 1) v_nom + λa cancels to O(|v_nom|·eps)
+    a_free = torch.where((v > p.lo) & (v < p.hi), a, 0.0)
+    norm2 = (a_free * a_free).sum(1)
+    gap = torch.where((lam > 0) & ~infeasible & (norm2 > 0), (b - (a * v).sum(1)) / norm2.clamp_min(1e-300), 0.0)
+    v = (v + gap[:, None] * a_free).clamp(p.lo, p.hi)
     ws.store(v, torch.where(infeasible, SLACK, SOLVED), 0)
 
 
@@ -300,11 +306,18 @@ def _daqp_world(vn, a_hat, l_hat, lo, hi, rho, known_infeasible):
         return v, (SLACK if known_infeasible or (b > _ROW_TOL).any() else SOLVED), 0
     iterations = 0
     if not known_infeasible:
-        x, _, flag, info = daqp.solve(np.eye(n), -vn_f, A_f, np.r_[hi_f, np.full(m, np.inf)], np.r_[lo_f, b],
-                                      **_DAQP_SETTINGS)
+        bounds = np.r_[hi_f, np.full(m, np.inf)], np.r_[lo_f, b]
+        x, _, flag, info = daqp.solve(np.eye(n), -vn_f, A_f, *bounds, **_DAQP_SETTINGS)
         iterations = int(info["iterations"])
         if flag == 1 and np.isfinite(x).all():
-            v[free] = np.clip(x, lo_f, hi_f)
+            x = np.clip(x, lo_f, hi_f)
+            if m and (A_f @ x - b).min() < -0.1 * _ROW_TOL:
+                # a far nominal (|v_nom| ≫ 1) cancels to O(|v_nom|·eps) off the rows: projecting that
+                # point again is well scaled and, the projection being nonexpansive, no less accurate
+                x2, _, flag, info = daqp.solve(np.eye(n), -x, A_f, *bounds, **_DAQP_SETTINGS)
+                iterations += int(info["iterations"])
+                x = np.clip(x2, lo_f, hi_f) if flag == 1 and np.isfinite(x2).all() else x
+            v[free] = x
             return v, SOLVED, iterations
         if flag != -1:  # anything but a certificate of infeasibility: no trustworthy answer
             return v, FAILED, iterations
@@ -442,8 +455,32 @@ BACKENDS: dict[str, Callable] = {
 # ----------------------------------------------------------------------------- public class
 
 
+_FLOATS = (torch.float32, torch.float64)
+
+
+def _shapes(u_nom, A, l, u_min, u_max, scale):
+    """(N, n, c) of a well-formed call in a few attribute reads; anything unusual takes
+    :func:`_check_structure`, which names the problem (values are checked in the kernels)."""
+    T = torch.Tensor
+    if type(u_nom) is T and type(A) is T and type(l) is T and type(u_min) is T and type(u_max) is T:
+        dtype, dev = u_nom.dtype, u_nom.device
+        shape, a_shape = u_nom.shape, A.shape
+        if dtype in _FLOATS and len(shape) == 2 and len(a_shape) == 3 and shape[1] >= 1:
+            N, n = shape
+            c = a_shape[1]
+            if (A.dtype is dtype and l.dtype is dtype and u_min.dtype is dtype and u_max.dtype is dtype
+                    and a_shape[0] == N and a_shape[2] == n and l.shape == (N, c)
+                    and u_min.shape[-1] == n and u_max.shape[-1] == n
+                    and u_min.shape in ((n,), (N, n)) and u_max.shape in ((n,), (N, n))
+                    and (scale is None or (type(scale) is T and scale.dtype is dtype and scale.shape in ((n,), (N, n))
+                                           and scale.device == dev))
+                    and A.device == dev and l.device == dev and u_min.device == dev and u_max.device == dev):
+                return N, n, c
+    return _check_structure(u_nom, A, l, u_min, u_max, scale)
+
+
 def _check_structure(u_nom, A, l, u_min, u_max, scale):
-    """Types, dtypes, devices and shapes (cheap); values are checked in the kernels."""
+    """Types, dtypes, devices and shapes, with a ValueError naming the first problem."""
     named = (("u_nom", u_nom), ("A", A), ("l", l), ("u_min", u_min), ("u_max", u_max))
     for name, t in named:
         if not isinstance(t, torch.Tensor):
@@ -523,7 +560,7 @@ class SafetyFilter:
         [N,n], all one float dtype and device; scale [n] or [N,n] > 0 (optional): the unit of each
         input's change in the objective. Returns u [N,n] (input dtype) and a :class:`FilterInfo`.
         """
-        N, n, c = _check_structure(u_nom, A, l, u_min, u_max, scale)
+        N, n, c = _shapes(u_nom, A, l, u_min, u_max, scale)
         dtype, dev = u_nom.dtype, u_nom.device
         if N == 0:
             empty = torch.zeros(0, device=dev)

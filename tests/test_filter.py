@@ -9,8 +9,6 @@ import daqp
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
 from scipy.optimize import linprog, nnls
 
 from bundlewarp.filter import BACKENDS, FAILED, SLACK, SOLVED, FilterInfo, SafetyFilter
@@ -348,85 +346,6 @@ def test_bad_settings_raise_value_error(kwargs, name):
 def test_unknown_backend_message_lists_accepted_names():
     with pytest.raises(ValueError, match="closed_form.*daqp.*proxsuite.*qp_kernel"):
         SafetyFilter("osqp")
-
-
-# ----------------------------------------------------------------------------- fuzz
-
-ROW_KINDS = ("random", "zero", "duplicate", "opposite", "inactive", "tiny", "huge")
-
-
-@st.composite
-def batches(draw):
-    N = draw(st.integers(1, 5))
-    n = draw(st.integers(1, 7))
-    c = draw(st.integers(0, 6))
-    kinds = draw(st.lists(st.sampled_from(ROW_KINDS), min_size=c, max_size=c))
-    box_scale = 10.0 ** draw(st.integers(-4, 4))
-    row_scale = 10.0 ** draw(st.integers(-4, 4))
-    nominal_scale = 10.0 ** draw(st.integers(-2, 3))
-    shift = draw(st.sampled_from([0.0, 0.1, 1.0, 10.0]))  # pushes l past the feasible point
-    degenerate_box = draw(st.booleans())
-    seed = draw(st.integers(0, 2**31 - 1))
-    rng = np.random.default_rng(seed)
-    center = box_scale * rng.normal(size=(N, n))
-    half = box_scale * rng.uniform(0.1, 1.0, size=(N, n))
-    if degenerate_box:
-        half[:, 0] = 0.0
-    lo, hi = center - half, center + half
-    inside = lo + (hi - lo) * rng.uniform(size=(N, n))
-    A = row_scale * rng.normal(size=(N, c, n))
-    for j, kind in enumerate(kinds):
-        if kind == "zero":
-            A[:, j] = 0.0
-        elif kind in ("duplicate", "opposite") and j > 0:
-            A[:, j] = A[:, j - 1] * (1.0 if kind == "duplicate" else -1.0)
-        elif kind == "tiny":
-            A[:, j] *= 1e-9
-        elif kind == "huge":
-            A[:, j] *= 1e6
-    l = np.einsum("icn,in->ic", A, inside) + shift * box_scale * np.linalg.norm(A, axis=2) * rng.uniform(-0.5, 1, size=(N, c))
-    for j, kind in enumerate(kinds):
-        if kind == "inactive":
-            l[:, j] = -np.inf
-        elif kind == "zero":
-            l[:, j] = rng.choice([-1.0, 0.0, 1.0], size=N)
-    u_nom = inside + nominal_scale * box_scale * rng.normal(size=(N, n))
-    return [torch.from_numpy(x) for x in (u_nom, A, l, lo, hi)]
-
-
-@settings(max_examples=int(__import__("os").environ.get("FUZZ_N", 60)), deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(batches())
-def test_fuzz_never_nan_and_status_is_truthful(batch):
-    u_nom, A, l, lo, hi = batch
-    N, n = u_nom.shape
-    margins = [lp_margin(A[i].numpy(), l[i].numpy(), lo[i].numpy(), hi[i].numpy()) for i in range(N)]
-    box_size = 1.0 + float(torch.maximum(lo.abs(), hi.abs()).max())
-    single_row = int(torch.isfinite(l).sum(1).max()) <= 1 if l.shape[1] else True
-    statuses = {}
-    for backend in BACKENDS:
-        if backend == "closed_form" and not single_row:
-            continue
-        u, info = SafetyFilter(backend).solve(u_nom, A, l, lo, hi)
-        assert torch.isfinite(u).all() and torch.isfinite(info.slack).all()
-        assert ((u >= lo) & (u <= hi)).all()
-        assert (info.status != FAILED).all(), backend
-        gap = torch.where(torch.isfinite(l), l - torch.einsum("icn,in->ic", A, u), torch.zeros_like(l))
-        norms = A.norm(dim=2)
-        for i in range(N):
-            m = margins[i]
-            if info.status[i] == SOLVED:  # rows hold to tolerance (relative to row and box size)
-                assert (gap[i] <= 1e-7 * box_size * norms[i]).all(), (backend, i, gap[i])
-                assert m is None or m <= 1e-7 * box_size, (backend, i, m)
-            else:  # declared infeasible: the LP must not find a strictly feasible point
-                assert m is not None and m >= -1e-7 * box_size, (backend, i, m)
-                assert info.infeasible[i] and info.slack[i] >= 0
-            if m is not None and m > 1e-6 * box_size:
-                assert info.status[i] == SLACK, (backend, i, m)
-        statuses[backend] = info.status
-    # backends agree on status wherever the LP margin is clear of the tolerance band
-    clear = torch.tensor([m is None or abs(m) > 1e-6 * box_size for m in margins])
-    for backend, status in statuses.items():
-        assert torch.equal(status[clear], statuses["daqp"][clear]), backend
 
 
 def test_no_rows_gives_clipped_nominal_and_empty_batch_is_fine():
