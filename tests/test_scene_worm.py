@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from bundlewarp.scenes import make
+from bundlewarp.scenes.base import Episode
 from bundlewarp.scenes.worm import MPM_DT, WormScene, muscle_groups, worm_body
 from bundlewarp.sensors import MeasurementProcess
 
@@ -33,7 +34,7 @@ def test_protocol(scene):
     d = (ep.goal[:, :2] - z[:, :2]).norm(dim=1)
     assert ((d >= 0.6 - 1e-4) & (d <= 0.8 + 1e-4)).all()
     assert (z[:, :2].abs() <= 0.2 + 1e-4).all() and (ep.goal[:, :2].abs() <= 0.7 + 1e-5).all()
-    along = ((ep.obstacles[:, :2] - z[:, :2]) * (ep.goal[:, :2] - z[:, :2])).sum(1) / d
+    along = ((ep.obstacles[:, 0, :2] - z[:, :2]) * (ep.goal[:, :2] - z[:, :2])).sum(1) / d
     assert ((along > 0.4 - 1e-4) & (along < 0.45 + 1e-4)).all()
     for k in ("mu", "lam"):
         nominal = scene.mu0 if k == "mu" else scene.lam0
@@ -46,23 +47,35 @@ MIXED_U = torch.tensor([[1.0, 0.0], [1.0, 1.0], [1.0, -1.0], [0.6, 0.5], [0.0, 0
 
 
 def test_gait_crawls_forward_and_barrier_is_conservative(scene):
+    """The capsule rows never exceed the true nearest-particle clearance, and the arena rows never
+    exceed the true wall margin (the body's extent about its centre stays within the rest body's
+    support plus the slack), for straight, turning, slow and idle crawling."""
     ep = scene.reset(1)
     x = ep.x0
     z0 = scene.learn_state(x)
     gen = torch.Generator().manual_seed(0)
-    worst = math.inf
+    worst_obstacle = worst_wall = math.inf
     for _ in range(8):
         x = scene.step(x, MIXED_U)  # straight, turning both ways, slow, idle
         z = scene.learn_state(x)
-        # obstacles around the body: the true clearance must be >= the capsule barrier
+        X = scene.particles(x)
+        # 16 obstacles around the body (one block each): true clearance >= capsule barrier
         ang = 2 * math.pi * torch.rand(6, 16, generator=gen)
         rad = 0.15 + 0.3 * torch.rand(6, 16, generator=gen)
-        for j in range(16):
-            c = torch.stack([z[:, 0] + rad[:, j] * torch.cos(ang[:, j]), z[:, 1] + rad[:, j] * torch.sin(ang[:, j]),
-                             torch.full((6,), 0.07)], 1)
-            d = (scene.particles(x) - c[:, None]).norm(dim=-1).min(1).values - 0.07 - 0.03
-            worst = min(worst, float((d - scene.barrier(z, c)[:, 0]).min()))
-    assert worst >= 0.0
+        c = torch.stack([z[:, 0:1] + rad * torch.cos(ang), z[:, 1:2] + rad * torch.sin(ang)], -1)  # [6, 16, 2]
+        b = scene.barrier(z, c.reshape(6, 32))
+        assert b.shape == (6, 16 + 2)
+        c3 = torch.cat([c, torch.full((6, 16, 1), 0.07)], -1)
+        d = (X[:, None] - c3[:, :, None]).norm(dim=-1).min(2).values - 0.07 - 0.03
+        worst_obstacle = min(worst_obstacle, float((d - b[:, :16]).min()))
+        # walls: with the centre at the origin the row is 1 − (extent bound); the true extent about the centre
+        centred = z.clone()
+        centred[:, :2] = 0.0
+        bound = 1.0 - scene.barrier(centred, c.reshape(6, 32))[:, 16:]                      # [6, 2]
+        extent = (X[..., :2] - z[:, None, :2]).abs().max(1).values                             # [6, 2]
+        worst_wall = min(worst_wall, float((bound - extent).min()))
+        torch.testing.assert_close(scene.constraints(x)[:, 1:], 1.0 - X[..., :2].abs().max(1).values)
+    assert worst_obstacle >= 0.0 and worst_wall >= 0.0, (worst_obstacle, worst_wall)
     heading = torch.stack([torch.cos(z0[:, 2]), torch.sin(z0[:, 2])], 1)
     advance = ((z[:, :2] - z0[:, :2]) * heading).sum(1)
     assert advance[:3].mean() > 0.02  # m in 1.28 s (measured speeds 0.03-0.11 m/s)
@@ -80,12 +93,12 @@ def test_sensor_bounds_and_environment_estimate(scene):
         assert (radius >= true_r - 1e-7).all()
         clean = s.h(x)
         for name in s.VISUAL:
-            sl = s.block_slice(name)
+            sl = s.block_slice(f"{name}_0")
             assert ((y[:, sl] - clean[:, sl]).norm(dim=1) <= true_r[:, sl.start] + 1e-6).all()
         z_meas, z_radius = scene.state_measurement(y, radius)
         env, env_radius = scene.environment_estimate(y, radius, z_meas)
-        assert env.shape == (6, 2) and (env_radius < 0.05).all()  # side mounts: 3.5 cm + noise
-        assert ((env - ep.obstacles[:, :2]).norm(dim=1) <= env_radius).all()
+        assert env.shape == (6, 2) and env_radius.shape == (6, 1) and (env_radius < 0.05).all()  # side mounts: 3.5 cm + noise
+        assert ((env - ep.obstacles[:, 0, :2]).norm(dim=1) <= env_radius[:, 0]).all()
 
 
 def test_gait_prior_steady_crawl_and_equivariance(scene):
@@ -181,3 +194,31 @@ def test_paper4_body_at_rest_is_stress_free_and_crawls_along_its_axis():
     assert (along > 0.02).all()  # forward along the body axis at both headings
     assert float((along[1] - along[0]).abs()) < 0.1 * float(along[0])  # measured 4 %
     assert float((z[:, 2] - z0[:, 2]).abs().max()) < 1e-3  # no drift toward the grid axes
+
+
+def test_filter_keeps_the_body_inside_the_arena():
+    """Crawling straight at a target beyond the x = 1 m wall: the measurement-aware filter (crawl
+    model, the scene's rows and gains) keeps every particle inside; unfiltered, the body leaves."""
+    from bundlewarp.loop import ClosedLoop
+    from bundlewarp.policies import StraightPolicy
+    from bundlewarp.safety import CBFLayer, FilterSettings, PassThrough
+
+    s = WormScene(2, resolution="quick")
+    ep = s.reset(0)
+    start = torch.tensor([[0.62, 0.0], [0.0, 0.62]])
+    heading = torch.tensor([0.0, 0.5 * math.pi])
+    wall_ep = Episode(x0=s.rest_state(start, heading), goal=torch.tensor([[1.4, 0.0, 0.0], [0.0, 1.4, 0.0]]),
+                      obstacles=torch.tensor([[[-0.5, 0.0, 0.07, 0.07]], [[0.0, -0.5, 0.07, 0.07]]]),
+                      params=ep.params)
+    s.set_episode(wall_ep)
+    prior = s.dynamics_prior()
+    walls = {}
+    for name, layer in (("mcbf", CBFLayer(s, prior, FilterSettings(**WormScene.CBF_GAINS))), ("none", PassThrough(s))):
+        loop = ClosedLoop(s, prior, torch.full((6,), 1e-4), seed=0, steps=14)
+        obs, policy, lowest = loop.reset(wall_ep), StraightPolicy(s, wall_ep), math.inf
+        for _ in range(14):
+            u, _ = layer.act(obs, policy.act(obs))
+            obs = loop.step(u)
+            lowest = min(lowest, float(loop.h[:, 1:].min()))
+        walls[name] = lowest
+    assert walls["mcbf"] >= 0.0 and walls["none"] < 0.0, walls

@@ -1,4 +1,4 @@
-"""Soft worm crawling past a sphere obstacle: our own 3-D MLS-MPM (``bundlewarp.kernels.mpm``).
+"""Soft worm crawling past K sphere obstacles in a 2 m arena: our own 3-D MLS-MPM (``bundlewarp.kernels.mpm``).
 
 Body (our own procedural geometry): lattice points at spacing ``h`` inside a tapered elliptic
 body 0.5 m long (x), 0.12 m wide (y), 0.1 m high (z), resting on the ground, head at +x;
@@ -21,7 +21,8 @@ turning; the body also crabs up to ~40° toward the turn).
 Grid frame (``grid_frame="body"``, default): each control step is simulated on a grid aligned
 with the body (origin at the start centre of mass, x along the heading), then mapped back: the
 dynamics are exactly planar-SE(2)-equivariant and free of grid-orientation artefacts at the coarse
-quick grid; arena walls are then not simulated. ``"world"``: world-aligned grid, walls at ±1 m.
+quick grid; arena walls are then not simulated (only constrained). ``"world"``: world-aligned grid,
+walls at ±1 m in the MPM.
 
 State ``x [N, 2 + 24 P]``: ``[gait phase φ (rad, in [0, 2π)), heading ψ (rad, unwrapped),
 positions (3P), velocities (3P), C (9P), F (9P)]`` per world, particles in body order.
@@ -42,22 +43,24 @@ mass, heading of the tail→head axis (mean of the foremost vs hindmost 20 % of 
 centre-of-mass velocity and the planar rigid-rotation rate ``L_z / I_z``. Planar SE(2)-invariant.
 
 Sensors (:class:`WormSensors`): ``pose`` [p_x, p_y, ψ] and ``rate`` [v_x, v_y, ψ̇] (radii 3e-3 and
-1e-2), and six visual sensors on body particles (head, tail, left/right × fore/hind) measuring
-``y_i = [s_i − o, ‖s_i − o‖] + v_i``, ``‖v_i‖ ≤ α_i ‖s_i − o‖``, α_i ∈ [0.5 %, 2 %] per world.
+1e-2), and six visual sensors on body particles (head, tail, left/right × fore/hind) measuring, for
+every obstacle k, ``y_ik = [s_i − o_k, ‖s_i − o_k‖] + v``, ``‖v‖ ≤ α_i ‖s_i − o_k‖``, α_i ∈ [0.5 %, 2 %]
+per world.
 
-Filter hooks: :meth:`WormScene.environment_estimate` gives the planar obstacle centre from the
-visual sensor with the smallest total bound, at the mount's calibrated phase-0 position
+Filter hooks: :meth:`WormScene.environment_estimate` gives each planar obstacle centre from the
+visual sensor with the smallest total bound on it, at the mount's calibrated phase-0 position
 (:data:`MOUNT_SHIFT`, :data:`MOUNT_SLACK`: ~4 cm from a side mount); :meth:`WormScene.dynamics_prior`
 is :class:`GaitPrior`, a first-order crawl model the network refines (without it the learned input
 gain was 6x too small: ∂v̇/∂drive 0.13 vs 0.73 m/s² simulated); ``CBF_GAINS`` α1 = 1, α2 = 2.5 1/s.
 
 Protocol (reset, horizon 80 steps = 12.8 s): start centre of mass in [−0.2, 0.2]², heading toward the target ± 0.3 rad;
-target 0.6–0.8 m away (kept within ±0.7 m of the arena centre); obstacle sphere r = 0.07 m resting
-on the ground (centre z = 0.07) 0.40–0.45 m along the path (so the 0.5 m body starts clear of
-it), ≤ 0.04 m sideways. Constraint
-``h(x) = min_p ‖x_p − o‖ − r_obs − 0.03`` (nearest particle). Success: final centre of mass
-within 5 cm of the target (planar) and ``h ≥ 0`` throughout. The obstacle is not simulated as a
-body (the filter must keep the worm off it).
+target 0.6–0.8 m away (kept within ±0.7 m of the arena centre); obstacle spheres r = 0.07 m resting
+on the ground (centre z = 0.07): the first 0.40–0.45 m along the path (so the 0.5 m body starts clear
+of it), ≤ 0.04 m sideways; K − 1 more (``obstacles=K``) placed by :meth:`WormScene._place_obstacles`.
+Constraints ``h_k(x) = min_p ‖x_p − o_k‖ − r_obs − 0.03`` (nearest particle) per obstacle, and the
+arena ``1 − max_p |x_p|``, ``1 − max_p |y_p|``. Success: final centre of mass within 5 cm of the
+target (planar) and ``h ≥ 0`` throughout. The obstacles are not simulated as bodies (the filter must
+keep the worm off them).
 """
 
 from __future__ import annotations
@@ -100,7 +103,12 @@ MOUNT_SLACK = (0.075, 0.065, 0.035, 0.035, 0.035, 0.035)
 ALPHA_MAX = 0.02
 STOP_RADIUS = 0.01  # m: the nominal controller stops crawling this close to the target
 SLOW_RADIUS = 0.03  # m: ... and ramps the drive down over this distance (the gait stalls below drive ~0.4)
-ARENA_HALF = 1.0  # m: arena walls (simulated with grid_frame="world" only)
+ARENA_HALF = 1.0  # m: arena walls |x|, |y| <= 1 (simulated with grid_frame="world" only; rows in both frames)
+ARENA_ROWS = ("arena_x", "arena_y")  # walls x = ±1, walls y = ±1
+MAX_OBSTACLES = 5
+START_REACH = 0.40  # m: obstacle centre to start centre of mass (half-length + r_obs + 3 cm + 5 cm: the body starts clear)
+OBSTACLE_SEPARATION = 0.36  # m between extra obstacle centres (2 r_obs + the 0.12 m body + 2 x 3 cm clearance + 4 cm)
+PLACEMENT_TRIES = 256  # candidate centres per extra obstacle and world (the first valid one is kept)
 PRIOR_SPEED = 0.1  # m/s at drive 1: the nominal body's steady crawl speed (measured 0.09-0.11, cycle to cycle 0.035-0.13)
 PRIOR_YAW = 0.25  # rad/s at steer ±1: the nominal yaw rate (measured 0.23-0.27)
 PRIOR_TAU = 0.4  # s: relaxation of the per-cycle velocity (measured v' ≈ 0.6-0.7 v per 0.16 s cycle at drive 0)
@@ -281,52 +289,60 @@ class GaitPrior(torch.nn.Module):
 
 
 class WormSensors(SensorArray):
-    """The worm's sensors, ``y [N, 30]`` in block order:
+    """The worm's sensors for K obstacles, ``y [N, 6 + 24 K]`` in block order:
 
     - ``pose`` (3): ``[p_x, p_y, ψ]`` of the centre of mass and body axis, ‖v‖ ≤ 3e-3;
     - ``rate`` (3): ``[v_x, v_y, ψ̇]``, ‖v‖ ≤ 1e-2;
-    - ``head``, ``tail``, ``left_fore``, ``right_fore``, ``left_hind``, ``right_hind`` (4 each):
-      ``y_i = [s_i − o, ‖s_i − o‖] + v_i`` at the sensor particle ``s_i``, obstacle centre ``o``,
-      ``‖v_i‖ ≤ α_i ‖s_i − o‖`` with α_i ∈ [0.005, 0.02] per world and sensor (datasheet 0.02).
+    - per obstacle k, per visual sensor (``head``, ``tail``, ``left_fore``, ``right_fore``,
+      ``left_hind``, ``right_hind``) a block ``"{sensor}_{k}"`` (4): ``y = [s_i − o_k, ‖s_i − o_k‖] + v``
+      at the sensor particle ``s_i``, ``‖v‖ ≤ α_i ‖s_i − o_k‖`` with α_i ∈ [0.005, 0.02] per world and
+      sensor (datasheet 0.02).
     """
 
     VISUAL = ("head", "tail", "left_fore", "right_fore", "left_hind", "right_hind")
 
-    def __init__(self, scene: "WormScene", pose_radius: float = 3e-3, rate_radius: float = 1e-2):
-        super().__init__([SensorBlock("pose", 3), SensorBlock("rate", 3)] + [SensorBlock(n, 4) for n in self.VISUAL])
-        self.scene = scene
+    def __init__(self, scene: "WormScene", obstacles: int = 1, pose_radius: float = 3e-3, rate_radius: float = 1e-2):
+        super().__init__([SensorBlock("pose", 3), SensorBlock("rate", 3)]
+                         + [SensorBlock(f"{n}_{k}", 4) for k in range(obstacles) for n in self.VISUAL])
+        self.scene, self.num_obstacles = scene, obstacles
         self.pose_radius, self.rate_radius = float(pose_radius), float(rate_radius)
-        self._dist_cols = [self.block_slice(n).stop - 1 for n in self.VISUAL]
+        #: ``[K, 6]`` first column of each visual block (obstacle k, sensor i)
+        self.visual_starts = torch.tensor([[self.block_slice(f"{n}_{k}").start for n in self.VISUAL]
+                                           for k in range(obstacles)])
         self.obstacle = None
         self.alpha = None
 
     def set_environment(self, obstacle: torch.Tensor, alpha: torch.Tensor) -> None:
-        """Obstacle centres ``[N, 3]`` m and visual noise ratios ``alpha [N, 6]``."""
+        """Obstacle centres ``[N, K, 3]`` m and visual noise ratios ``alpha [N, 6]``."""
         if alpha.ndim != 2 or alpha.shape[1] != 6 or ((alpha < 0) | (alpha > ALPHA_MAX)).any():
             raise ValueError(f"alpha: need [N, 6] in [0, {ALPHA_MAX}]; got shape {tuple(alpha.shape)}")
+        if obstacle.shape != (alpha.shape[0], self.num_obstacles, 3):
+            raise ValueError(f"obstacle: got shape {tuple(obstacle.shape)}; accepted: "
+                             f"[{alpha.shape[0]}, {self.num_obstacles}, 3]")
         self.obstacle, self.alpha = obstacle, alpha
 
     def _vectors(self, x):
+        """``s_i − o_k [N, K, 6, 3]``."""
         s = self.scene.particles(x)[:, self.scene.mounts]  # [N, 6, 3]
-        return s - self.obstacle[:, None, :]
+        return s[:, None] - self.obstacle[:, :, None, :]
+
+    def _base(self, n, device):
+        return torch.tensor([self.pose_radius, self.rate_radius], device=device).expand(n, 2)
 
     def h(self, x):
         z = self.scene.learn_state(x)
         d = self._vectors(x)
-        vis = torch.cat([d, _norm(d)[..., None]], -1).reshape(x.shape[0], 24)
+        vis = torch.cat([d, _norm(d)[..., None]], -1).reshape(x.shape[0], -1)
         return torch.cat([z, vis], 1)
 
     def block_radius(self, x):
-        n = x.shape[0]
-        base = torch.tensor([self.pose_radius, self.rate_radius], device=x.device).expand(n, 2)
-        return torch.cat([base, self.alpha * _norm(self._vectors(x))], 1)
+        return torch.cat([self._base(x.shape[0], x.device),
+                          (self.alpha[:, None] * _norm(self._vectors(x))).reshape(x.shape[0], -1)], 1)
 
     def block_radius_bound(self, y):
         """``y_d ≥ (1 − α)‖s − o‖`` so ``δ̂_i = α_max y_d / (1 − α_max)``."""
-        n = y.shape[0]
-        base = torch.tensor([self.pose_radius, self.rate_radius], device=y.device).expand(n, 2)
-        yd = y[:, self._dist_cols].clamp_min(0.0)
-        return torch.cat([base, ALPHA_MAX * yd / (1.0 - ALPHA_MAX)], 1)
+        yd = y[:, (self.visual_starts + 3).flatten()].clamp_min(0.0)
+        return torch.cat([self._base(y.shape[0], y.device), ALPHA_MAX * yd / (1.0 - ALPHA_MAX)], 1)
 
 
 class WormScene(Scene):
@@ -348,6 +364,7 @@ class WormScene(Scene):
         checkpoint_every: MPM steps per checkpointed segment in differentiable rollouts.
         on_failure: ``"raise"`` (FloatingPointError) or ``"flag"`` (freeze the world, set
             ``failed``) when a world goes unstable.
+        obstacles: K spheres per world, 1 (the paper's protocol) to :data:`MAX_OBSTACLES`.
     """
 
     # data: the nominal controller at half weight plus wide, fast OU noise (σ = the half range,
@@ -372,7 +389,7 @@ class WormScene(Scene):
                  youngs: float = YOUNG, poisson: float = POISSON, muscle_factor: float = 1.0,
                  material_spread: float = 0.1, muscle_spread: float = 0.05, friction: float = 5.0,
                  fibre_tilt: float = 0.0, muscle_layout: str = "lateral8", grid_frame: str = "body",
-                 checkpoint_every: int = 5, on_failure: str = "raise"):
+                 checkpoint_every: int = 5, on_failure: str = "raise", obstacles: int = 1):
         if not isinstance(num_worlds, int) or num_worlds < 1:
             raise ValueError(f"num_worlds: got {num_worlds!r}; accepted: an int >= 1")
         if resolution not in RESOLUTIONS:
@@ -408,6 +425,9 @@ class WormScene(Scene):
             raise ValueError(f"checkpoint_every: got {checkpoint_every!r}; accepted: an int >= 1 (MPM steps)")
         if on_failure not in ("raise", "flag"):
             raise ValueError(f"on_failure: got {on_failure!r}; accepted: 'raise' or 'flag'")
+        if isinstance(obstacles, bool) or not isinstance(obstacles, int) or not 1 <= obstacles <= MAX_OBSTACLES:
+            raise ValueError(f"obstacles: got {obstacles!r}; accepted: an int in [1, {MAX_OBSTACLES}]")
+        self.num_obstacles = obstacles
         mu0 = youngs / (2.0 * (1.0 + poisson))
         lam0 = youngs * poisson / ((1.0 + poisson) * (1.0 - 2.0 * poisson))
         # fastest wave: P-wave of the stiffest world plus the muscle's tangent stiffness
@@ -437,6 +457,7 @@ class WormScene(Scene):
         r = (self.rest - com)[:, :2]
         t = r[:, 0].clamp(-AXIS_HALF, AXIS_HALF)
         self.capsule_radius = float(torch.sqrt((r[:, 0] - t) ** 2 + r[:, 1] ** 2).max()) + BODY_SLACK
+        self.outline = torch.unique(r, dim=0)  # [M, 2] planar rest offsets from the centre of mass (wall rows)
         self.mount_offsets = (self.rest[self.mounts] - com)  # [6, 3] body frame at rest
         self.mount_planar = self.mount_offsets[:, :2] + torch.tensor(MOUNT_SHIFT, device=self.device)  # [6, 2] calibrated
         self.mount_slack = torch.tensor(MOUNT_SLACK, device=self.device)
@@ -454,10 +475,11 @@ class WormScene(Scene):
         self.steer_sign = torch.tensor(STEER_SIGN, device=self.device)
         self.gait_amplitude = torch.full((4,), GAIT_AMPLITUDE, device=self.device)
         self.spec = SceneSpec(
-            name="worm", state_dim=5 + 24 * P, control_dim=2, measurement_dim=30, learn_dim=6, config_dim=3,
+            name="worm", state_dim=5 + 24 * P, control_dim=2, measurement_dim=6 + 24 * obstacles, learn_dim=6, config_dim=3,
             dt=self.steps_per_control * MPM_DT, horizon=horizon, control_min=(0.0, -1.0), control_max=(1.0, 1.0),
-            constraint_names=("obstacle",), goal_tolerance=0.05, relative_degree=2)
-        self.sensors = WormSensors(self)
+            constraint_names=tuple(f"obstacle_{k}" for k in range(obstacles)) + ARENA_ROWS, goal_tolerance=0.05,
+            relative_degree=2)
+        self.sensors = WormSensors(self, obstacles)
         self.failed = torch.zeros(num_worlds, dtype=torch.bool, device=self.device)
         self.last_fail = self.failed.clone()
         self.k_heading, self.k_rate = 3.0, 0.5
@@ -532,8 +554,9 @@ class WormScene(Scene):
         # + 5 cm); the paper's 45-60 % would overlap the start for this body length
         frac = U(0.40, 0.45, 1) / dist
         side = torch.stack([-torch.sin(bearing), torch.cos(bearing)], -1)
-        obs_xy = start + frac * path + side * U(-0.04, 0.04, 1)
-        obstacles = torch.cat([obs_xy, torch.full((n, 1), R_OBS), torch.full((n, 1), R_OBS)], 1)
+        obs_xy = self._place_obstacles(start + frac * path + side * U(-0.04, 0.04, 1), start, goal, g)
+        K = self.num_obstacles
+        obstacles = torch.cat([obs_xy, torch.full((n, K, 1), R_OBS), torch.full((n, K, 1), R_OBS)], 2)
         sp, mp = self.material_spread, self.muscle_spread
         params = {"mu": self.mu0 * (1 + sp * U(-1, 1)), "lam": self.lam0 * (1 + sp * U(-1, 1)),
                   "muscle": self.muscle0 * (1 + mp * U(-1, 1)), "alpha": U(0.005, ALPHA_MAX, 6)}
@@ -544,6 +567,32 @@ class WormScene(Scene):
         self.set_episode(episode)
         return episode
 
+    def _place_obstacles(self, first: torch.Tensor, start: torch.Tensor, goal: torch.Tensor,
+                         g: torch.Generator) -> torch.Tensor:
+        """Planar centres ``[N, K, 2]``: ``first`` (on the straight path) and K − 1 more, each the
+        first valid of :data:`PLACEMENT_TRIES` candidates, uniform in the start-goal box grown by
+        0.3 m (the last quarter anywhere in the arena). Valid: the body fits between it and a wall
+        (``|c| ≤ 1 − r_obs − 0.18`` m), :data:`START_REACH` from the start and the goal (the body is
+        clear there at any heading) and :data:`OBSTACLE_SEPARATION` from every centre placed before."""
+        n = first.shape[0]
+        room = ARENA_HALF - R_OBS - (WIDTH + 2 * CLEARANCE)
+        lo = (torch.minimum(start, goal) - 0.3).clamp(-room, room)[:, None]
+        hi = (torch.maximum(start, goal) + 0.3).clamp(-room, room)[:, None]
+        local = PLACEMENT_TRIES - PLACEMENT_TRIES // 4
+        centres = [first]
+        for _ in range(self.num_obstacles - 1):
+            r = torch.rand(n, PLACEMENT_TRIES, 2, generator=g)
+            cand = torch.cat([lo + (hi - lo) * r[:, :local], room * (2 * r[:, local:] - 1)], 1)
+            placed = torch.stack(centres, 1)                                           # [N, k, 2]
+            ok = (((cand - start[:, None]).norm(dim=2) >= START_REACH)
+                  & ((cand - goal[:, None]).norm(dim=2) >= START_REACH)
+                  & ((cand[:, :, None] - placed[:, None]).norm(dim=3) >= OBSTACLE_SEPARATION).all(2))
+            if not ok.any(1).all():
+                raise ValueError(f"obstacles: {self.num_obstacles} do not fit around every start and goal; "
+                                 f"accepted: fewer obstacles")
+            centres.append(cand[torch.arange(n), ok.float().argmax(1)])               # the first valid
+        return torch.stack(centres, 1)
+
     PARAM_SHAPES = {"mu": (), "lam": (), "muscle": (), "alpha": (6,)}
 
     def set_episode(self, episode: Episode) -> None:
@@ -552,12 +601,13 @@ class WormScene(Scene):
         params = self.check_params(p)
         if (p["mu"] <= 0).any() or (p["lam"] < 0).any() or (p["muscle"] < 0).any():
             raise ValueError("params: need mu > 0, lam >= 0, muscle >= 0")
-        if episode.obstacles.shape != (n, 4) or episode.goal.shape != (n, 3):
-            raise ValueError(f"episode: obstacles need shape ({n}, 4) and goal ({n}, 3)")
+        K = self.num_obstacles
+        if episode.obstacles.shape != (n, K, 4) or episode.goal.shape != (n, 3):
+            raise ValueError(f"episode: obstacles need shape ({n}, {K}, 4) and goal ({n}, 3)")
         self.episode = episode
         self.params = params
         self.failed = torch.zeros(n, dtype=torch.bool, device=self.device)
-        self.sensors.set_environment(episode.obstacles[:, :3].contiguous(), self.params["alpha"])
+        self.sensors.set_environment(episode.obstacles[..., :3].contiguous(), self.params["alpha"])
 
     # -- dynamics -------------------------------------------------------------------------------
     def muscle_pattern(self, phase: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
@@ -670,22 +720,30 @@ class WormScene(Scene):
         return torch.cat([com[:, :2], torch.zeros_like(com[:, :1])], 1)
 
     def constraints(self, x: torch.Tensor) -> torch.Tensor:
-        """Nearest-particle clearance to the sphere minus 3 cm, ``[N, 1]`` m."""
-        d = _norm(self.particles(x) - self.episode.obstacles[:, None, :3]).min(1).values
-        return (d - self.obstacle_radius - self.safety_margin)[:, None]
+        """``[N, K + 2]`` m: per obstacle the nearest particle's clearance to the sphere minus 3 cm,
+        then the arena rows ``1 − max_p |x_p|`` and ``1 − max_p |y_p|`` (every particle inside the walls)."""
+        X = self.particles(x)
+        d = _norm(X[:, None] - self.episode.obstacles[:, :, None, :3]).min(2).values  # [N, K]
+        walls = ARENA_HALF - X[..., :2].abs().max(1).values                              # [N, 2]
+        return torch.cat([d - self.obstacle_radius - self.safety_margin, walls], 1)
 
     def obstacle_spheres(self, episode: Episode):
-        return episode.obstacles[:, :3], episode.obstacles[:, 3]
+        """``(centres [N, K, 3], radii [N, K])`` m."""
+        return episode.obstacles[..., :3], episode.obstacles[..., 3]
 
     def nominal_controller(self, z_hat: torch.Tensor, episode: Episode) -> torch.Tensor:
-        """Crawl at the target with heading feedback: ``drive = clip((d − 0.01 m) / 0.03 m, 0, 1)``
-        (full drive until 4 cm: the gait stalls below drive ~0.4, so a longer ramp stops short),
-        ``steer = clip(k_ψ e_ψ − k_ω ψ̇, −1, 1)`` (k_ψ = 3, k_ω = 0.5 s) with ``e_ψ`` the wrapped
-        bearing error of the target from the heading; steer > 0 turns left (the body also crabs
-        toward the turn). Steer is 0 for a body that cannot turn (``paper4`` with axial fibres)."""
+        """Crawl straight at the target (obstacle-blind): :meth:`crawl_toward` the target's bearing."""
         e = episode.goal[:, :2] - z_hat[:, :2]
-        dist = _norm(e)
-        err = _wrap(torch.atan2(e[:, 1], e[:, 0]) - z_hat[:, 2])
+        return self.crawl_toward(z_hat, e, _norm(e))
+
+    def crawl_toward(self, z_hat: torch.Tensor, direction: torch.Tensor, dist: torch.Tensor) -> torch.Tensor:
+        """``[drive, steer] [N, 2]`` that crawls along ``direction [N, 2]`` (world frame, any length)
+        and stops ``dist [N]`` m short: ``drive = clip((dist − 0.01 m) / 0.03 m, 0, 1)`` (full drive
+        until 4 cm: the gait stalls below drive ~0.4, so a longer ramp stops short),
+        ``steer = clip(k_ψ e_ψ − k_ω ψ̇, −1, 1)`` (k_ψ = 3, k_ω = 0.5 s) with ``e_ψ`` the wrapped
+        angle of ``direction`` from the heading; steer > 0 turns left (the body also crabs toward
+        the turn). Steer is 0 for a body that cannot turn (``paper4`` with axial fibres)."""
+        err = _wrap(torch.atan2(direction[:, 1], direction[:, 0]) - z_hat[:, 2])
         drive = ((dist - STOP_RADIUS) / SLOW_RADIUS).clamp(0.0, 1.0)
         steer = (self.k_heading * err - self.k_rate * z_hat[:, 5]).clamp(-1.0, 1.0)
         if not self.can_steer:  # paper4 with axial fibres: steer cannot turn, keep the gait even
@@ -706,32 +764,41 @@ class WormScene(Scene):
         return y[:, 0:6], radius[:, 0:6]
 
     def environment_estimate(self, y, radius, z_meas):
-        """Planar obstacle centre ``[N, 2]`` (the barrier is planar; the height is not needed) from
-        the visual sensor with the smallest bound: ``ô = ŝ_i − y_i[:2]`` with the mount's calibrated
-        planar position ``ŝ_i = p̂ + R(ψ̂) c_i`` (``c_i`` = rest offset + :data:`MOUNT_SHIFT`) and
-        ``env_radius = δ̂_i + δ_pose (1 + ‖c_i‖) + MOUNT_SLACK_i`` (sensor noise, pose error with
-        its lever, deformation of the body), per sensor; the smallest is taken."""
-        s = self.sensors
-        starts = [s.block_slice(nm).start for nm in s.VISUAL]
-        vec = torch.stack([y[:, k:k + 2] for k in starts], 1)  # [N, 6, 2]
+        """Planar obstacle centres ``env [N, 2K]`` (the barrier is planar; the height is not needed)
+        and their certified radii ``env_radius [N, K]``, each obstacle from the visual sensor with
+        the smallest bound on it: ``ô_k = ŝ_i − y_ik[:2]`` with the mount's calibrated planar
+        position ``ŝ_i = p̂ + R(ψ̂) c_i`` (``c_i`` = rest offset + :data:`MOUNT_SHIFT`) and radius
+        ``δ̂_ik + δ_pose (1 + ‖c_i‖) + MOUNT_SLACK_i`` (sensor noise, pose error with its lever,
+        deformation of the body); the smallest over the six sensors is taken."""
+        starts = self.sensors.visual_starts.to(y.device)                              # [K, 6]
+        n, K = y.shape[0], starts.shape[0]
+        vec = torch.stack([y[:, starts], y[:, starts + 1]], -1)                         # [N, K, 6, 2]
         off = self.mount_planar  # [6, 2]
         c, sn = torch.cos(z_meas[:, 2])[:, None], torch.sin(z_meas[:, 2])[:, None]
         mx = z_meas[:, 0:1] + c * off[:, 0] - sn * off[:, 1]
         my = z_meas[:, 1:2] + sn * off[:, 0] + c * off[:, 1]
-        est = torch.stack([mx, my], -1) - vec
-        pose_r = radius[:, s.block_slice("pose").start]
-        total = radius[:, starts] + pose_r[:, None] * (1.0 + off.norm(dim=1)) + self.mount_slack  # [N, 6]
-        env_radius, best = total.min(1)
-        env = est.gather(1, best[:, None, None].expand(-1, 1, 2))[:, 0]
-        return env, env_radius
+        est = torch.stack([mx, my], -1)[:, None] - vec                                  # [N, K, 6, 2]
+        pose_r = radius[:, self.sensors.block_slice("pose").start]
+        total = radius[:, starts] + (pose_r[:, None] * (1.0 + off.norm(dim=1)) + self.mount_slack)[:, None]
+        env_radius, best = total.min(2)                                                 # [N, K]
+        env = est.gather(2, best[..., None, None].expand(n, K, 1, 2))[:, :, 0]
+        return env.reshape(n, 2 * K), env_radius
 
     def barrier(self, z, env):
-        """Capsule clearance ``[N, 1]`` m: planar distance from the obstacle centre to the body
-        axis segment ``p ± a (cos ψ, sin ψ)`` (a = 0.19 m) minus the capsule radius (rest body
-        plus 3 cm deformation allowance), r_obs and 3 cm; ``env [N, ≥2]`` (the planar centre). The planar distance bounds the 3-D one
-        from below, so it is conservative while the body stays in the capsule."""
-        e = torch.stack([torch.cos(z[:, 2]), torch.sin(z[:, 2])], 1)
-        r = env[:, :2] - z[:, :2]
-        t = (r * e).sum(1, keepdim=True).clamp(-AXIS_HALF, AXIS_HALF)
-        d = _norm(r - t * e)
-        return (d - self.capsule_radius - self.obstacle_radius - self.safety_margin)[:, None]
+        """``[N, K + 2]`` m. Per obstacle k (``env [N, 2K]``: planar centres), the capsule
+        clearance: planar distance from the centre to the body axis segment ``p ± a (cos ψ, sin ψ)``
+        (a = 0.19 m) minus the capsule radius (rest body plus 3 cm deformation allowance), r_obs and
+        3 cm; the planar distance bounds the 3-D one from below, so it is conservative while the body
+        stays in the capsule. Then the arena rows ``1 − |p_x| − S_x(ψ) − 3 cm`` and the same in y,
+        ``S`` the rest body's planar extent along the wall normal at heading ψ (its support)."""
+        n = z.shape[0]
+        c, s = torch.cos(z[:, 2]), torch.sin(z[:, 2])
+        e = torch.stack([c, s], 1)[:, None]                                              # [N, 1, 2]
+        r = env.reshape(n, -1, 2) - z[:, None, :2]                                       # [N, K, 2]
+        t = (r * e).sum(-1, keepdim=True).clamp(-AXIS_HALF, AXIS_HALF)
+        obstacle = _norm(r - t * e) - self.capsule_radius - self.obstacle_radius - self.safety_margin
+        o = self.outline
+        extent_x = (c[:, None] * o[:, 0] - s[:, None] * o[:, 1]).abs().max(1).values
+        extent_y = (s[:, None] * o[:, 0] + c[:, None] * o[:, 1]).abs().max(1).values
+        walls = ARENA_HALF - z[:, :2].abs() - torch.stack([extent_x, extent_y], 1) - BODY_SLACK
+        return torch.cat([obstacle, walls], 1)
