@@ -33,6 +33,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--nominal", default="guidance", choices=NOMINALS,
                    help="nominal policy: obstacle-aware guidance (default), straight at the goal, or a trained SAC policy")
     r.add_argument("--policy", default=None, help="SAC checkpoint file for --nominal sac (bundlewarp train-policy)")
+    r.add_argument("--obstacles", type=int, default=None,
+                   help="obstacles per trial (quadrotor, franka, worm; default: the protocol's 1)")
     r.add_argument("--out", default="runs", help="folder for run results")
     sub.add_parser("list", help="list scenes and methods")
     return p
@@ -48,7 +50,8 @@ def main(argv: list[str] | None = None) -> int:
     methods = tuple(x for item in (args.method or ["none,cbf,mcbf"]) for x in item.split(",") if x)
     cfg = RunConfig(scene=args.scene, methods=methods, trials=args.trials, seed=args.seed, scale=args.scale,
                     device=args.device, faults=tuple(args.fault), horizon=args.horizon,
-                    control_affine=args.model == "affine", nominal=args.nominal, policy_checkpoint=args.policy)
+                    control_affine=args.model == "affine", nominal=args.nominal, policy_checkpoint=args.policy,
+                    scene_params={} if args.obstacles is None else {"obstacles": args.obstacles})
     try:
         if args.scene not in REGISTRY:
             raise ValueError(f"scene: unknown scene {args.scene!r}; accepted: {sorted(REGISTRY)}")

@@ -56,6 +56,8 @@ def test_bad_input_is_named(capsys):
     assert "method" in capsys.readouterr().err
     assert main(["run", "quadrotor", "--fault", "wobble:1"]) == 2
     assert "fault" in capsys.readouterr().err
+    assert main(["run", "building", "--obstacles", "3"]) == 2  # a scene without spatial obstacles
+    assert "scene_params" in capsys.readouterr().err
     with pytest.raises(ValueError, match="trials"):
         RunConfig(scene="quadrotor", trials=0).validate()
     with pytest.raises(ValueError, match="scale"):

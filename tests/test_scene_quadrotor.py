@@ -262,23 +262,25 @@ def _boundary_noise(sensors, radius_blocks, gen):
 
 @pytest.fixture(scope="module")
 def many():
-    scene = QuadrotorScene(256, seed=0)
+    scene = QuadrotorScene(256, seed=0, obstacles=3)
     scene.reset(12)
     return scene
 
 
 def test_sensor_layout_and_shapes(many):
     s = many.sensors
-    assert [b.name for b in s.blocks] == ["loc_p", "loc_v", "att", "depth_front", "depth_back", "depth_left",
-                                         "depth_right"]
+    depth = [f"depth_{side}_{k}" for k in range(3) for side in ("front", "back", "left", "right")]
+    assert [b.name for b in s.blocks] == ["loc_p", "loc_v", "att"] + depth
     x = _random_states(many, 256, torch.Generator().manual_seed(0))
-    assert s.h(x).shape == (256, 26) == s.radius(x).shape and s.dim == many.spec.measurement_dim
-    assert s.block_radius(x).shape == (256, 7)
-    # clean depth block: vector from the arm tip to the obstacle centre and its norm
+    assert s.h(x).shape == (256, 58) == s.radius(x).shape and s.dim == many.spec.measurement_dim
+    assert s.block_radius(x).shape == (256, 15)
+    # clean depth block: vector from the arm tip to each obstacle centre and its norm
     y = s.h(x)
     tip = x[:, :3] + quat_rotate(x[:, 3:7], torch.tensor([0.0, -ARM, 0.0]).expand(256, 3))
-    torch.testing.assert_close(y[:, s.block_slice("depth_right")][:, :3], many.episode.obstacles[:, :3] - tip)
-    torch.testing.assert_close(y[:, 25], (many.episode.obstacles[:, :3] - tip).norm(dim=1))
+    for k in range(3):
+        block = y[:, s.block_slice(f"depth_right_{k}")]
+        torch.testing.assert_close(block[:, :3], many.episode.obstacles[:, k, :3] - tip)
+        torch.testing.assert_close(block[:, 3], (many.episode.obstacles[:, k, :3] - tip).norm(dim=1))
 
 
 def test_radius_bound_dominates_true_radius_over_the_fiber(many):
@@ -293,8 +295,8 @@ def test_radius_bound_dominates_true_radius_over_the_fiber(many):
         assert (bound >= rb * (1 - 1e-5)).all()
         # not vacuous: localisation within 1 % of the truth, depth within γ_max(1 + γ_max)/(1 − γ_max)
         assert (bound[:, :2] <= rb[:, :2] * 1.01).all()
-        depth = (many.episode.obstacles[:, None, :3] - s.mount_points(x[:, :3], x[:, 3:7])).norm(dim=2)
-        assert (bound[:, 3:] <= 0.03 * 1.03 / 0.97 * depth * (1 + 1e-5)).all()
+        depth = (many.episode.obstacles[:, :, None, :3] - s.mount_points(x[:, :3], x[:, 3:7])[:, None]).norm(dim=3)
+        assert (bound[:, 3:] <= 0.03 * 1.03 / 0.97 * depth.reshape(256, -1) * (1 + 1e-5)).all()
 
 
 def test_measurement_noise_stays_in_the_fiber(many):
@@ -309,7 +311,7 @@ def test_measurement_noise_stays_in_the_fiber(many):
     assert ((gamma >= 0.01) & (gamma <= 0.03)).all()
 
 
-def test_state_measurement_and_obstacle_estimate_are_bounded(many):
+def test_state_measurement_and_obstacle_estimates_are_bounded(many):
     s = many.sensors
     gen = torch.Generator().manual_seed(4)
     x = _random_states(many, 256, gen)
@@ -319,33 +321,57 @@ def test_state_measurement_and_obstacle_estimate_are_bounded(many):
     z = many.learn_state(x)
     assert ((z_meas - z).abs() <= z_radius + 1e-6).all()
     env, env_radius = many.environment_estimate(y, radius, z_meas)
-    err = (env - many.episode.obstacles[:, :3]).norm(dim=1)
+    assert env.shape == (256, 9) and env_radius.shape == (256, 3)
+    err = (env.reshape(256, 3, 3) - many.episode.obstacles[..., :3]).norm(dim=2)
     assert (err <= env_radius * (1 + 1e-4) + 1e-6).all()
-    # noise-free: the barrier of the true state equals the true constraint
+    # each obstacle's radius is its own: the nearer obstacle gets the tighter estimate
+    near = (x[:, None, :3] - many.episode.obstacles[..., :3]).norm(dim=2)
+    order_ok = (near[:, 0] < 0.5 * near[:, 1]) <= (env_radius[:, 0] < env_radius[:, 1])
+    assert order_ok.all()
+    # noise-free: the barrier of the true state equals the true constraints, every row
     y0 = s.h(x)
     env0, _ = many.environment_estimate(y0, s.expand(s.block_radius_bound(y0)), z)
     torch.testing.assert_close(many.barrier(z, env0), many.constraints(x), rtol=1e-4, atol=1e-5)
 
 
-def test_barrier_gradient_is_the_unit_direction(many):
+def test_barrier_gradients_are_unit_directions(many):
     z = torch.randn(256, 6, generator=torch.Generator().manual_seed(5)).requires_grad_()
-    env = many.episode.obstacles[:, :3].clone().requires_grad_()
-    many.barrier(z, env).sum().backward()
-    n = (z[:, :3] - env).detach()
+    env = many.episode.obstacles[..., :3].reshape(256, 9).clone().requires_grad_()
+    b = many.barrier(z, env)
+    assert b.shape == (256, 6)
+    b[:, 1].sum().backward()  # the second obstacle's row
+    n = (z[:, :3] - env[:, 3:6]).detach()
     n = n / n.norm(dim=1, keepdim=True)
     torch.testing.assert_close(z.grad[:, :3], n, rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(env.grad, -n, rtol=1e-4, atol=1e-5)
-    assert z.grad[:, 3:].abs().max() == 0
+    torch.testing.assert_close(env.grad[:, 3:6], -n, rtol=1e-4, atol=1e-5)
+    assert z.grad[:, 3:].abs().max() == 0 and env.grad[:, :3].abs().max() == 0
+    # the arena rows: minus the outward unit normal of the nearer face
+    z.grad = None
+    b = many.barrier(z, env)
+    b[:, 3:].sum().backward()
+    expected = -torch.sign(z[:, :3].detach() - torch.tensor([0.0, 0.0, 1.0]))
+    torch.testing.assert_close(z.grad[:, :3], expected)
+
+
+def test_arena_margins_by_hand():
+    scene = QuadrotorScene(3, seed=0)
+    p = torch.tensor([[0.0, 0.0, 0.05], [0.9, -0.2, 1.0], [-0.3, -0.99, 1.97]])
+    x = _level(scene, p)
+    torch.testing.assert_close(scene.constraints(x)[:, 1:], torch.tensor(
+        [[0.95, 0.95, 0.0], [0.05, 0.75, 0.95], [0.65, -0.04, -0.02]]), rtol=0, atol=1e-6)
+    assert scene.spec.constraint_names == ("obstacle_0", "arena_x", "arena_y", "arena_z")
 
 
 # -- protocol ---------------------------------------------------------------------------------------
-def test_reset_is_deterministic_and_follows_the_protocol(many):
-    c, a, b = many.reset(22), many.reset(21), many.reset(21)  # the scene keeps the last episode
+def test_reset_is_deterministic_and_follows_the_protocol():
+    scene = QuadrotorScene(256, seed=0)
+    c, a, b = scene.reset(22), scene.reset(21), scene.reset(21)  # the scene keeps the last episode
     for k in a.params:
         torch.testing.assert_close(a.params[k], b.params[k], rtol=0, atol=0)
     torch.testing.assert_close(a.x0, b.x0, rtol=0, atol=0)
     assert not torch.equal(a.goal, c.goal)
-    p0, pg, obs = a.x0[:, :3], a.goal[:, :3], a.obstacles
+    p0, pg, obs = a.x0[:, :3], a.goal[:, :3], a.obstacles[:, 0]
+    assert a.obstacles.shape == (256, 1, 4)
     assert ((p0[:, 2] >= 0.05) & (p0[:, 2] <= 0.15)).all() and ((pg[:, 2] >= 0.5) & (pg[:, 2] <= 0.7)).all()
     assert ((pg[:, :2] - p0[:, :2]).norm(dim=1) <= 0.5 + 1e-6).all()
     assert (p0[:, :2].abs() < 1).all() and (pg[:, :2].abs() < 1).all()
@@ -354,12 +380,40 @@ def test_reset_is_deterministic_and_follows_the_protocol(many):
     f = ((obs[:, :3] - p0) * path).sum(1) / (path * path).sum(1)
     lateral = (obs[:, :3] - p0 - f[:, None] * path).norm(dim=1)
     assert ((f >= 0.4 - 1e-5) & (f <= 0.6 + 1e-5)).all() and (lateral <= 0.03 + 1e-6).all()
-    assert (many.constraints(a.x0) > 0.03).all() and (many.constraints(_level(many, pg)) > 0.03).all()
+    assert (scene.constraints(a.x0)[:, 0] > 0.03).all() and (scene.constraints(_level(scene, pg))[:, 0] > 0.03).all()
+    assert (scene.constraints(a.x0) >= 0).all() and (scene.constraints(_level(scene, pg)) >= 0).all()
     # the straight path crosses the safety zone, so avoidance is needed
-    assert (lateral < many.obstacle_radius + many.d_safe).all()
+    assert (lateral < scene.obstacle_radius + scene.d_safe).all()
     m = a.params["mass"] / MASS
     assert ((m >= 0.95 - 1e-6) & (m <= 1.05 + 1e-6)).all() and m.std() > 0.01
     assert (a.x0[:, 7:] == 0).all() and torch.allclose(a.x0[:, 3:5], torch.zeros(256, 2))
+
+
+@pytest.mark.parametrize("k", [3, 5])
+def test_several_obstacles_are_placed_apart_inside_the_arena(k):
+    scene = QuadrotorScene(256, seed=0, obstacles=k)
+    ep = scene.reset(23)
+    centres = ep.obstacles[..., :3]
+    assert ep.obstacles.shape == (256, k, 4) and (ep.obstacles[..., 3] == 0.07).all()
+    assert scene.constraints(ep.x0).shape == (256, k + 3) and scene.spec.measurement_dim == 10 + 16 * k
+    # start and goal clear of every safety zone (by 4 cm), the arena's rows satisfied at both
+    for p in (ep.x0, _level(scene, ep.goal[:, :3])):
+        assert (scene.constraints(p)[:, :k] > 0.04 - 1e-5).all() and (scene.constraints(p) >= 0).all()
+    # a passage of at least 0.1 m between any two safety zones, spheres inside the arena
+    gap = (centres[:, :, None] - centres[:, None]).norm(dim=3) + 10 * torch.eye(k)
+    assert (gap >= 2 * (0.07 + 0.15) + 0.1 - 1e-5).all()
+    assert (centres[..., :2].abs() <= 1 - 0.07).all() and (centres[..., 2] >= 0.07).all()
+    # the first obstacle blocks the straight path as with one; the others are not all in one place
+    one = QuadrotorScene(256, seed=0).reset(23)
+    torch.testing.assert_close(centres[:, 0], one.obstacles[:, 0, :3])
+    assert centres[:, 1:].std(0).min() > 0.1
+
+
+def test_too_many_obstacles_raise():
+    with pytest.raises(ValueError, match="obstacles"):
+        QuadrotorScene(1, seed=0, obstacles=9)
+    with pytest.raises(ValueError, match="obstacles"):
+        QuadrotorScene(1, seed=0, obstacles=0)
 
 
 def test_nominal_controller_reaches_goal_without_obstacle():
@@ -372,8 +426,8 @@ def test_nominal_controller_reaches_goal_without_obstacle():
     X = torch.stack(xs)
     assert scene.success({"x": X}).all()
     assert (X[:, :, 7:10].norm(dim=2).max() < 1.5)
-    h = torch.stack([scene.constraints(xt) for xt in X])  # [T+1, N, 1]
-    assert (h.min(0).values < 0).all()  # straight at the goal: through the obstacle's safety zone
+    h = torch.stack([scene.constraints(xt) for xt in X])  # [T+1, N, 4]
+    assert (h[..., 0].min(0).values < 0).all()  # straight at the goal: through the obstacle's safety zone
 
 
 def test_success_criteria():
@@ -418,3 +472,75 @@ def test_bad_step_inputs_raise(default):
     with pytest.raises(ValueError, match="mass"):
         default.set_episode(ep)
     default.reset(0)
+
+
+# -- guidance and the arena under the filter -------------------------------------------------------
+from bundlewarp.experiments.episode import run_episode  # noqa: E402
+from bundlewarp.experiments.methods import get_method  # noqa: E402
+from bundlewarp.loop import ClosedLoop  # noqa: E402
+from bundlewarp.policies import Policy, make_policy  # noqa: E402
+from bundlewarp.scenes.base import Episode  # noqa: E402
+
+PROCESS_VAR = torch.full((6,), 1e-3)
+MODEL_ERROR = torch.tensor([0.0, 0.0, 0.0, 0.5, 0.5, 0.5])  # m/s²: lag, drag, gusts, gravity the model omits
+
+
+def _fly(scene, episode, method, policy, steps):
+    return run_episode(scene, episode, get_method(method), scene.nominal_model, PROCESS_VAR, seed=7, steps=steps,
+                       progress=False, policy=policy, model_error=MODEL_ERROR)
+
+
+def test_guidance_sees_only_the_observation():
+    scene = QuadrotorScene(16, seed=0, obstacles=3)
+    ep = scene.reset(40)
+    loop = ClosedLoop(scene, scene.nominal_model, PROCESS_VAR, seed=1, steps=200)
+    obs = loop.reset(ep)
+    policy = make_policy("guidance", scene, ep)
+    for _ in range(200):  # fly until the obstacles bend the field
+        obs = loop.step(policy.act(obs))
+    u = policy.act(obs)
+    # other true obstacles, the same measurements: the same command, also from a fresh policy
+    moved = Episode(x0=ep.x0, goal=ep.goal, obstacles=ep.obstacles + torch.tensor([0.3, -0.2, 0.1, 0.05]),
+                    params=ep.params, seed=ep.seed)
+    scene.set_episode(moved)
+    torch.testing.assert_close(policy.act(obs), u, rtol=0, atol=0)
+    torch.testing.assert_close(make_policy("guidance", scene, moved).act(obs), u, rtol=0, atol=0)
+    # not vacuous: moving the ESTIMATES changes the command
+    obs.env = obs.env + 0.1
+    assert (policy.act(obs) - u).abs().max() > 0.1
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_guidance_flies_around_the_estimates_to_the_goal(k):
+    """No filter at all: the guidance alone keeps the TRUE margins (it inflates each estimate by its
+    certified radius) and reaches the goal; straight at the goal crosses a safety zone."""
+    scene = QuadrotorScene(24, seed=0, obstacles=k)
+    ep = scene.reset(41)
+    rec = _fly(scene, ep, "none", make_policy("guidance", scene, ep), steps=2000)
+    assert (rec["h"][1:] >= 0).all()
+    assert scene.success(rec).float().mean() >= 0.9
+    straight = _fly(scene, ep, "none", make_policy("straight", scene, ep), steps=600)
+    assert (straight["h"][1:, :, 0] < 0).any(0).all()
+
+
+class _ToTheCorner(Policy):
+    """Adversarial nominal: full acceleration down and out toward a corner of the arena."""
+
+    def __init__(self, scene):
+        self.u = torch.tensor(scene.spec.control_max) * torch.tensor([1.0, -1.0, -1.0])
+
+    def act(self, obs):
+        return self.u.expand(obs.z_hat.shape[0], 3)
+
+
+def test_mcbf_keeps_every_trial_in_the_arena():
+    scene = QuadrotorScene(12, seed=0, obstacles=2)
+    ep = scene.reset(42)
+    arena = slice(2, 5)
+    free = _fly(scene, ep, "none", _ToTheCorner(scene), steps=350)
+    assert (free["h"][1:, :, arena] < 0).any(0).any(1).all()  # unfiltered: every trial leaves
+    rec = _fly(scene, ep, "mcbf", _ToTheCorner(scene), steps=350)
+    assert (rec["h"][1:, :, arena] >= 0).all()
+    assert (rec["h"][1:] >= 0).all()
+    # pressed toward the boundary, not held far from it
+    assert (rec["h"][1:, :, arena].amin(dim=(0, 2)) < 0.1).all()

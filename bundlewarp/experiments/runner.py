@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import inspect
 import json
 import os
 import sys
@@ -68,7 +69,11 @@ class RunConfig:
     def validate(self) -> None:
         if self.scale not in SCALES:
             raise ValueError(f"scale: got {self.scale!r}; accepted: {sorted(SCALES)}")
-        scene_class(self.scene)
+        own = inspect.signature(scene_class(self.scene)).parameters
+        unknown = sorted(set(self.scene_params) - set(own) - {"self"})
+        if unknown:
+            raise ValueError(f"scene_params: {unknown} are not parameters of scene {self.scene!r}; accepted: "
+                             f"{sorted(set(own) - {'num_worlds', 'device', 'seed'})}")
         if self.trials < 1:
             raise ValueError(f"trials: got {self.trials}; accepted: >= 1")
         if not self.methods:

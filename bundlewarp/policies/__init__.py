@@ -20,6 +20,7 @@ __all__ = ["Policy", "StraightPolicy", "policy_observation", "GUIDANCE", "NOMINA
 #: ``Policy`` built as ``Class(scene)``; imported when asked for
 GUIDANCE: dict[str, str] = {
     "franka": "guidance_franka:FrankaGuidance",
+    "quadrotor": "guidance_quadrotor:QuadrotorGuidance",
 }
 
 NOMINALS = ("straight", "guidance", "sac")

@@ -1,4 +1,4 @@
-"""Quadrotor (Crazyflie-class) navigating past a sphere obstacle: a Newton free rigid body.
+"""Quadrotor (Crazyflie-class) navigating past K sphere obstacles in an arena: a Newton free rigid body.
 
 State ``x [N, 13] = [p (3) m world, q (4) unit quaternion xyzw body->world, v (3) m/s world,
 ω (3) rad/s BODY frame]``; body axes x forward, y left, z up.
@@ -26,14 +26,24 @@ attitude goal unreachable.
 
 Protocol (reset): arena [−1, 1]² x [0, 2] m; start x, y ~ U[−0.45, 0.45], z ~ U[0.05, 0.15],
 level, random yaw, at rest; goal z ~ U[0.5, 0.7] within 0.5 m horizontally (path length ≥ 0.52 m),
-goal yaw ~ U[−π, π]; sphere obstacle r_obs = 0.07 m at 40-60 % of the straight path, offset
-≤ 0.03 m sideways, at least 0.26 m from the start and goal (4 cm outside the safety zone).
-Constraint: ``h(x) = ‖p − p_obs‖ − r_obs − d_safe`` [N, 1] metres (d_safe = 0.15 m).
+goal yaw ~ U[−π, π]; K spheres (``obstacles``, default 1 = the paper's protocol) of r_obs = 0.07 m:
+the first at 40-60 % of the straight path, offset ≤ 0.03 m sideways, at least 0.26 m from the start
+and goal (4 cm outside the safety zone), so the straight path is blocked; the others uniform near
+the path (see ``_place_obstacles``), as far from the start and goal, inside the arena and with at
+least a 0.1 m passage between any two safety zones.
+Constraints ``h(x) [N, K + 3]`` metres: ``‖p − p_k‖ − r_obs − d_safe`` per obstacle (d_safe = 0.15 m),
+then the arena: ``0.95 − |x|``, ``0.95 − |y|``, ``0.95 − |z − 1|``, i.e. the body's centre keeps
+ARENA_CLEARANCE = 0.05 m from the walls, the ceiling and the floor (the arm is 0.046 m). The
+paper's start range z ∈ [0.05, 0.15] m is kept: its lowest start lies on the floor row's boundary
+(h = 0 is safe, and the start itself is not scored), and every goal is above the start, so the
+take-off climbs away from it.
 Learned state ``z = [p, v]`` (6): the closed-loop translational dynamics ``ż = [v, v̇(v, a_cmd)]``.
 Success: ``‖p(T) − p_goal‖ ≤ 0.10 m`` and the attitude within 5° of level at the goal yaw.
 
 Sensors (:class:`QuadrotorSensors`): localisation of p and v, exact IMU attitude, four depth
-sensors at the arm tips.
+sensors at the arm tips, each reading every obstacle. The barrier rows (:meth:`QuadrotorScene.barrier`)
+are the constraints on the measured state and the estimated centres, all relative degree 2 in
+a_cmd; their measurement margins come from the fiber radii through ``barrier_rows``.
 """
 
 from __future__ import annotations
@@ -66,10 +76,16 @@ K_RATE = (90.0, 90.0, 18.0)  # 1/s
 YAW_ERROR_MAX = 0.5  # rad, largest heading step the attitude set-point takes toward the goal yaw
 # protocol
 ARENA_HALF = 1.0  # m: arena [-1, 1]² x [0, 2]
+ARENA_HEIGHT = 2.0  # m
+ARENA_CLEARANCE = 0.05  # m the body's centre keeps from the floor, the walls and the ceiling (arm 0.046 m)
+OBSTACLE_GAP = 0.1  # m, smallest passage between two obstacles' safety zones
+MAX_OBSTACLES = 8
+PLACEMENT_TRIES = 64  # candidate centres per extra obstacle and world (the first valid one is kept)
 BEACON = (0.0, 0.0, 0.0)  # localisation beacon: arena centre, floor
 START_CLEARANCE = 0.04  # m between the start/goal and the obstacle's safety zone
 GUST_WAVELENGTH = 0.3  # m
 MAX_PHYSICS_DT = 1e-2  # s, largest physics step accepted (the attitude loop diverges near 5e-2 s)
+ARENA_ROWS = ("arena_x", "arena_y", "arena_z")  # walls x = ±1, walls y = ±1, floor z = 0 and ceiling z = 2
 
 
 def quat_rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -91,27 +107,29 @@ def _norm(v: torch.Tensor) -> torch.Tensor:
 
 
 class QuadrotorSensors(SensorArray):
-    """The drone's sensors; ``y [N, 26]`` laid out in block order:
+    """The drone's sensors for K obstacles; ``y [N, 10 + 16 K]`` laid out in block order:
 
     - ``loc_p`` (3): position from onboard localisation, ‖v‖ ≤ δ_p = 0.002 m (1 + ‖p − b‖/1 m),
       beacon ``b`` at the arena centre floor;
     - ``loc_v`` (3): velocity, ‖v‖ ≤ δ_v = 0.01 m/s (1 + ‖p − b‖/1 m);
     - ``att`` (4): attitude quaternion xyzw from the IMU, exact (radius 0);
-    - ``depth_front``, ``depth_back``, ``depth_left``, ``depth_right`` (4 each), mounted at the arm
-      tips ``s_i = p + R ℓ e_i`` (e_i = +x, −x, +y, −y body, ℓ = 0.046 m):
-      ``y_i = [p_obs − s_i, ‖p_obs − s_i‖] + v_i``, ``‖v_i‖ ≤ γ_i ‖p_obs − s_i‖`` with per-world,
+    - per obstacle k = 0..K−1, ``depth_front_k``, ``depth_back_k``, ``depth_left_k``,
+      ``depth_right_k`` (4 each): the four depth sensors mounted at the arm tips
+      ``s_i = p + R ℓ e_i`` (e_i = +x, −x, +y, −y body, ℓ = 0.046 m) each report every obstacle,
+      ``y_ik = [p_k − s_i, ‖p_k − s_i‖] + v_ik``, ``‖v_ik‖ ≤ γ_i ‖p_k − s_i‖`` with per-world,
       per-sensor ratios γ_i ∈ [0.01, 0.03] unknown to the controller (datasheet γ_max = 0.03).
 
-    ``set_environment`` installs each world's obstacle centre and γ (the scene does it on reset).
+    ``set_environment`` installs each world's obstacle centres and γ (the scene does it on reset).
     """
 
     DEPTH = ("depth_front", "depth_back", "depth_left", "depth_right")
     MOUNT = ((1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0))
 
-    def __init__(self, device, loc_p_radius: float = 0.002, loc_v_radius: float = 0.01,
+    def __init__(self, device, obstacles: int = 1, loc_p_radius: float = 0.002, loc_v_radius: float = 0.01,
                  gamma_max: float = 0.03, arm: float = ARM):
         super().__init__([SensorBlock("loc_p", 3), SensorBlock("loc_v", 3), SensorBlock("att", 4)]
-                         + [SensorBlock(n, 4) for n in self.DEPTH])
+                         + [SensorBlock(f"{n}_{k}", 4) for k in range(obstacles) for n in self.DEPTH])
+        self.num_obstacles = obstacles
         if not (0.0 < gamma_max < 1.0):
             raise ValueError(f"gamma_max: got {gamma_max}; accepted: 0 < gamma_max < 1")
         self.device = torch.device(device)
@@ -119,16 +137,17 @@ class QuadrotorSensors(SensorArray):
         self.gamma_max = float(gamma_max)
         self.beacon = torch.tensor(BEACON, dtype=torch.float32, device=self.device)
         self.mount = torch.tensor(self.MOUNT, dtype=torch.float32, device=self.device) * arm  # [4, 3] body
-        self._depth_norm = [self.block_slice(n).stop - 1 for n in self.DEPTH]  # columns of ‖·‖ in y
+        self._depth_start = 10  # depth blocks [N, K, 4 sensors, 4] follow loc_p, loc_v, att
         self.obstacle = None
         self.gamma = None
 
     def set_environment(self, obstacle_centre: torch.Tensor, gamma: torch.Tensor) -> None:
-        """Per-world obstacle centre ``[N, 3]`` m and depth noise ratios ``gamma [N, 4]``."""
+        """Per-world obstacle centres ``[N, K, 3]`` m and depth noise ratios ``gamma [N, 4]``."""
         if gamma.ndim != 2 or gamma.shape[1] != 4 or ((gamma < 0) | (gamma > self.gamma_max)).any():
             raise ValueError(f"gamma: need [N, 4] in [0, {self.gamma_max}]; got shape {tuple(gamma.shape)}")
-        if obstacle_centre.shape != (gamma.shape[0], 3):
-            raise ValueError(f"obstacle_centre: need [{gamma.shape[0]}, 3]; got {tuple(obstacle_centre.shape)}")
+        if obstacle_centre.shape != (gamma.shape[0], self.num_obstacles, 3):
+            raise ValueError(f"obstacle_centre: need [{gamma.shape[0]}, {self.num_obstacles}, 3]; "
+                             f"got {tuple(obstacle_centre.shape)}")
         self.obstacle, self.gamma = obstacle_centre, gamma
 
     def mount_points(self, p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
@@ -137,20 +156,21 @@ class QuadrotorSensors(SensorArray):
         return p[:, None, :] + quat_rotate(q[:, None, :].expand(n, 4, 4), self.mount.expand(n, 4, 3))
 
     def _depth_vectors(self, x: torch.Tensor) -> torch.Tensor:
+        """``p_k − s_i`` ``[N, K, 4, 3]``: obstacle k from sensor i."""
         q = x[:, 3:7] / x[:, 3:7].norm(dim=1, keepdim=True)
-        return self.obstacle[:, None, :] - self.mount_points(x[:, 0:3], q)  # [N, 4, 3]
+        return self.obstacle[:, :, None, :] - self.mount_points(x[:, 0:3], q)[:, None]
 
     def h(self, x: torch.Tensor) -> torch.Tensor:
         d = self._depth_vectors(x)
-        depth = torch.cat([d, _norm(d)[..., None]], dim=-1).reshape(x.shape[0], 16)
+        depth = torch.cat([d, _norm(d)[..., None]], dim=-1).reshape(x.shape[0], -1)
         q = x[:, 3:7] / x[:, 3:7].norm(dim=1, keepdim=True)
         return torch.cat([x[:, 0:3], x[:, 7:10], q, depth], dim=1)
 
     def block_radius(self, x: torch.Tensor) -> torch.Tensor:
         dist = (x[:, 0:3] - self.beacon).norm(dim=1, keepdim=True)
-        depth = _norm(self._depth_vectors(x))  # [N, 4]
+        depth = self.gamma[:, None, :] * _norm(self._depth_vectors(x))  # [N, K, 4]
         return torch.cat([self.loc_p_radius * (1.0 + dist), self.loc_v_radius * (1.0 + dist),
-                          torch.zeros_like(dist), self.gamma * depth], dim=1)
+                          torch.zeros_like(dist), depth.reshape(x.shape[0], -1)], dim=1)
 
     def block_radius_bound(self, y: torch.Tensor) -> torch.Tensor:
         """From y alone: δ_p = c_p(1 + d) with d ≤ d̂ + δ_p gives δ̂_p = c_p(1 + d̂)/(1 − c_p);
@@ -159,7 +179,7 @@ class QuadrotorSensors(SensorArray):
         c_p = self.loc_p_radius
         rp = c_p * (1.0 + d_hat) / (1.0 - c_p)
         rv = self.loc_v_radius * (1.0 + d_hat + rp)
-        y_d = y[:, self._depth_norm].clamp_min(0.0)
+        y_d = y[:, self._depth_start + 3::4].clamp_min(0.0)  # every depth block's ‖·‖ reading
         rd = self.gamma_max * y_d / (1.0 - self.gamma_max)
         return torch.cat([rp, rv, torch.zeros_like(rp), rd], dim=1)
 
@@ -177,6 +197,7 @@ class QuadrotorScene(Scene):
         gravity_range [m/s²], drag_range [N s/m], gamma_range (depth noise ratios): uniform ranges.
         accel_limit: control bounds ±a per axis [m/s²] (default (4, 4, 4); a_z < 0.8 g).
         omega_max: rotor speed limit [rpm] (default 22 000).
+        obstacles: K spheres per world, 1 (the paper's protocol) to 8.
 
     Training data are flown with the nominal controller at 0.2 of its strength plus the
     exploratory noise (``RUN_SCALES``): the onboard attitude loop lags the commanded acceleration
@@ -189,7 +210,7 @@ class QuadrotorScene(Scene):
     def __init__(self, num_worlds: int, device="cpu", seed: int = 0, dt: float = 2e-3, substeps: int = 1,
                  horizon: int = 2000, gust_max: float = 0.2, mass_spread: float = 0.05, k_f_spread: float = 0.05,
                  gravity_range=(9.71, 9.91), drag_range=(0.003, 0.01), gamma_range=(0.01, 0.03),
-                 accel_limit=(4.0, 4.0, 4.0), omega_max: float = 22000.0):
+                 accel_limit=(4.0, 4.0, 4.0), omega_max: float = 22000.0, obstacles: int = 1):
         if not isinstance(num_worlds, int) or num_worlds < 1:
             raise ValueError(f"num_worlds: got {num_worlds!r}; accepted: an int >= 1")
         if not isinstance(substeps, int) or substeps < 1:
@@ -214,6 +235,9 @@ class QuadrotorScene(Scene):
             raise ValueError(f"accel_limit: got {accel_limit!r}; accepted: 3 values > 0 with a_z < {0.8 * GRAVITY}")
         if not (0.0 < omega_max < math.inf):
             raise ValueError(f"omega_max: got {omega_max!r}; accepted: finite rpm > 0")
+        if isinstance(obstacles, bool) or not isinstance(obstacles, int) or not 1 <= obstacles <= MAX_OBSTACLES:
+            raise ValueError(f"obstacles: got {obstacles!r}; accepted: an int in [1, {MAX_OBSTACLES}]")
+        self.num_obstacles = obstacles
         self.device = parse_device(device)
         self.num_worlds = num_worlds
         self.substeps, self.physics_dt = substeps, float(dt) / substeps
@@ -225,10 +249,11 @@ class QuadrotorScene(Scene):
         # nominal translational PD (flies straight at the goal), speed limit
         self.k_p, self.k_d, self.v_max = 25.0, 9.0, 0.5
         self.spec = SceneSpec(
-            name="quadrotor", state_dim=13, control_dim=3, measurement_dim=26, learn_dim=6, config_dim=3,
-            dt=float(dt), horizon=horizon, control_min=tuple(-a for a in accel_limit), control_max=accel_limit,
-            constraint_names=("obstacle",), goal_tolerance=0.10)
-        self.sensors = QuadrotorSensors(self.device)
+            name="quadrotor", state_dim=13, control_dim=3, measurement_dim=10 + 16 * obstacles, learn_dim=6,
+            config_dim=3, dt=float(dt), horizon=horizon, control_min=tuple(-a for a in accel_limit),
+            control_max=accel_limit, goal_tolerance=0.10,
+            constraint_names=tuple(f"obstacle_{k}" for k in range(obstacles)) + ARENA_ROWS)
+        self.sensors = QuadrotorSensors(self.device, obstacles)
 
         wp.init()
         self._wp_device = wp.device_from_torch(self.device)
@@ -279,6 +304,7 @@ class QuadrotorScene(Scene):
         side = side - (side * along).sum(1, keepdim=True) * along
         side = side / side.norm(dim=1, keepdim=True)
         centre = start + frac * path + side * U(0.0, 0.03, 1)
+        centres = self._place_obstacles(centre, start, goal_p, g)
 
         gust_frac = U(0.3, 0.7, 1)
         strength = U(0.0, self.gust_max, 1)
@@ -305,10 +331,39 @@ class QuadrotorScene(Scene):
         dev = self.device
         episode = Episode(
             x0=x0.to(dev), goal=torch.cat([goal_p, yaw_goal[:, None]], 1).to(dev),
-            obstacles=torch.cat([centre, torch.full((n, 1), r_obs)], 1).to(dev),
+            obstacles=torch.cat([centres, torch.full((n, self.num_obstacles, 1), r_obs)], 2).to(dev),
             params={k: v.to(dev).float().contiguous() for k, v in params.items()}, seed=int(seed))
         self.set_episode(episode)
         return episode
+
+    def _place_obstacles(self, first: torch.Tensor, start: torch.Tensor, goal: torch.Tensor,
+                         g: torch.Generator) -> torch.Tensor:
+        """Centres ``[N, K, 3]``: ``first`` (on the straight path) and K − 1 more, each the first
+        valid of ``PLACEMENT_TRIES`` candidates, uniform in the start-goal box grown by 0.3 m (the
+        last quarter of the candidates anywhere in the arena). Valid: inside the arena,
+        ``r_obs + d_safe + START_CLEARANCE`` from the start and the goal, and ``2 (r_obs + d_safe)
+        + OBSTACLE_GAP`` from every centre placed before it (so the drone fits between)."""
+        n, r_obs = first.shape[0], self.obstacle_radius
+        reach = r_obs + self.d_safe + START_CLEARANCE
+        separation = 2.0 * (r_obs + self.d_safe) + OBSTACLE_GAP
+        room_lo = torch.tensor([-ARENA_HALF + r_obs, -ARENA_HALF + r_obs, r_obs])
+        room_hi = torch.tensor([ARENA_HALF - r_obs, ARENA_HALF - r_obs, ARENA_HEIGHT - r_obs])
+        lo = torch.maximum(torch.minimum(start, goal) - 0.3, room_lo)[:, None]
+        hi = torch.minimum(torch.maximum(start, goal) + 0.3, room_hi)[:, None]
+        local = PLACEMENT_TRIES - PLACEMENT_TRIES // 4
+        centres = [first]
+        for _ in range(self.num_obstacles - 1):
+            r = torch.rand(n, PLACEMENT_TRIES, 3, generator=g)
+            cand = torch.cat([lo + (hi - lo) * r[:, :local], room_lo + (room_hi - room_lo) * r[:, local:]], 1)
+            placed = torch.stack(centres, 1)                                           # [N, k, 3]
+            ok = (((cand - start[:, None]).norm(dim=2) >= reach) & ((cand - goal[:, None]).norm(dim=2) >= reach)
+                  & ((cand[:, :, None] - placed[:, None]).norm(dim=3) >= separation).all(2))
+            if not ok.any(1).all():
+                raise ValueError(f"obstacles: {self.num_obstacles} do not fit around every start and goal; "
+                                 f"accepted: fewer obstacles")
+            pick = ok.float().argmax(1)                                                # first valid
+            centres.append(cand[torch.arange(n), pick])
+        return torch.stack(centres, 1)
 
     PARAM_SHAPES = {"mass": (), "inertia": (3,), "k_f": (), "k_m": (), "gravity": (), "drag": (),
                     "gust_const": (3,), "gust_wave": (3,), "gust_wavevector": (3,), "gust_phase": (),
@@ -320,8 +375,8 @@ class QuadrotorScene(Scene):
         params = self.check_params(p)  # later edits of episode.params need set_episode
         if any((p[k] <= 0).any() for k in ("mass", "inertia", "k_f", "gust_radius")):
             raise ValueError("params: mass, inertia, k_f and gust_radius must be > 0")
-        if episode.obstacles.shape != (n, 4) or episode.goal.shape != (n, 4):
-            raise ValueError(f"episode: obstacles and goal need shape ({n}, 4)")
+        if episode.obstacles.shape != (n, self.num_obstacles, 4) or episode.goal.shape != (n, 4):
+            raise ValueError(f"episode: obstacles and goal need shapes ({n}, {self.num_obstacles}, 4), ({n}, 4)")
         self.episode = episode
         self.params = params
         m = self.model
@@ -340,7 +395,7 @@ class QuadrotorScene(Scene):
         self._wp = {k: wp.from_torch(self.params[k], dtype=vec.get(k, wp.float32)) for k in
                     ("k_f", "k_m", "drag", "gust_const", "gust_wave", "gust_wavevector", "gust_phase",
                      "gust_centre", "gust_radius", "yaw_goal")}
-        self.sensors.set_environment(episode.obstacles[:, :3].contiguous(), self.params["gamma"])
+        self.sensors.set_environment(episode.obstacles[..., :3].contiguous(), self.params["gamma"])
 
     # -- Warp programs (run through sim.warp_call) --------------------------------------------
     def _new_state(self, requires_grad: bool) -> newton.State:
@@ -436,11 +491,22 @@ class QuadrotorScene(Scene):
         return torch.sqrt(warp_call(self._command_op, x, u)[0])
 
     # -- protocol -----------------------------------------------------------------------------
+    def _margins(self, p: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
+        """``[N, K + 3]`` m: ``‖p − c_k‖ − r_obs − d_safe`` per obstacle, then the arena rows
+        (the distance to the nearer wall in x, in y, to the floor or ceiling, less ARENA_CLEARANCE)."""
+        obstacle = _norm(p[:, None, :] - centres) - self.obstacle_radius - self.d_safe
+        half = torch.tensor([ARENA_HALF, ARENA_HALF, 0.5 * ARENA_HEIGHT], dtype=p.dtype, device=p.device)
+        mid = torch.tensor([0.0, 0.0, 0.5 * ARENA_HEIGHT], dtype=p.dtype, device=p.device)
+        return torch.cat([obstacle, half - ARENA_CLEARANCE - (p - mid).abs()], dim=1)
+
     def constraints(self, x: torch.Tensor) -> torch.Tensor:
-        return (_norm(x[:, 0:3] - self.episode.obstacles[:, :3]) - self.obstacle_radius - self.d_safe)[:, None]
+        """True margins ``h [N, K + 3]`` m (names in ``spec.constraint_names``): each obstacle's safety
+        zone, then the arena walls (x, y) and floor/ceiling (z ∈ [0.05, 1.95] m)."""
+        return self._margins(x[:, 0:3], self.episode.obstacles[..., :3])
 
     def obstacle_spheres(self, episode: Episode) -> tuple[torch.Tensor, torch.Tensor]:
-        return episode.obstacles[:, :3], episode.obstacles[:, 3]
+        """``(centres [N, K, 3], radii [N, K])`` m."""
+        return episode.obstacles[..., :3], episode.obstacles[..., 3]
 
     def symmetry(self) -> Translation:
         """Free-space translational dynamics do not depend on where the drone is (gusts and the
@@ -488,22 +554,27 @@ class QuadrotorScene(Scene):
 
     def environment_estimate(self, y: torch.Tensor, radius: torch.Tensor, z_meas: torch.Tensor
                              ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Obstacle centre ``[N, 3]`` from the depth sensor with the smallest radius bound:
-        ``ô = p̂ + R̂ ℓ e_i + y_i[:3]`` (R̂ from the exact ``att`` block), and
-        ``env_radius [N] = δ̂_i + δ̂_p`` bounding ``‖ô − p_obs‖``."""
-        s = self.sensors
-        starts = [s.block_slice(name).start for name in s.DEPTH]
-        rd = radius[:, starts]  # [N, 4]
-        best = rd.argmin(dim=1)
-        vec = torch.stack([y[:, k:k + 3] for k in starts], dim=1)  # [N, 4, 3]
+        """Obstacle centres ``env [N, 3K]`` (K blocks of 3), each from the depth sensor with the
+        smallest radius bound for it: ``ô_k = p̂ + R̂ ℓ e_i + y_ik[:3]`` (R̂ from the exact ``att``
+        block), and ``env_radius [N, K] = δ̂_ik + δ̂_p`` bounding ``‖ô_k − p_k‖``."""
+        s, n, k = self.sensors, y.shape[0], self.num_obstacles
+        depth = slice(s._depth_start, None)
+        vec = y[:, depth].reshape(n, k, 4, 4)[..., :3]                   # [N, K, 4 sensors, 3]
+        rd = radius[:, depth].reshape(n, k, 4, 4)[..., 0]                # [N, K, 4]
+        best = rd.argmin(dim=2, keepdim=True)                             # [N, K, 1]
         q = y[:, s.block_slice("att")]
         q = q / q.norm(dim=1, keepdim=True)
-        mounts = s.mount_points(z_meas[:, 0:3], q)  # [N, 4, 3]
-        idx = best[:, None, None].expand(-1, 1, 3)
-        env = (mounts + vec).gather(1, idx)[:, 0]
-        env_radius = rd.gather(1, best[:, None])[:, 0] + radius[:, s.block_slice("loc_p").start]
+        points = s.mount_points(z_meas[:, 0:3], q)[:, None] + vec        # [N, K, 4, 3]
+        env = points.gather(2, best[..., None].expand(-1, -1, 1, 3))[:, :, 0].reshape(n, 3 * k)
+        env_radius = rd.gather(2, best)[..., 0] + radius[:, s.block_slice("loc_p").start, None]
         return env, env_radius
 
     def barrier(self, z: torch.Tensor, env: torch.Tensor) -> torch.Tensor:
-        """``b0 = ‖p − ô‖ − r_obs − d_safe`` ``[N, 1]`` metres, differentiable in z and env."""
-        return (_norm(z[:, 0:3] - env) - self.obstacle_radius - self.d_safe)[:, None]
+        """``b0 [N, K + 3]`` metres: ``‖p − ô_k‖ − r_obs − d_safe`` per estimated obstacle centre
+        (``env [N, 3K]``), then the arena rows of :meth:`constraints`; differentiable in z and env."""
+        return self._margins(z[:, 0:3], env.reshape(env.shape[0], -1, 3))
+
+    def nominal_model(self, z: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """The firmware's intended closed loop, ``ż = [v, a_cmd]`` ``[N, 6]`` (a double integrator:
+        no lag, drag or gust). A reference model for tests; runs learn theirs from data."""
+        return torch.cat([z[:, 3:6], u], dim=1)
