@@ -21,6 +21,7 @@ __all__ = ["Policy", "StraightPolicy", "policy_observation", "GUIDANCE", "NOMINA
 GUIDANCE: dict[str, str] = {
     "franka": "guidance_franka:FrankaGuidance",
     "quadrotor": "guidance_quadrotor:QuadrotorGuidance",
+    "worm": "guidance_worm:WormGuidance",
 }
 
 NOMINALS = ("straight", "guidance", "sac")

@@ -1,0 +1,118 @@
+"""Worm guidance: built from the measurements only (the truth can move, the output does not), it
+turns away from an obstacle estimate ahead and equals the straight nominal where nothing is in the
+way, and on the crawl model it detours around an obstacle that the straight nominal runs into."""
+
+import math
+
+import pytest
+import torch
+
+from bundlewarp.loop import Observation
+from bundlewarp.policies import StraightPolicy, make_policy
+from bundlewarp.policies.guidance_worm import WormGuidance
+from bundlewarp.scenes import make
+from bundlewarp.scenes.base import Episode
+from bundlewarp.sensors import MeasurementProcess
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make("worm", 4, "cpu", seed=0, resolution="quick", obstacles=2)
+
+
+def _observation(z, env, env_radius, goal, y=None, radius=None):
+    n = z.shape[0]
+    y = torch.zeros(n, 1) if y is None else y
+    radius = torch.zeros(n, 1) if radius is None else radius
+    return Observation(t=0, z_hat=z, z_meas=z, z_radius=torch.zeros_like(z), env=env, env_radius=env_radius,
+                       env_now=env, env_now_radius=env_radius, goal=goal, y=y, radius=radius)
+
+
+def _pose(n, xy, heading):
+    z = torch.zeros(n, 6)
+    z[:, :2], z[:, 2] = torch.tensor(xy), heading
+    return z
+
+
+def test_output_depends_on_the_estimate_not_on_the_true_obstacles(scene):
+    ep = scene.reset(5)
+    y, radius = MeasurementProcess(scene.sensors, 4, scene.spec.dt, seed=1).measure(ep.x0)
+    z, _ = scene.state_measurement(y, radius)
+    env, env_radius = scene.environment_estimate(y, radius, z)
+    obs = _observation(z, env, env_radius, ep.goal, y, radius)
+    policy = make_policy("guidance", scene, ep)
+    assert isinstance(policy, WormGuidance)
+    u = policy.act(obs)
+    moved = ep.obstacles.clone()
+    moved[..., :2] += torch.tensor([0.3, -0.2])   # the truth elsewhere, the readings kept
+    scene.set_episode(Episode(x0=ep.x0, goal=ep.goal, obstacles=moved, params=ep.params, seed=ep.seed))
+    try:
+        torch.testing.assert_close(policy.act(obs), u, atol=0, rtol=0)
+    finally:
+        scene.set_episode(ep)
+    # ... while the estimate it is given does steer it (the first obstacle's estimate moved aside)
+    shifted = env.clone()
+    shifted[:, :2] = z[:, :2] + 0.3 * torch.stack([torch.cos(z[:, 2]), torch.sin(z[:, 2])], 1)
+    far = env.clone()
+    far[:, :2] = z[:, :2] - 0.6 * torch.stack([torch.cos(z[:, 2]), torch.sin(z[:, 2])], 1)
+    far[:, 2:] = far[:, :2]
+    shifted[:, 2:] = far[:, 2:]
+    u_near = policy.act(_observation(z, shifted, env_radius, ep.goal))
+    u_far = policy.act(_observation(z, far, env_radius, ep.goal))
+    assert float((u_near[:, 1] - u_far[:, 1]).abs().max()) > 0.2
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_turns_away_from_an_estimate_ahead_and_is_straight_when_clear(scene, side):
+    n = 4
+    z = _pose(n, [0.0, 0.0], 0.0)
+    goal = torch.tensor([[0.7, 0.0, 0.0]]).expand(n, 3)
+    policy = WormGuidance(scene)
+    policy.reset(goal)
+    radius = torch.full((n, 2), 0.035)
+    ahead = torch.tensor([[0.45, 0.03 * side, -0.6, 0.8]]).expand(n, 4)    # obstacle 0 ahead, a bit to one side
+    u = policy.act(_observation(z, ahead, radius, goal))
+    assert (torch.sign(u[:, 1]) == -side).all() and (u[:, 1].abs() > 0.3).all(), u  # turns away from it
+    assert (u[:, 0] == 1.0).all()
+    clear = torch.tensor([[-0.5, 0.6, -0.6, -0.8]]).expand(n, 4)           # both well off the path
+    straight = StraightPolicy(scene, Episode(x0=torch.zeros(n, 1), goal=goal, obstacles=torch.zeros(n, 2, 4)))
+    obs = _observation(z + torch.tensor([0.0, 0.0, 0.2, 0.0, 0.0, 0.1]), clear, radius, goal)
+    torch.testing.assert_close(policy.act(obs), straight.act(obs))
+
+
+def _crawl(scene, policy, z, centres, goal, steps, dt):
+    """Closed loop on the scene's crawl model (GaitPrior, Euler), estimates exact up to 3.5 cm."""
+    prior = scene.dynamics_prior()
+    env = centres.reshape(z.shape[0], -1)
+    radius = torch.full(centres.shape[:2], 0.035)
+    worst = math.inf
+    for _ in range(steps):
+        u = policy.act(_observation(z, env, radius, goal))
+        z = z + dt * prior(z, u)
+        worst = min(worst, float(scene.barrier(z, env)[:, :-2].min()))
+    return z, worst
+
+
+def test_detours_around_an_obstacle_on_the_crawl_model(scene):
+    n = 4
+    z = _pose(n, [-0.6, 0.0], 0.0)
+    z[:, 2] = torch.tensor([0.0, 0.1, -0.1, 0.05])
+    goal = torch.tensor([[0.6, 0.0, 0.0]]).expand(n, 3)
+    centres = torch.tensor([[[0.1, 0.02], [0.1, 0.9]]]).expand(n, 2, 2)
+    guidance = WormGuidance(scene)
+    guidance.reset(goal)
+    straight = StraightPolicy(scene, Episode(x0=torch.zeros(n, 1), goal=goal, obstacles=torch.zeros(n, 2, 4)))
+    dt = scene.spec.dt
+    z_g, worst_g = _crawl(scene, guidance, z, centres, goal, 150, dt)
+    _, worst_s = _crawl(scene, straight, z, centres, goal, 150, dt)
+    assert worst_s < -0.1                                   # straight through the obstacle
+    assert worst_g > 0.0, worst_g                           # the capsule stays clear of it
+    assert float((z_g[:, :2] - goal[:, :2]).norm(dim=1).max()) < 0.05
+
+
+def test_bad_inputs(scene):
+    with pytest.raises(ValueError, match="scene"):
+        WormGuidance(make("building", 1))
+    with pytest.raises(RuntimeError, match="reset"):
+        WormGuidance(scene).act(_observation(torch.zeros(4, 6), torch.zeros(4, 4), torch.zeros(4, 2),
+                                             torch.zeros(4, 3)))
