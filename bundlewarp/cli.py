@@ -1,6 +1,7 @@
 """The ``bundlewarp`` command.
 
     bundlewarp run quadrotor --method none --method cbf --method mcbf --trials 100 --seed 0
+    bundlewarp train-policy quadrotor --scale quick
     bundlewarp list
 """
 
@@ -37,11 +38,70 @@ def _parser() -> argparse.ArgumentParser:
                    help="obstacles per trial (quadrotor, franka, worm; default: the protocol's 1)")
     r.add_argument("--out", default="runs", help="folder for run results")
     sub.add_parser("list", help="list scenes and methods")
+    t = sub.add_parser("train-policy", help="train a SAC nominal policy inside the closed loop with a safety layer")
+    t.add_argument("scene", help=f"one of {sorted(REGISTRY)}")
+    t.add_argument("--scale", default="quick", choices=("quick", "paper"),
+                   help="worlds, updates and checkpoint spacing (bundlewarp.training.policy.POLICY_SCALES); the "
+                        "dynamics model is made at the same scale")
+    t.add_argument("--updates", type=int, default=None, help="gradient updates in all (default: the scale's)")
+    t.add_argument("--worlds", type=int, default=None, help="parallel worlds (default: the scale's)")
+    t.add_argument("--method", default="mcbf", help="safety layer inside the loop: none, cbf, mcbf (default)")
+    t.add_argument("--horizon", type=int, default=None, help="control steps per episode (default: the protocol's)")
+    t.add_argument("--action-repeat", type=int, default=None, help="control steps per decision (default: ~20 ms)")
+    t.add_argument("--model-run", default=None,
+                   help="a `bundlewarp run` folder whose data.pt / model-bundle.pt to use (default: made in the "
+                        "policy folder at --scale)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--device", default="cpu", help="cpu or cuda")
+    t.add_argument("--out", default="runs", help="parent folder; results in OUT/policy-SCENE-SCALE-seedK/")
     return p
+
+
+def _train_policy(args) -> int:
+    """``bundlewarp train-policy``: the learned model from the runner's stages, then the trainer."""
+    import os
+
+    from .experiments.episode import FilterSettings, safety_layer
+    from .experiments.methods import get_method
+    from .experiments.runner import _stage_data, _stage_model
+    from .scenes import make
+    from .training.policy import POLICY_SCALES, PolicyTrainConfig, train_policy
+
+    if args.scene not in REGISTRY:
+        raise ValueError(f"scene: unknown scene {args.scene!r}; accepted: {sorted(REGISTRY)}")
+    method = get_method(args.method)
+    sizes = dict(POLICY_SCALES[args.scale])
+    for key, value in (("updates", args.updates), ("num_worlds", args.worlds)):
+        if value is not None:
+            sizes[key] = value
+    config = PolicyTrainConfig(**sizes, horizon=args.horizon, action_repeat=args.action_repeat, seed=args.seed)
+    config.validate()
+    run_cfg = RunConfig(scene=args.scene, methods=(method.name,), seed=args.seed, scale=args.scale, device=args.device)
+    run_cfg.validate()
+    out = os.path.join(args.out, f"policy-{args.scene}-{args.scale}-seed{args.seed}")
+    model_dir = args.model_run or out
+    if args.model_run is not None and not os.path.isdir(args.model_run):
+        raise ValueError(f"model-run: {args.model_run!r} is not a folder (a `bundlewarp run` result)")
+    os.makedirs(model_dir, exist_ok=True)
+    scene = make(args.scene, config.num_worlds, args.device, seed=args.seed, **run_cfg.sizes()["scene_params"])
+    data = _stage_data(run_cfg, model_dir)
+    model, process_var, model_error = _stage_model(run_cfg, model_dir, data, method.loss, scene)
+    layer = safety_layer(scene, method, model, FilterSettings(*run_cfg.gains()), model_error)
+    print(f"policy folder: {out}", file=sys.stderr, flush=True)
+    row = train_policy(scene, model, process_var, out, config, model_error=model_error, safety=layer)
+    print(", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()))
+    print(f"policy: {os.path.join(out, 'policy.pt')}  curve: {os.path.join(out, 'learning_curve.csv')}")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.command == "train-policy":
+        try:
+            return _train_policy(args)
+        except ValueError as err:
+            print(f"bundlewarp: error: {err}", file=sys.stderr)
+            return 2
     if args.command == "list":
         print("scenes: " + ", ".join(sorted(REGISTRY)))
         for m in METHODS.values():

@@ -52,7 +52,7 @@ from torch import nn
 
 from .replay import Batch
 
-__all__ = ["SACConfig", "Actor", "TwinQ", "SAC", "mlp", "polyak_update"]
+__all__ = ["SACConfig", "Actor", "TwinQ", "SAC", "SACPolicy", "load_policy", "mlp", "polyak_update"]
 
 
 # --- settings ---------------------------------------------------------------------------------
@@ -354,3 +354,39 @@ class SAC:
         )
         agent.load_state_dict(state)
         return agent
+
+
+# --- the trained policy as a nominal controller ----------------------------------------------------
+from .base import Policy, policy_observation  # noqa: E402 (after the algorithm, which needs neither)
+
+
+class SACPolicy(Policy):
+    """A trained agent as a nominal policy: ``u_nom = c + s tanh(μ(o))`` (the deterministic mode)
+    on ``o = policy_observation(obs)``, recomputed every ``action_repeat`` control steps (as in
+    training) and held in between."""
+
+    def __init__(self, agent: SAC, action_repeat: int = 1):
+        self.agent, self.action_repeat = agent, max(1, int(action_repeat))
+        self._held: torch.Tensor | None = None
+
+    def reset(self, goal: torch.Tensor) -> None:
+        self._held = None
+
+    def act(self, obs) -> torch.Tensor:
+        if self._held is None or obs.t % self.action_repeat == 0:
+            self._held = self.agent.act(policy_observation(obs), deterministic=True)
+        return self._held
+
+
+def load_policy(checkpoint: str, scene) -> SACPolicy:
+    """The policy in ``checkpoint`` (``policy.pt`` or a training checkpoint of
+    ``bundlewarp train-policy``) for ``scene``, on the scene's device."""
+    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    if "agent" not in state or state["agent"] is None:
+        raise ValueError(f"checkpoint: {checkpoint} holds no trained agent (made by bundlewarp train-policy?)")
+    saved_scene = state.get("scene", state.get("settings", {}).get("scene"))
+    if saved_scene is not None and saved_scene != scene.spec.name:
+        raise ValueError(f"checkpoint: {checkpoint} was trained on {saved_scene!r}, not {scene.spec.name!r}")
+    agent = SAC.from_state_dict(state["agent"], device=scene.device)
+    repeat = state.get("action_repeat", state.get("settings", {}).get("resolved_action_repeat", 1))
+    return SACPolicy(agent, repeat)
