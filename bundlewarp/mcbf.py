@@ -186,7 +186,24 @@ def _batch_independent(barrier: Callable, model: Callable, z: torch.Tensor, env:
     return c
 
 
-def _row_terms(barrier, model, z, env, u, row, config_dim, relative_degree, alpha1, alpha2, full=True):
+def _model_jacobians(model, z, u, first: int):
+    """The model's output ``ż[:, first:]`` ``[N, k]`` at ``(z, u)`` and its Jacobians ``∂/∂z
+    [N, k, d]``, ``∂/∂u [N, k, m]``: one model evaluation and one batched (vmapped) backward
+    over the k outputs."""
+    with torch.enable_grad():
+        zz = z.detach().requires_grad_(True)
+        uu = u.detach().requires_grad_(True)
+        f = model(zz, uu)[:, first:]
+        k = f.shape[1]
+        eye = torch.eye(k, dtype=f.dtype, device=f.device)[:, None, :].expand(k, *f.shape)
+        jz, ju = torch.autograd.grad(f, (zz, uu), grad_outputs=eye, is_grads_batched=True, allow_unused=True)
+    jz = torch.zeros(k, *zz.shape, dtype=zz.dtype, device=zz.device) if jz is None else jz
+    ju = torch.zeros(k, *uu.shape, dtype=uu.dtype, device=uu.device) if ju is None else ju
+    return f.detach(), jz.transpose(0, 1), ju.transpose(0, 1)
+
+
+def _row_terms(barrier, model, z, env, u, row, config_dim, relative_degree, alpha1, alpha2, full=True,
+               lin=None, need_u=True):
     """One reverse-mode pass over a stacked batch ``[M, ·]`` whose item ``k`` keeps only row
     ``row[k]`` of the barrier: every quantity is one scalar per item, so each derivative is one
     ``grad`` of a sum (the items are independent).
@@ -194,7 +211,10 @@ def _row_terms(barrier, model, z, env, u, row, config_dim, relative_degree, alph
     Returns ``b0 [M]``, ``∇_z b0 [M, d]``, ``∇_env b0 [M, e]`` and, with ``full``, also
     ``C' [M]`` (the barrier condition at ``u`` with the margin of ``b`` not yet subtracted),
     ``∇_z R``, ``∇_env R`` of ``R = C' − κ b0`` (the Lie-derivative terms), ``∂C/∂u [M, m]`` and
-    ``∂C/∂ż [M, d]`` (the model-error weights)."""
+    ``∂C/∂ż [M, d]`` (the model-error weights). ``lin = (ż_used, ∂ż_used/∂z, ∂ż_used/∂u)`` per
+    item (the model's output where C reads it, ``[M, k]``, and its Jacobians, e.g. from
+    :func:`_model_jacobians` of the N measured worlds repeated for the c rows) replaces the model
+    call: C is linear in that output, so its derivatives enter through the Jacobians exactly."""
     with torch.enable_grad():
         zz = z.detach().requires_grad_(True)
         ee = env.detach().requires_grad_(True)
@@ -207,30 +227,42 @@ def _row_terms(barrier, model, z, env, u, row, config_dim, relative_degree, alph
         ge = torch.zeros_like(ee) if ge is None else ge
         if not full:
             return b.detach(), gz.detach(), ge.detach()
-        uu = u.detach().requires_grad_(True)
-        zdot = model(zz, uu)
+        first = 0 if relative_degree == 1 else config_dim
+        if lin is None:
+            uu = u.detach().requires_grad_(need_u)
+            used = model(zz, uu)[:, first:]
+        else:
+            used = lin[0]
         if relative_degree == 1:
             weight = gz                                               # ∂C/∂ż
-            c_val = (gz * zdot).sum(-1) + alpha1 * b
+            c_val = (gz * used).sum(-1) + alpha1 * b
             coef = alpha1
         else:
             qd = zz[:, config_dim:]
             psi1 = (gz[:, :config_dim] * qd).sum(-1) + alpha1 * b
             gpsi = torch.autograd.grad(psi1.sum(), zz, create_graph=True)[0]
             weight = torch.cat([torch.zeros_like(qd), gpsi[:, config_dim:]], 1)
-            c_val = (gpsi * torch.cat([qd, zdot[:, config_dim:]], 1)).sum(-1) + alpha2 * psi1
+            c_val = (gpsi * torch.cat([qd, used], 1)).sum(-1) + alpha2 * psi1
             coef = alpha1 * alpha2
         rest = c_val - coef * b
-        gRz, gRe, gu = torch.autograd.grad(rest.sum(), (zz, ee, uu), allow_unused=True)
+        inputs = (zz, ee, uu) if lin is None and need_u else (zz, ee)
+        grads = torch.autograd.grad(rest.sum(), inputs, allow_unused=True)
     zero = lambda g, x: torch.zeros_like(x) if g is None else g  # noqa: E731
-    return (b.detach(), gz.detach(), ge.detach(), c_val.detach(), zero(gRz, zz), zero(gRe, ee), zero(gu, uu),
-            weight.detach())
+    gRz, gRe = zero(grads[0], zz), zero(grads[1], ee)
+    w = weight[:, first:].detach()
+    if lin is not None:
+        gRz = gRz + (w[:, :, None] * lin[1]).sum(1)
+        gu = (w[:, :, None] * lin[2]).sum(1)
+    else:
+        gu = zero(grads[2], uu) if need_u else None
+    return b.detach(), gz.detach(), ge.detach(), c_val.detach(), gRz, gRe, gu, weight.detach()
 
 
 def _stacked_rows(barrier, model, z, env, u0, c, config_dim, relative_degree, alpha1, alpha2,
                   zr, er, robust, alpha, model_error) -> BarrierRows:
     """:func:`barrier_rows` by the row-stacked path (see the module docstring): ``c·N`` items, row
-    ``j`` of world ``i`` at item ``j·N + i``; same rows as the general path."""
+    ``j`` of world ``i`` at item ``j·N + i``; same rows as the general path. At the measured point
+    the model runs on the N worlds once (its Jacobians by one batched backward), not per row."""
     n = z.shape[0]
     row = torch.arange(c, device=z.device).repeat_interleave(n)
 
@@ -242,7 +274,8 @@ def _stacked_rows(barrier, model, z, env, u0, c, config_dim, relative_degree, al
 
     zs, es, us, zrs, ers = rep(z), rep(env), rep(u0), rep(zr), rep(er)
     kw = dict(config_dim=config_dim, relative_degree=relative_degree, alpha1=alpha1, alpha2=alpha2)
-    b0, gbz, gbe, c_val, gRz, gRe, A, weight = _row_terms(barrier, model, zs, es, us, row, **kw)
+    lin = tuple(rep(t) for t in _model_jacobians(model, z, u0, 0 if relative_degree == 1 else config_dim))
+    b0, gbz, gbe, c_val, gRz, gRe, A, weight = _row_terms(barrier, model, zs, es, us, row, lin=lin, **kw)
     coef = alpha1 if relative_degree == 1 else alpha1 * alpha2
     if robust:
         # b's margin: the larger of the first-order bounds at the measured point and at each row's
@@ -251,9 +284,9 @@ def _stacked_rows(barrier, model, z, env, u0, c, config_dim, relative_degree, al
         _, gwz, gwe = _row_terms(barrier, model, zw, ew, us, row, full=False, **kw)
         b_margin = torch.maximum(_fiber_margin(gbz, gbe, zrs, ers), _fiber_margin(gwz, gwe, zrs, ers))
         shrink = alpha(rows(b_margin))                                           # [N, c]
-        # R's margin by the same two-point rule
+        # R's margin by the same two-point rule (the model at every row's own worst point)
         zw, ew = _fiber_worst(zs, es, gRz, gRe, zrs, ers)
-        out = _row_terms(barrier, model, zw, ew, us, row, **kw)
+        out = _row_terms(barrier, model, zw, ew, us, row, need_u=False, **kw)
         c_margin = torch.maximum(_fiber_margin(gRz, gRe, zrs, ers), _fiber_margin(out[4], out[5], zrs, ers))
         c_margin = rows(c_margin)
         if model_error is not None:
