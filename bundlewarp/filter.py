@@ -126,7 +126,8 @@ class _Workspace:
             "act": torch.zeros(N, K, dtype=torch.int32, device=device), "lam": torch.zeros(N, K, **f64),
             "d": torch.zeros(N, K, **f64), "z": torch.zeros(N, K, **f64), "r": torch.zeros(N, K, **f64),
             "info": torch.zeros(N, 4, dtype=torch.int32, device=device), "v": torch.zeros(N, K, **f64),
-            "prestatus": torch.zeros(N, dtype=torch.int32, device=device), "u_out": torch.zeros(N, n, **f64),
+            "prestatus": torch.zeros(N, dtype=torch.int32, device=device),
+            "pre": torch.zeros(N, dtype=torch.int32, device=device), "u_out": torch.zeros(N, n, **f64),
             "status": torch.zeros(N, dtype=torch.int8, device=device),
             "solved": torch.zeros(N, dtype=torch.bool, device=device),
             "infeasible": torch.zeros(N, dtype=torch.bool, device=device), "slack": torch.zeros(N, **f64),
@@ -190,7 +191,7 @@ class _Workspace:
 
     def scaled(self) -> _Scaled:
         t, n = self.t, self.n
-        return _Scaled(t["x0"][:, :n], t["lo"], t["hi"], t["ah"], t["lt"], t["prestatus"] == 1)
+        return _Scaled(t["x0"][:, :n], t["lo"], t["hi"], t["ah"], t["lt"], t["pre"] == 1)
 
     def rescaled(self) -> _Scaled:
         """Run the rescaling kernel alone (for the torch / numpy backends) and return its views."""

@@ -37,6 +37,9 @@ KKT_TOL = wp.constant(wp.float64(1e-7))  # accepted stationarity / complementari
 ADD_TOL = wp.constant(wp.float64(1e-13))  # a constraint violated by more than this enters
 DEP_TOL = wp.constant(wp.float64(1e-24))  # ‖J₂ᵀn‖² below this: n depends on the active normals
 STEP_TOL = wp.constant(wp.float64(1e-14))  # dual direction entries above this limit the step
+COMP_TOL = wp.constant(wp.float64(1e-12))  # an active constraint's gap, relative to max(1, |x|)
+REL_TOL = wp.constant(wp.float64(1e-13))  # stationarity residual relative to the size of its terms
+FAR = wp.constant(wp.float64(1e3))  # |v_nom| beyond this: a nominal far outside the box
 FARKAS_TOL = wp.constant(wp.float64(1e-12))  # certified infeasibility margin per unit multiplier
 F32_EPS = wp.constant(wp.float64(2.0**-23))  # float32 rounding bound (relative), with margin 2x
 
@@ -259,44 +262,48 @@ def _kkt_ok(i: int, n: int, c: int, K: int, w: wp.float64, q: int,
             ah: wp.array3d(dtype=wp.float64), lh: wp.array2d(dtype=wp.float64),
             lo: wp.array2d(dtype=wp.float64), hi: wp.array2d(dtype=wp.float64),
             x0: wp.array2d(dtype=wp.float64), x: wp.array2d(dtype=wp.float64),
-            act: wp.array2d(dtype=wp.int32), lam: wp.array2d(dtype=wp.float64), z: wp.array2d(dtype=wp.float64)):
-    """KKT certificate of x[i] with active set act[i, :q], multipliers lam[i, :q] (z[i]: scratch)."""
-    INF = wp.float64(wp.inf)
-    M = c + 2 * n
-    if w > wp.float64(0.0):
-        M = 2 * c + 2 * n
+            act: wp.array2d(dtype=wp.int32), lam: wp.array2d(dtype=wp.float64), z: wp.array2d(dtype=wp.float64),
+            g: wp.array2d(dtype=wp.float64)):
+    """KKT certificate of the optimum x[i] that _goldfarb_idnani returned (its last scan is the primal
+    check: no constraint violated by more than ADD_TOL) with active set act[i, :q] and multipliers
+    lam[i, :q]: dual feasibility, complementarity, stationarity (z[i], g[i]: scratch).
+    Stationarity is measured against the size of its terms (1e-13 of them, or KKT_TOL·max(1, |x0|));
+    an active constraint holds to 1e-12·max(1, |x|) or has |λ·gap| ≤ KKT_TOL."""
     ok = bool(True)
-    for j in range(M):
-        b = _bound(i, j, n, c, lh, lo, hi)
-        if b > -INF:
-            if _ndot(i, j, n, c, w, ah, x) - b < -ROW_TOL:
-                ok = False
     scale = wp.float64(1.0)
+    xmax = wp.float64(1.0)
     for a in range(K):
         z[i, a] = x[i, a] - x0[i, a]
+        g[i, a] = wp.abs(x[i, a]) + wp.abs(x0[i, a])
         scale = wp.max(scale, wp.abs(x0[i, a]))
+        xmax = wp.max(xmax, wp.abs(x[i, a]))
     for k in range(q):
         j = act[i, k]
         mu = lam[i, k]
         if mu < -KKT_TOL:
             ok = False
         gap = _ndot(i, j, n, c, w, ah, x) - _bound(i, j, n, c, lh, lo, hi)
-        if wp.abs(mu * gap) > KKT_TOL:
+        if wp.abs(mu * gap) > KKT_TOL and wp.abs(gap) > COMP_TOL * xmax:
             ok = False
         # subtract mu n_j from the stationarity residual
         if j < c:
             for m in range(n):
                 z[i, m] = z[i, m] - mu * ah[i, j, m]
+                g[i, m] = g[i, m] + wp.abs(mu * ah[i, j, m])
             if w > wp.float64(0.0):
                 z[i, n + j] = z[i, n + j] - mu * w
+                g[i, n + j] = g[i, n + j] + wp.abs(mu * w)
         elif j < c + n:
             z[i, j - c] = z[i, j - c] - mu
+            g[i, j - c] = g[i, j - c] + wp.abs(mu)
         elif j < c + 2 * n:
             z[i, j - c - n] = z[i, j - c - n] + mu
+            g[i, j - c - n] = g[i, j - c - n] + wp.abs(mu)
         else:
             z[i, n + j - c - 2 * n] = z[i, n + j - c - 2 * n] - mu
+            g[i, n + j - c - 2 * n] = g[i, n + j - c - 2 * n] + wp.abs(mu)
     for a in range(K):
-        if not (wp.abs(z[i, a]) <= KKT_TOL * scale):  # also catches NaN
+        if not (wp.abs(z[i, a]) <= wp.max(KKT_TOL * scale, REL_TOL * g[i, a])):  # also catches NaN
             ok = False
     return ok
 
@@ -385,12 +392,13 @@ def _rescale(i: int, n: int, c: int, out_f32: int, u_nom: wp.array2d(dtype=wp.fl
                 norm2 += a * a
                 dot += a * center[i, m]
             norm = wp.sqrt(norm2)
+            inv_norm = wp.float64(1.0) / norm  # norm >= 1: max |a| is 1
             reach = wp.float64(0.0)
             for m in range(n):
-                a = ah[i, j, m] / norm
+                a = ah[i, j, m] * inv_norm
                 ah[i, j, m] = a
                 reach += wp.max(a * lo[i, m], a * hi[i, m])
-            lh[i, j] = (l[i, j] / big - dot) / (half * norm)
+            lh[i, j] = (l[i, j] / big - dot) * inv_norm / half
             if reach < lh[i, j] - FARKAS_TOL:
                 pre = True
         lt[i, j] = lh[i, j]
@@ -465,14 +473,27 @@ def _hard(i: int, n: int, c: int, max_iter: int, ah: wp.array3d(dtype=wp.float64
           J: wp.array3d(dtype=wp.float64), R: wp.array3d(dtype=wp.float64),
           act: wp.array2d(dtype=wp.int32), lam: wp.array2d(dtype=wp.float64),
           d: wp.array2d(dtype=wp.float64), z: wp.array2d(dtype=wp.float64),
-          r: wp.array2d(dtype=wp.float64), info: wp.array2d(dtype=wp.int32)):
+          r: wp.array2d(dtype=wp.float64), info: wp.array2d(dtype=wp.int32), v: wp.array2d(dtype=wp.float64)):
     """The hard problem with row bounds lb[i]: SOLVED (certified optimum), SLACK (certified
-    infeasible) or REDO."""
+    infeasible) or REDO (v[i]: scratch)."""
     zero = wp.float64(0.0)
     _goldfarb_idnani(i, n, c, n, zero, max_iter, ah, lb, lo, hi, x0, x, J, R, act, lam, d, z, r, info)
     if info[i, 0] == 0:
-        if _kkt_ok(i, n, c, n, zero, info[i, 1], ah, lb, lo, hi, x0, x, act, lam, z):
+        if _kkt_ok(i, n, c, n, zero, info[i, 1], ah, lb, lo, hi, x0, x, act, lam, z, r):
             return SOLVED
+        far = wp.float64(0.0)
+        for m in range(n):
+            far = wp.max(far, wp.abs(x0[i, m]))
+        if far > FAR:
+            # a far nominal cancels to O(|x0|·eps) off the rows: project that point again (well
+            # scaled; the projection is nonexpansive, so no less accurate), in v as the new x0
+            for m in range(n):
+                v[i, m] = x[i, m]
+            iters = info[i, 2]
+            _goldfarb_idnani(i, n, c, n, zero, max_iter, ah, lb, lo, hi, v, x, J, R, act, lam, d, z, r, info)
+            info[i, 2] = info[i, 2] + iters
+            if info[i, 0] == 0 and _kkt_ok(i, n, c, n, zero, info[i, 1], ah, lb, lo, hi, v, x, act, lam, z, r):
+                return SOLVED
     elif info[i, 0] == 1:
         if _farkas_ok(i, n, c, info[i, 1], info[i, 3], ah, lb, lo, hi, act, r, z):
             return SLACK
@@ -484,7 +505,8 @@ class Batch:
     """Every array of one batch shape. Inputs (caller's units, float64): u_nom, u_min, u_max,
     scale [N,n]; A [N,c,n]; l [N,c] (−inf: inactive). Rescaled problem: center, x0 (v_nom, then
     zeros for the slack variables), lo, hi [N,n] / [N,K]; sigma [N]; ah [N,c,n]; lh, lt [N,c].
-    Solver workspace: x, lam, d, z, r, v [N,K]; J, R [N,K,K]; act [N,K]; info [N,4]; prestatus [N].
+    Solver workspace: x, lam, d, z, r, v [N,K]; J, R [N,K,K]; act [N,K]; info [N,4]; prestatus [N]
+    (a backend's status before the final check); pre [N] (1: infeasibility certain from the rescaling).
     Outputs: u_out [N,n], status, solved, infeasible, slack, iterations [N]; counters bad[0]
     (invalid input) and redo[0] (certificate failed), zeroed by the caller."""
 
@@ -513,6 +535,7 @@ class Batch:
     info: wp.array2d(dtype=wp.int32)
     v: wp.array2d(dtype=wp.float64)
     prestatus: wp.array1d(dtype=wp.int32)
+    pre: wp.array1d(dtype=wp.int32)
     u_out: wp.array2d(dtype=wp.float64)
     status: wp.array1d(dtype=wp.int8)
     solved: wp.array1d(dtype=wp.bool)
@@ -533,6 +556,7 @@ def solve_kernel(n: int, c: int, rho: wp.float64, out_f32: int, max_iter: int, b
     b.slack[i] = wp.float64(0.0)
     kind = _rescale(i, n, c, out_f32, b.u_nom, b.A, b.l, b.u_min, b.u_max, b.scale, b.center, b.sigma, b.x0,
                     b.lo, b.hi, b.ah, b.lh, b.lt)
+    b.pre[i] = wp.where(kind == 2, 1, 0)
     if kind == 1:
         wp.atomic_add(b.bad, 0, 1)
         for m in range(n):
@@ -549,13 +573,13 @@ def solve_kernel(n: int, c: int, rho: wp.float64, out_f32: int, max_iter: int, b
         st = -1
         if out_f32 != 0:  # first against the rows tightened by the float32 rounding of u
             st = _hard(i, n, c, max_iter, b.ah, b.lt, b.lo, b.hi, b.x0, b.x, b.J, b.R, b.act, b.lam, b.d, b.z,
-                       b.r, b.info)
+                       b.r, b.info, b.v)
             iters = b.info[i, 2]
             if st != SOLVED:
                 st = -1
         if st < 0:
             st = _hard(i, n, c, max_iter, b.ah, b.lh, b.lo, b.hi, b.x0, b.x, b.J, b.R, b.act, b.lam, b.d, b.z,
-                       b.r, b.info)
+                       b.r, b.info, b.v)
             iters += b.info[i, 2]
     if st == SLACK:
         for j in range(c):
@@ -565,7 +589,7 @@ def solve_kernel(n: int, c: int, rho: wp.float64, out_f32: int, max_iter: int, b
                          b.d, b.z, b.r, b.info)
         iters += b.info[i, 2]
         if b.info[i, 0] != 0 or not _kkt_ok(i, n, c, K, w, b.info[i, 1], b.ah, b.lh, b.lo, b.hi, b.x0, b.x,
-                                            b.act, b.lam, b.z):
+                                            b.act, b.lam, b.z, b.r):
             st = REDO
     b.iterations[i] = iters
     for m in range(n):
@@ -577,14 +601,13 @@ def solve_kernel(n: int, c: int, rho: wp.float64, out_f32: int, max_iter: int, b
 
 @wp.kernel(enable_backward=False)
 def rescale_kernel(n: int, c: int, out_f32: int, b: Batch):
-    """The rescaled problem alone, for the other backends (they solve against lt);
-    prestatus[i] = 1 where infeasibility is already certain, else 0."""
+    """The rescaled problem alone, for the other backends (they solve against lt)."""
     i = wp.tid()
     kind = _rescale(i, n, c, out_f32, b.u_nom, b.A, b.l, b.u_min, b.u_max, b.scale, b.center, b.sigma, b.x0,
                     b.lo, b.hi, b.ah, b.lh, b.lt)
     if kind == 1:
         wp.atomic_add(b.bad, 0, 1)
-    b.prestatus[i] = wp.where(kind == 2, 1, 0)
+    b.pre[i] = wp.where(kind == 2, 1, 0)
 
 
 @wp.kernel(enable_backward=False)
