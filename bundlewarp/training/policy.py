@@ -42,8 +42,9 @@ bootstraps through it). Nothing terminates an episode early.
 Files in ``out``: ``checkpoints/step-<updates>.pt`` (agent, optimisers, replay, random streams,
 learning curve; written at the first episode end after every ``checkpoint_every`` updates, the
 newest two kept), ``policy.pt`` (the agent and what ``bundlewarp run --nominal sac`` needs),
-``learning_curve.csv`` and ``learning_curve.png`` (per episode: return, SR, CSR, intervention
-rate), ``train_config.json``. A second call with the same ``out`` resumes from the newest
+``learning_curve.csv`` and ``learning_curve.png`` (per training episode, i.e. the stochastic
+policy while it learns: mean return, SR and CSR by :mod:`bundlewarp.metrics` on the true state,
+the share of control steps the safety layer changed, losses), ``train_config.json``. A second call with the same ``out`` resumes from the newest
 checkpoint and continues exactly as an uninterrupted run would.
 """
 
@@ -73,11 +74,11 @@ __all__ = ["RewardWeights", "PolicyTrainConfig", "POLICY_SCALES", "train_policy"
            "default_action_repeat", "plot_curve", "CURVE_COLUMNS"]
 
 #: Sizes per scale (``PolicyTrainConfig`` fields). quick: a first policy in minutes on a CPU (the
-#: 2-ms quadrotor: 32 worlds, ~1 min per 4-s episode with the mcbf filter, 800 updates each);
+#: 2-ms quadrotor: 32 worlds, 1-4 min per 4-s episode with the mcbf filter, 1600 updates each);
 #: paper: the paper's settings are its SAC hyper-parameters (``SACConfig``); its training length
 #: is not stated, this one is ours.
 POLICY_SCALES: dict[str, dict] = {
-    "quick": {"num_worlds": 32, "updates": 4_000, "updates_per_step": 4, "checkpoint_every": 1_000},
+    "quick": {"num_worlds": 32, "updates": 8_000, "updates_per_step": 8, "checkpoint_every": 1_000},
     "paper": {"num_worlds": 128, "updates": 200_000, "updates_per_step": 1, "checkpoint_every": 5_000},
 }
 
