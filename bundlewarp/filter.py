@@ -135,6 +135,7 @@ class _Workspace:
             "bad": torch.zeros(1, dtype=torch.int32, device=device), "redo": torch.zeros(1, dtype=torch.int32, device=device),
         }
         w = {k: wp.from_torch(v) for k, v in t.items()}
+        t["no_fallback"] = torch.zeros(N, dtype=torch.bool, device=device)
         self.w = w  # keeps the Warp arrays alive for the recorded launches
         dev = str(device)
         self.counters = t["bad"].numpy() if device.type == "cpu" else None
@@ -575,12 +576,14 @@ class SafetyFilter:
         ws.load(u_nom, A, l, u_min, u_max, scale)
         ws.set_params(self.slack_penalty, int(dtype == torch.float32))
         BACKENDS[self.backend](self, ws)
-        if ws.counts()[1]:
-            fallback = ws.redo_by_daqp(self)
-        else:
-            fallback = torch.zeros(N, dtype=torch.bool, device=dev)
         t = ws.t
-        return t["u_out"].to(dtype, copy=True), FilterInfo(
+        fallback = ws.redo_by_daqp(self) if ws.counts()[1] else t["no_fallback"].clone()
+        # fresh outputs (clone is the cheapest copy; float32 outputs were rounded in the kernel)
+        if dtype is torch.float64:
+            u, slack = t["u_out"].clone(), t["slack"].clone()
+        else:
+            u, slack = t["u_out"].to(dtype), t["slack"].to(dtype)
+        return u, FilterInfo(
             status=t["status"].clone(), solved=t["solved"].clone(), infeasible=t["infeasible"].clone(),
-            slack=t["slack"].to(dtype, copy=True), iterations=t["iterations"].clone(), exact_fallback=fallback,
+            slack=slack, iterations=t["iterations"].clone(), exact_fallback=fallback,
         )

@@ -39,6 +39,7 @@ DEP_TOL = wp.constant(wp.float64(1e-24))  # ‖J₂ᵀn‖² below this: n depen
 STEP_TOL = wp.constant(wp.float64(1e-14))  # dual direction entries above this limit the step
 COMP_TOL = wp.constant(wp.float64(1e-12))  # an active constraint's gap, relative to max(1, |x|)
 REL_TOL = wp.constant(wp.float64(1e-13))  # stationarity residual relative to the size of its terms
+TINY = wp.constant(wp.float64(1e-290))  # magnitudes below this are lifted before taking a reciprocal
 FAR = wp.constant(wp.float64(1e3))  # |v_nom| beyond this: a nominal far outside the box
 FARKAS_TOL = wp.constant(wp.float64(1e-12))  # certified infeasibility margin per unit multiplier
 F32_EPS = wp.constant(wp.float64(2.0**-23))  # float32 rounding bound (relative), with margin 2x
@@ -362,12 +363,14 @@ def _rescale(i: int, n: int, c: int, out_f32: int, u_nom: wp.array2d(dtype=wp.fl
         half = wp.max(half, wp.float64(0.5) * b - wp.float64(0.5) * a)
     if half <= wp.float64(0.0):
         half = wp.float64(1.0)
+    half = wp.max(half, TINY)  # keeps 1/half finite
     sigma[i] = half
+    inv_half = wp.float64(1.0) / half
     for m in range(n):
-        s = scale[i, m]
-        x0[i, m] = (u_nom[i, m] / s - center[i, m]) / half
-        lo[i, m] = (u_min[i, m] / s - center[i, m]) / half
-        hi[i, m] = (u_max[i, m] / s - center[i, m]) / half
+        inv_s = wp.float64(1.0) / scale[i, m]
+        x0[i, m] = (u_nom[i, m] * inv_s - center[i, m]) * inv_half
+        lo[i, m] = (u_min[i, m] * inv_s - center[i, m]) * inv_half
+        hi[i, m] = (u_max[i, m] * inv_s - center[i, m]) * inv_half
     pre = bool(False)
     for j in range(c):
         if wp.isnan(l[i, j]) or l[i, j] == INF:
@@ -386,8 +389,10 @@ def _rescale(i: int, n: int, c: int, out_f32: int, u_nom: wp.array2d(dtype=wp.fl
         else:
             norm2 = wp.float64(0.0)
             dot = wp.float64(0.0)
+            lift = wp.where(big < TINY, wp.float64(1.0) / TINY, wp.float64(1.0))  # 1/big stays finite
+            inv_big = wp.float64(1.0) / (big * lift)
             for m in range(n):
-                a = A[i, j, m] * scale[i, m] / big
+                a = A[i, j, m] * scale[i, m] * lift * inv_big
                 ah[i, j, m] = a
                 norm2 += a * a
                 dot += a * center[i, m]
@@ -398,7 +403,7 @@ def _rescale(i: int, n: int, c: int, out_f32: int, u_nom: wp.array2d(dtype=wp.fl
                 a = ah[i, j, m] * inv_norm
                 ah[i, j, m] = a
                 reach += wp.max(a * lo[i, m], a * hi[i, m])
-            lh[i, j] = (l[i, j] / big - dot) * inv_norm / half
+            lh[i, j] = (l[i, j] / big - dot) * inv_norm * inv_half
             if reach < lh[i, j] - FARKAS_TOL:
                 pre = True
         lt[i, j] = lh[i, j]
@@ -429,6 +434,7 @@ def _finish(i: int, n: int, c: int, out_f32: int, prestatus: int, v: wp.array2d(
     A world with prestatus REDO keeps that status and is counted in redo[0]."""
     INF = wp.float64(wp.inf)
     st = int(prestatus)
+    inv_sigma = wp.float64(1.0) / sigma[i]
     finite = bool(True)
     for m in range(n):
         if not wp.isfinite(v[i, m]):
@@ -444,7 +450,7 @@ def _finish(i: int, n: int, c: int, out_f32: int, prestatus: int, v: wp.array2d(
             u = wp.float64(wp.float32(u))
         u = wp.min(wp.max(u, u_min[i, m]), u_max[i, m])
         u_out[i, m] = u
-        vr[i, m] = (u / scale[i, m] - center[i, m]) / sigma[i]
+        vr[i, m] = (u / scale[i, m] - center[i, m]) * inv_sigma
     worst = wp.float64(0.0)
     for j in range(c):
         if lh[i, j] > -INF:
