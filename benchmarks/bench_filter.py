@@ -10,7 +10,8 @@ reports µs per QP and the max |u − u_ref| against the exact reference, a dire
 on the raw problem (dual active set, exact to rounding). Beside it on the same problems: that DAQP
 loop's wall time and DAQP's own C solve time (its ``solve_time``), ProxSuite's bare ``BatchQP``
 ``solve_in_parallel`` (exact settings, set-up excluded) and a Clarabel loop (interior point,
-tolerances 1e-12; timed on the first ``--sample`` problems, scaled to N). ``--fuzz K`` also runs the
+tolerances 1e-12; timed on the first ``--sample`` problems, scaled to N). Wall and thread CPU time
+are both reported: on a shared machine the CPU time is what a call costs on a core of its own. ``--fuzz K`` also runs the
 fuzz checks of tests/test_filter_fuzz.py on about K random adversarial QPs and prints the counts of
 wrong optima, NaN and untruthful statuses. Prints a table and writes JSON atomically.
 """
@@ -110,15 +111,21 @@ class BareBatchQP:
         return np.stack([self.batch.get(i).results.x for i in range(self.batch.size())])
 
 
+CPU_TIMES = []  # thread CPU seconds of each timed() call, beside its wall time (a shared machine)
+
+
 def timed(fn, repeats, calls=1):
-    """Median over repeats of the mean time of ``calls`` calls, after one warm-up call."""
+    """Median over repeats of the mean wall time of ``calls`` calls, after one warm-up call; the
+    matching median thread CPU time goes to CPU_TIMES."""
     result = fn()
-    times = []
+    times, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         for _ in range(calls):
             result = fn()
         times.append((time.perf_counter() - t0) / calls)
+        cpu.append((time.thread_time() - c0) / calls)
+    CPU_TIMES.append(statistics.median(cpu))
     return statistics.median(times), result
 
 
@@ -128,10 +135,12 @@ def bench_case(N, n, c, repeats, sample, proxsuite_threads):
     u_ref, _ = daqp_loop(*arrays, N)
     rows = []
 
-    def record(method, seconds, u, count, info=None, note=None):
+    def record(method, seconds, u, count, info=None, note=None, cpu_seconds=None):
         err = float(np.abs(np.asarray(u) - u_ref[:count]).max())
+        cpu_seconds = CPU_TIMES[-1] if cpu_seconds is None else cpu_seconds
         row = {"N": N, "n": n, "c": c, "method": method, "batch_ms": 1e3 * seconds * N / count,
-               "us_per_qp": 1e6 * seconds / count, "max_err": err, "sampled": count if count < N else None}
+               "us_per_qp": 1e6 * seconds / count, "cpu_us_per_qp": 1e6 * cpu_seconds / count, "max_err": err,
+               "sampled": count if count < N else None}
         if info is not None:
             row["status_counts"] = torch.bincount(info.status.long(), minlength=3).tolist()
             row["exact_fallbacks"] = int(info.exact_fallback.sum())
@@ -146,7 +155,7 @@ def bench_case(N, n, c, repeats, sample, proxsuite_threads):
         record(f"ours:{backend}", seconds, u.numpy(), N, info)
     seconds, (u, c_time) = timed(lambda: daqp_loop(*arrays, N), repeats)
     record("daqp.solve loop (reference)", seconds, u, N)
-    record("daqp C solve_time", c_time, u, N, note="DAQP's own solve_time, summed")
+    record("daqp C solve_time", c_time, u, N, note="DAQP's own solve_time, summed", cpu_seconds=c_time)
     bare = BareBatchQP(*arrays, proxsuite_threads if N >= 64 else 1)
     seconds, u = timed(bare.solve, repeats)
     record("proxsuite bare BatchQP", seconds, u, N, note="solve_in_parallel only, exact settings")
@@ -180,7 +189,7 @@ def run_fuzz(total, backends, seed=0):
 
 
 def table(rows):
-    head = f"{'N':>5} {'n':>2} {'c':>2}  {'method':<28} {'batch ms':>10} {'us/QP':>9} {'max err':>9}  note"
+    head = f"{'N':>5} {'n':>2} {'c':>2}  {'method':<28} {'batch ms':>10} {'us/QP':>9} {'cpu us/QP':>9} {'max err':>9}  note"
     lines = [head, "-" * len(head)]
     for r in rows:
         note = [r["note"]] if "note" in r else []
@@ -191,7 +200,7 @@ def table(rows):
             if r["exact_fallbacks"]:
                 note.append(f"{r['exact_fallbacks']} DAQP fallbacks")
         lines.append(f"{r['N']:>5} {r['n']:>2} {r['c']:>2}  {r['method']:<28} {r['batch_ms']:>10.3f} "
-                     f"{r['us_per_qp']:>9.2f} {r['max_err']:>9.1e}  {'; '.join(note)}")
+                     f"{r['us_per_qp']:>9.2f} {r['cpu_us_per_qp']:>9.2f} {r['max_err']:>9.1e}  {'; '.join(note)}")
     return "\n".join(lines)
 
 
@@ -233,12 +242,17 @@ def main(argv=None):
                 rows += bench_case(N, n, c, repeats, sample, args.proxsuite_threads)
                 print(f"done N={N} n={n} c={c}", flush=True)
     print(table(rows))
+    for r in rows:
+        if r["method"] == "ours:auto" and r["n"] == 7 and r["c"] == 4 and r["N"] in (1, 4096):
+            print(f"target N={r['N']} n=7 c=4 default: {r['us_per_qp']:.2f} us/QP wall ({r['cpu_us_per_qp']:.2f} CPU), "
+                  f"{r['batch_ms'] * 1e3:.1f} us per call, max err {r['max_err']:.1e}")
     notes = [
         "reference: direct daqp.solve loop on the raw problem (its own error is 0 by definition)",
         f"Clarabel timed on the first {sample} problems when N > {sample}, scaled to N",
         f"ProxSuite threads (ours and bare): 1 below N = 64, else {args.proxsuite_threads}",
         f"torch intra-op threads: {args.torch_threads}; Warp CPU kernels run on one thread",
-        "machine shared and noisy: compare rows of one run",
+        "machine shared and noisy: compare rows of one run; cpu us/QP is the thread's CPU time (what the "
+        "call costs when it has a core to itself)",
     ]
     payload = {
         "benchmark": "bench_filter", "quick": args.quick, "repeats": repeats, "torch_threads": args.torch_threads,
