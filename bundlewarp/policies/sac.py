@@ -374,7 +374,11 @@ class SACPolicy(Policy):
 
     def act(self, obs) -> torch.Tensor:
         if self._held is None or obs.t % self.action_repeat == 0:
-            self._held = self.agent.act(policy_observation(obs), deterministic=True)
+            o = policy_observation(obs)
+            if o.shape[1] != self.agent.obs_dim:
+                raise ValueError(f"observation: {o.shape[1]} policy inputs here, the policy was trained on "
+                                 f"{self.agent.obs_dim} (another obstacle count or scene setting?)")
+            self._held = self.agent.act(o, deterministic=True)
         return self._held
 
 
