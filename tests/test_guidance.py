@@ -81,6 +81,17 @@ def test_speed_is_bounded_and_no_ball_swallows_the_goal():
     assert (path[-1] - goal).norm() < 0.03
 
 
+def test_goal_close_behind_a_ball_is_reached_round_the_whole_ball():
+    """The goal lies inside the ball's inflated radius, on its far side: the field keeps the full
+    radius on the near side (no shortcut) and comes in to the goal from the goal's side."""
+    start, goal = torch.zeros(1, 2), torch.tensor([[0.65, 0.0]])
+    centre, radius = torch.tensor([[[0.5, 0.0]]]), torch.tensor([[0.2]])
+    path = fly(GuidanceField(), start, goal, centre, radius)
+    assert (path[-1] - goal).norm() < 0.03
+    near_side = path[:, 0, 0] < 0.5
+    assert ((path[near_side, 0] - centre[0, 0]).norm(dim=1) > 0.2 - 0.01).all()
+
+
 def test_inflated_radii_add_every_term():
     r = inflated_radii(0.07, 0.15, torch.tensor([[0.01, 0.02]]), 0.03)
     torch.testing.assert_close(r, torch.tensor([[0.26, 0.27]]))

@@ -15,8 +15,11 @@ on the ball and falls smoothly (smoothstep) to 0 at ``band`` metres outside it:
 - inside the ball the field also pushes out at ``gain·(R − d)``.
 
 Balls are applied farthest first, so the nearest ball has the last word. A ball never swallows the
-goal: its radius is capped ``goal_gap`` metres short of the goal's distance from its centre (the
-safety filter, not this field, is what keeps the true state safe). Arena faces (``lower``/``upper``,
+goal: on the goal's side of a ball (the angle at the centre between the position and the goal
+below 60°, blended to 90°) its radius is capped ``goal_gap`` metres short of the goal's distance
+from the centre; elsewhere it keeps its full radius, so the field goes round the whole ball first
+and then comes in to a goal close to it (the safety filter, not this field, is what keeps the true
+state safe). Arena faces (``lower``/``upper``,
 already shrunk by any clearance) remove the outward velocity component within ``wall_band`` and
 push back in outside. The result is saturated at ``v_max``.
 """
@@ -121,7 +124,10 @@ class GuidanceField:
         tie = self.tie_break * (prefer + tie)
         rel = p[:, None, :] - centres                                        # [N, K, D]
         dist = rel.norm(dim=-1).clamp_min(1e-9)                              # [N, K]
-        radii = torch.minimum(radii, ((goal[:, None, :] - centres).norm(dim=-1) - self.goal_gap).clamp_min(0.0))
+        to_goal = goal[:, None, :] - centres
+        goal_dist = to_goal.norm(dim=-1).clamp_min(1e-9)
+        goal_side = (2.0 * (rel * to_goal).sum(-1) / (dist * goal_dist)).clamp(0.0, 1.0)  # 1 within 60°
+        radii = radii - goal_side * (radii - (goal_dist - self.goal_gap).clamp_min(0.0)).clamp_min(0.0)
         for k in dist.argsort(dim=1, descending=True).T:                     # farthest first
             idx = k[:, None]
             r, c = dist.gather(1, idx), radii.gather(1, idx)                 # [N, 1]

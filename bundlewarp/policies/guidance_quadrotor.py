@@ -3,8 +3,9 @@
 A :class:`~bundlewarp.policies.guidance.GuidanceField` gives the desired velocity at the estimated
 position: toward the goal, circulating around each fused obstacle estimate inflated by the obstacle
 radius, the safety distance, that estimate's certified radius and a clearance, and kept inside the
-arena (floor included, faces moved in by the same clearance); where the goal lies straight behind
-an obstacle it goes over it (away from the floor). The scene's PD velocity loop turns it into the
+arena (floor included, faces moved in by the same clearance); it prefers to go over an obstacle
+(away from the floor, where the climb to the goal goes anyway) unless the goal's direction clearly
+points round one side. The scene's PD velocity loop turns it into the
 commanded acceleration, ``a_cmd = k_d (v_des − v̂)`` clamped to the bounds. Built only from the
 observation (state estimate, fused obstacle estimates and their radii, goal): never from the true
 obstacles.
@@ -25,11 +26,16 @@ __all__ = ["QuadrotorGuidance"]
 class QuadrotorGuidance(Policy):
     """Guidance around K estimated spheres for a :class:`QuadrotorScene`.
 
-    clearance (m): added to every inflated radius and kept from the arena's safe faces.
+    clearance (m): added to every inflated radius and kept from the arena's safe faces. The default
+        0.1 m stays outside where a measurement-aware filter holds the drone: at rest the HOCBF
+        row needs ``α1 α2 b ≥ M`` (M its measurement and model-error margin), which put the drone
+        0.07–0.09 m outside the safety zone on the paper-scale model (M 1.1–1.4 m/s², α 4 1/s);
+        guidance that aims closer is stopped there (the deadlock).
     band (m): the field's influence band outside each ball and inside each face.
+    tie_break: weight of "up" in the tangent direction (see :class:`GuidanceField`).
     """
 
-    def __init__(self, scene: QuadrotorScene, clearance: float = 0.03, band: float = 0.1):
+    def __init__(self, scene: QuadrotorScene, clearance: float = 0.1, band: float = 0.1, tie_break: float = 1.0):
         if not 0.0 <= clearance < 0.5:
             raise ValueError(f"clearance: got {clearance!r}; accepted: 0 <= clearance < 0.5 m")
         self.scene, self.clearance = scene, float(clearance)
@@ -37,7 +43,7 @@ class QuadrotorGuidance(Policy):
         self.field = GuidanceField(gain=scene.k_p / scene.k_d, v_max=scene.v_max, band=band, wall_band=band,
                                    lower=(-ARENA_HALF + edge, -ARENA_HALF + edge, edge),
                                    upper=(ARENA_HALF - edge, ARENA_HALF - edge, ARENA_HEIGHT - edge),
-                                   prefer=(0.0, 0.0, 1.0))
+                                   prefer=(0.0, 0.0, 1.0), tie_break=tie_break)
         spec = scene.spec
         self.u_min = torch.tensor(spec.control_min, device=scene.device)
         self.u_max = torch.tensor(spec.control_max, device=scene.device)
