@@ -61,11 +61,11 @@ SOLVED, SLACK, FAILED = 0, 1, 2
 _REDO = 3  # a backend's world without a verified optimum: re-solved by DAQP
 
 _ROW_TOL = 1e-8  # accepted row violation in rescaled units (row norm 1, widest box half-width 1)
-_KKT_TOL = 1e-7  # accepted stationarity / complementarity residual (rescaled units)
 _DAQP_SETTINGS = {"primal_tol": 1e-12, "dual_tol": 1e-12}
 _POLISH_TOL = 1e-11  # primal / dual residual accepted from a polished ProxSuite result (rescaled units)
 _DUAL_TOL, _ACTIVE_TOL = 1e-10, 1e-6  # ProxSuite's active set: |z| above, gap below (rescaled units)
 _PARALLEL_MIN_WORLDS = 64  # below this ProxSuite runs on one thread (PLATFORM.md)
+_CACHED_SHAPES = 8  # workspaces / ProxSuite batches kept per filter, one per (N, n, c) shape
 
 
 @dataclass
@@ -404,6 +404,8 @@ def _solve_proxsuite(filt: "SafetyFilter", ws: _Workspace):
     key = (N, n, c)
     batch = filt._batches.get(key)
     if batch is None:
+        if len(filt._batches) >= _CACHED_SHAPES:  # drop the oldest shape
+            filt._batches.pop(next(iter(filt._batches)))
         batch = filt._batches[key] = proxsuite.proxqp.dense.BatchQP(N)
         eye = np.eye(n)
         for i in range(N):
@@ -434,14 +436,20 @@ def _solve_proxsuite(filt: "SafetyFilter", ws: _Workspace):
 # ----------------------------------------------------------------------------- Warp kernel and registry
 
 
+def _kernel_fits(ws: _Workspace) -> bool:
+    return ws.n <= qpk.MAX_CONTROLS and ws.c <= qpk.MAX_ROWS
+
+
 def _solve_kernel(filt: "SafetyFilter", ws: _Workspace):
+    if not _kernel_fits(ws):
+        raise ValueError(f"A: backend 'qp_kernel' accepts n <= {qpk.MAX_CONTROLS} controls and c <= {qpk.MAX_ROWS} "
+                         f"rows; got n={ws.n}, c={ws.c}; use backend 'auto' or 'proxsuite'")
     ws.solve.launch()
     ws.check_input()
 
 
 def _solve_auto(filt: "SafetyFilter", ws: _Workspace):
-    fits = ws.n <= qpk.MAX_CONTROLS and ws.c <= qpk.MAX_ROWS
-    (_solve_kernel if fits else _solve_proxsuite)(filt, ws)
+    (_solve_kernel if _kernel_fits(ws) else _solve_proxsuite)(filt, ws)
 
 
 BACKENDS: dict[str, Callable] = {
@@ -555,7 +563,7 @@ class SafetyFilter:
         self.num_threads = num_threads
         self.max_iter = max_iter
         self._batches = {}  # (N, n, c) -> ProxSuite BatchQP, kept across calls (warm starts)
-        self._workspaces = {}  # (N, n, c, device) -> _Workspace
+        self._workspaces = {}  # (N, n, c, device) -> _Workspace (kernel arrays and recorded launches)
 
     def solve(self, u_nom, A, l, u_min, u_max, scale=None) -> tuple[torch.Tensor, FilterInfo]:
         """Filter a batch. u_nom [N,n], A [N,c,n], l [N,c] (-inf: inactive row), u_min/u_max [n] or
@@ -572,6 +580,8 @@ class SafetyFilter:
         key = (N, n, c, dev)
         ws = self._workspaces.get(key)
         if ws is None:
+            if len(self._workspaces) >= _CACHED_SHAPES:  # drop the oldest shape
+                self._workspaces.pop(next(iter(self._workspaces)))
             ws = self._workspaces[key] = _Workspace(N, n, c, dev)
         ws.load(u_nom, A, l, u_min, u_max, scale)
         ws.set_params(self.slack_penalty, int(dtype == torch.float32))

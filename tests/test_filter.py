@@ -171,6 +171,22 @@ def test_auto_uses_the_kernel_within_its_sizes_and_proxsuite_beyond():
     assert (u_auto - SafetyFilter("daqp").solve(*wide)[0]).abs().max() < 1e-9
 
 
+def test_kernel_worlds_without_a_certificate_are_resolved_by_daqp():
+    f = SafetyFilter("qp_kernel")
+    args = feasible_batch(16, 7, 4, seed=5)
+    f.solve(*args)
+    ws = next(iter(f._workspaces.values()))
+    ws.solve.set_param_at_index(4, 0)  # no active-set iterations: only worlds optimal at the start certify
+    u, info = f.solve(*args)
+    assert info.exact_fallback.any() and info.solved.all()
+    assert (u - SafetyFilter("daqp").solve(*args)[0]).abs().max() < 1e-12
+
+
+def test_kernel_rejects_sizes_beyond_its_range():
+    with pytest.raises(ValueError, match="qp_kernel.*c <= 16"):
+        SafetyFilter("qp_kernel").solve(*feasible_batch(2, 3, 17, seed=0))
+
+
 def infeasible_batch(N, n, c, seed):
     """Rows whose bounds exceed what the box allows for most worlds: l_j > max over the box jointly."""
     u_nom, A, l, lo, hi = feasible_batch(N, n, c, seed)
