@@ -3,8 +3,9 @@
     minimise ‖w − w_nom‖²  subject to  a_j·w ≥ l_j (c rows),  w_lo ≤ w ≤ w_hi,   w = u / scale,
 
 solved by the Goldfarb–Idnani dual active-set method (H = I, so J is orthogonal; rank-one QR
-updates by Givens rotations), in float64, on a per-world rescaled problem (box centred, widest
-half-width 1, rows of unit norm computed safely: divided by max |a| before the norm).
+updates by Givens rotations; the box as 2n one-sided constraints, started from the box-only
+optimum), in float64, on a per-world rescaled problem (box centred, widest half-width 1, rows of
+unit norm computed safely: divided by max |a| before the norm).
 
 When the rows and the box have no common point (certified by a Farkas combination of the rows),
 the world gets the slack problem instead,
@@ -12,14 +13,16 @@ the world gets the slack problem instead,
     minimise ‖v − v_nom‖² + ρ Σ_j max(0, l̂_j − â_j·v)²  over the box,
 
 solved as the same QP in (v, s') with s' = √ρ s ≥ 0 and rows â_j·v + s'_j/√ρ ≥ l̂_j (H stays I).
+For float32 outputs the hard problem is first solved against rows tightened by the rounding of u,
+so that they still hold after the cast; the final check runs on the rounded u.
 
-Every world ends with an exact KKT certificate (primal feasibility, dual feasibility,
-complementarity, stationarity in rescaled units); a world whose certificate fails gets status
-REDO (for the caller's reference path) and is counted in ``redo[0]``. A world with invalid input
-(NaN, +inf in l, u_min > u_max, scale ≤ 0) is counted in ``bad[0]``.
+Every world ends with a KKT certificate (primal feasibility, dual feasibility, complementarity,
+stationarity in rescaled units); a world whose certificate fails gets status REDO (for the
+caller's reference path) and is counted in ``redo[0]``. A world with invalid input (NaN, +inf in
+l, u_min > u_max, scale ≤ 0) is counted in ``bad[0]``. Float64 throughout; written for CPU and
+CUDA alike, tested on CPU.
 
-Array shapes below: N worlds, n controls, c rows, K = n + c (the slack problem's dimension). The
-``*_u`` arrays are in the caller's units; v, â, l̂ are dimensionless (rescaled units).
+Shapes: N worlds, n controls, c rows, K = n + c (the slack problem's dimension); see :class:`Batch`.
 """
 
 import warp as wp
