@@ -30,13 +30,17 @@ Two ways to the same rows. The general path (any model, any barrier) takes each 
 by batched autograd over the rows and evaluates each row's worst point one row at a time. The
 row-stacked path (:func:`_stacked_rows`; taken automatically for a control-affine model, e.g.
 ``NeuralODE(control_affine=True)``, whose barrier and model pass a batch-independence probe) treats
-every (row, world) pair as one world of a batch of ``c·N``: the batch item for row ``j`` of world
-``i`` keeps only that row, so every derivative (∇b, ∇ψ1, ∇_z R, ∂C/∂u) is one sum-then-grad
-reverse pass over the whole batch, and all rows' worst points are evaluated together as one more
-such batch: four passes (measured point, b's worst points, R's worst points; the last two only
-with radii) whatever the row count, with no Python loop over rows. Reverse mode, not torch.func:
-scene barriers may use custom ``torch.autograd.Function`` s (the Franka's screw-Jacobian FK) that
-have no forward-mode or vmap rule. Both paths give the same rows (tests: 1e-10 in float64).
+every (row, world) pair as one item of a batch of ``c·N``: the item for row ``j`` of world ``i``
+keeps only that row, so every derivative (∇b, ∇ψ1, ∇_z R, ∂C/∂u) is one sum-then-grad reverse
+pass over the whole batch, and all rows' worst points are evaluated together as one more such
+batch. A fixed number of passes whatever the row count, no Python loop over rows: the model once on
+the N measured worlds with its Jacobians (one batched backward; C is linear in the model's output,
+so ``∂C/∂u`` and the model's part of ``∇_z R`` follow exactly), the measured point, b's worst points
+and R's worst points (the last two only with radii; the model runs at every row's own worst point,
+c·N items, which dominates when the model is expensive, e.g. a rigid-body prior). Reverse mode, not
+torch.func: scene barriers may use custom ``torch.autograd.Function`` s (the Franka's
+screw-Jacobian FK) that have no forward-mode or vmap rule. Both paths give the same rows (tests:
+1e-10 in float64).
 """
 
 from __future__ import annotations
@@ -128,9 +132,7 @@ def _worst_case(fn: Callable, z: torch.Tensor, env: torch.Tensor, z_radius: torc
         return val.detach(), ((gz.abs() * z_radius).sum(-1) + env_margin, gz, ge)
 
     val, (m0, gz, ge) = bound_at(z, env)
-    z_worst = z - torch.sign(gz) * z_radius                                     # [c, N, d]
-    gb = per_block(ge)
-    env_worst = env - (gb / gb.norm(dim=-1, keepdim=True).clamp_min(1e-12) * env_radius[..., None]).flatten(2)
+    z_worst, env_worst = _fiber_worst(z, env, gz, ge, z_radius, env_radius, m0)  # [c, N, ·]
     # each row's margin again at that row's own worst point (the functions may hold per-world
     # data, so the worst points are evaluated one row at a time, all worlds together; only that
     # row's gradient is taken there)
@@ -145,12 +147,24 @@ def _fiber_margin(gz: torch.Tensor, ge: torch.Tensor, z_radius: torch.Tensor, en
     return (gz.abs() * z_radius).sum(-1) + (gb.norm(dim=-1) * env_radius).sum(-1)
 
 
-def _fiber_worst(z, env, gz, ge, z_radius, env_radius):
+_NOISE = 1024  # rounding-level share of a first-order margin, in units of the dtype's eps
+
+
+def _fiber_worst(z, env, gz, ge, z_radius, env_radius, margin):
     """The first-order worst point (lowest value) of a function with gradients ``gz``, ``ge`` over
-    the fiber: ``z − sign(g_z)·δz`` and, per env block, ``env_b − δ_b g_b/‖g_b‖``."""
+    the fiber: ``z − sign(g_z)·δz`` and, per env block, ``env_b − δ_b g_b/‖g_b‖``. A component (or
+    block) whose share of the first-order ``margin`` is at rounding level (below
+    ``1024·eps·margin``) is left at the measured value: the sign of a rounding-level derivative
+    (e.g. one zero by a symmetry, such as the base rotation for a flange right above a cube) is
+    noise, and following it would make the worst point, and the margin there, depend on the
+    order of floating-point operations."""
+    floor = _NOISE * torch.finfo(gz.dtype).eps * margin[..., None]
     gb = ge.reshape(*ge.shape[:-1], env_radius.shape[-1], -1)
-    env_w = env - (gb / gb.norm(dim=-1, keepdim=True).clamp_min(1e-12) * env_radius[..., None]).flatten(-2)
-    return z - torch.sign(gz) * z_radius, env_w
+    gn = gb.norm(dim=-1, keepdim=True)
+    step = torch.where(gn[..., 0] * env_radius > floor, env_radius, torch.zeros_like(env_radius))
+    env_w = env - (gb / gn.clamp_min(1e-12) * step[..., None]).flatten(-2)
+    z_step = torch.where(gz.abs() * z_radius > floor, z_radius, torch.zeros_like(z_radius))
+    return z - torch.sign(gz) * z_step, env_w
 
 
 class _Unsupported(Exception):
@@ -280,14 +294,16 @@ def _stacked_rows(barrier, model, z, env, u0, c, config_dim, relative_degree, al
     if robust:
         # b's margin: the larger of the first-order bounds at the measured point and at each row's
         # own worst point (all rows' worst points in one stacked pass)
-        zw, ew = _fiber_worst(zs, es, gbz, gbe, zrs, ers)
+        mb = _fiber_margin(gbz, gbe, zrs, ers)
+        zw, ew = _fiber_worst(zs, es, gbz, gbe, zrs, ers, mb)
         _, gwz, gwe = _row_terms(barrier, model, zw, ew, us, row, full=False, **kw)
-        b_margin = torch.maximum(_fiber_margin(gbz, gbe, zrs, ers), _fiber_margin(gwz, gwe, zrs, ers))
+        b_margin = torch.maximum(mb, _fiber_margin(gwz, gwe, zrs, ers))
         shrink = alpha(rows(b_margin))                                           # [N, c]
         # R's margin by the same two-point rule (the model at every row's own worst point)
-        zw, ew = _fiber_worst(zs, es, gRz, gRe, zrs, ers)
+        mR = _fiber_margin(gRz, gRe, zrs, ers)
+        zw, ew = _fiber_worst(zs, es, gRz, gRe, zrs, ers, mR)
         out = _row_terms(barrier, model, zw, ew, us, row, need_u=False, **kw)
-        c_margin = torch.maximum(_fiber_margin(gRz, gRe, zrs, ers), _fiber_margin(out[4], out[5], zrs, ers))
+        c_margin = torch.maximum(mR, _fiber_margin(out[4], out[5], zrs, ers))
         c_margin = rows(c_margin)
         if model_error is not None:
             c_margin = c_margin + (rows(weight).abs() * (model_error[:, None] if model_error.ndim == 2

@@ -272,6 +272,11 @@ def test_stacked_rows_equal_general_franka(franka):
     z[:, DOF:] = 0.5 * torch.randn(n, DOF, generator=g, dtype=torch.float64)
     env = ep.obstacles[..., :3].reshape(n, -1).double()
     u = 5.0 * torch.randn(n, DOF, generator=g, dtype=torch.float64)
+    # half the worlds with the flange right above the (first) cube: the base rotation's derivative
+    # of the cube row is then zero in exact arithmetic, rounding-level in practice
+    with torch.no_grad():
+        above = scene.kin.flange_position(z[: n // 2, :DOF].float()).double() - torch.tensor([0.0, 0.0, 0.2]).double()
+    env[: n // 2, :3] = above
     import copy
 
     from bundlewarp.scenes.franka import NominalArmDynamics
@@ -328,3 +333,19 @@ def test_stacked_rows_equal_general_building():
     gen, auto, seen = _rows_both(scene.barrier, model, z, env, u, spec.config_dim, 1, alpha1=0.01, **kw)
     assert gen.l.shape[1] * n in seen
     _assert_same_rows(gen, auto)
+
+
+def test_worst_point_ignores_rounding_level_derivatives():
+    """A derivative whose share of the first-order margin is at rounding level (zero by a symmetry
+    in exact arithmetic) does not move the worst point: its sign is noise, and following it made
+    the two paths' margins differ by 1e-3 in float64 on a Franka state (flange above the cube)."""
+    from bundlewarp.mcbf import _fiber_worst
+    z = torch.zeros(1, 3, dtype=torch.float64)
+    env = torch.zeros(1, 6, dtype=torch.float64)
+    gz = torch.tensor([[1.0, 1e-17, -2.0]], dtype=torch.float64)
+    ge = torch.tensor([[1e-18, 0.0, 0.0, 0.0, 3.0, 4.0]], dtype=torch.float64)
+    zr, er = torch.full((1, 3), 0.1, dtype=torch.float64), torch.full((1, 2), 0.5, dtype=torch.float64)
+    margin = (gz.abs() * zr).sum(-1) + (ge.reshape(1, 2, 3).norm(dim=-1) * er).sum(-1)
+    zw, ew = _fiber_worst(z, env, gz, ge, zr, er, margin)
+    torch.testing.assert_close(zw, torch.tensor([[-0.1, 0.0, 0.1]], dtype=torch.float64))
+    torch.testing.assert_close(ew, torch.tensor([[0.0, 0.0, 0.0, 0.0, -0.3, -0.4]], dtype=torch.float64))
