@@ -468,6 +468,27 @@ def test_a_far_nominal_is_projected_to_rounding_of_its_size(backend):
     assert float(u[0, 0] - u[0, 1]) >= 0.5 - 1e-8
 
 
+@pytest.mark.parametrize("backend", ["qp_kernel", "auto"])
+def test_a_far_nominal_with_extreme_rows_matches_extended_precision(backend):
+    # found by the fuzz: rows of norm 1e200, 1e6 and 1e-200, u_nom ~1e13 (1.8e12 box half-widths
+    # away). The exact projection below was found by enumerating every face in 60-digit arithmetic;
+    # DAQP returned a point 0.025 away and outside the box.
+    u_nom = [-5662503531997.246, 12779597044986.188, -8038990730800.99, 1015836683113.2432, -15139096545203.508]
+    A = [[-5.325139558795937e+199, -9.068808197747213e+198, 8.004061164857491e+199, 2.5013542477400323e+199,
+          7.06178203150165e+198],
+         [263476.63394013874, -624814.8213621601, -459297.75166487193, 515321.62853495945, 252340.43840299768],
+         [-1.174995073370673e-201, 7.046459361976008e-202, 3.5339270383917334e-201, 5.861596598687639e-201,
+          -7.160719634487317e-201]]
+    l = [4.071580327254154e+199, 6830496.697121486, -4.1778299794032324e-200]
+    lo = np.array([15.056709502016918, -3.011871336392731, -1.0398402937389042, -10.502192379237318, 6.711771103786807])
+    hi = np.array([15.056709502016918, 6.127256992971448, 7.550012729019687, 6.614054827975006, 10.369072057504757])
+    v_exact = np.array([0.0, -0.5087793301405008, 0.5018537602763214, 1.0, -0.21367423065593855])
+    sigma = (0.5 * (hi - lo)).max()
+    u, info = SafetyFilter(backend).solve(*one_world(u_nom, A, l, lo, hi))
+    assert info.status.tolist() == [SOLVED]
+    assert np.abs((u[0].numpy() - 0.5 * (lo + hi)) / sigma - v_exact).max() < 1e-12
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_float32_solved_worlds_hold_their_rows_after_the_cast(backend):
     c = 1 if backend == "closed_form" else 4
