@@ -2,8 +2,8 @@
 
     python benchmarks/bench_rows.py [--quick] [--worlds 1,64,256] [--out benchmarks/results/bench_rows.json]
 
-For the Franka (7 joint-limit rows + the cube row through the screw-Jacobian FK, 14-D state) and
-the quadrotor (K obstacle rows + arena rows, 6-D state), it builds the measurement-robust rows
+For the Franka (the scene's barrier: 7 joint-limit rows, the table row and one row per cube through
+the screw-Jacobian FK; 14-D state) and the quadrotor (one row per obstacle + the arena rows; 6-D state), it builds the measurement-robust rows
 ``bundlewarp.mcbf.barrier_rows`` with radii and a model-error bound, on the learned model the
 runs use (``NeuralODE`` control-affine with the scene's symmetry, prior and input mask; float32,
 untrained weights: the cost does not depend on the weights), at N = 1, 64, 256 worlds. Each path is
