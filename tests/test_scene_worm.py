@@ -222,3 +222,30 @@ def test_filter_keeps_the_body_inside_the_arena():
             lowest = min(lowest, float(loop.h[:, 1:].min()))
         walls[name] = lowest
     assert walls["mcbf"] >= 0.0 and walls["none"] < 0.0, walls
+
+
+def test_k_obstacles_placed_clear_and_each_estimated():
+    s = WormScene(64, resolution="quick", obstacles=5)
+    ep = s.reset(7)
+    o = ep.obstacles
+    assert o.shape == (64, 5, 4) and s.spec.constraint_names[-2:] == ("arena_x", "arena_y")
+    z = s.learn_state(ep.x0)
+    start, goal = z[:, None, :2], ep.goal[:, None, :2]
+    path = goal[:, 0] - start[:, 0]
+    along = ((o[:, 0, :2] - start[:, 0]) * path).sum(1) / path.norm(dim=1)
+    assert ((along > 0.4 - 1e-4) & (along < 0.45 + 1e-4)).all()            # the first blocks the path
+    extra = o[:, 1:, :2]
+    assert ((extra - start).norm(dim=2) >= 0.4 - 1e-5).all() and ((extra - goal).norm(dim=2) >= 0.4 - 1e-5).all()
+    gaps = (o[:, :, None, :2] - o[:, None, :, :2]).norm(dim=3) + 10 * torch.eye(5)
+    assert (gaps >= 0.36 - 1e-5).all() and (o[..., :2].abs() <= 1.0 - 0.07 - 0.18 + 1e-6).all()
+    h = s.constraints(ep.x0)
+    assert h.shape == (64, 7) and (h > 0).all()
+    y, radius = MeasurementProcess(s.sensors, 64, s.spec.dt, seed=3).measure(ep.x0)
+    assert y.shape == (64, 6 + 24 * 5)
+    zm, _ = s.state_measurement(y, radius)
+    env, env_radius = s.environment_estimate(y, radius, zm)
+    assert env.shape == (64, 10) and env_radius.shape == (64, 5)
+    assert ((env.reshape(64, 5, 2) - o[..., :2]).norm(dim=2) <= env_radius).all()
+    for bad in (0, 6, True, 2.0):
+        with pytest.raises(ValueError, match="obstacles"):
+            WormScene(1, obstacles=bad)
