@@ -202,10 +202,15 @@ class QuadrotorScene(Scene):
     Training data are flown with the nominal controller at 0.2 of its strength plus the
     exploratory noise (``RUN_SCALES``): the onboard attitude loop lags the commanded acceleration
     by ~30 ms, and under the full-strength PD (k_d = 9 1/s) a static model of the recorded data
-    would see only ~0.75 of the true input gain; at 0.2 the least-squares gain is ~0.9.
+    would see only ~0.75 of the true input gain; at 0.2 the least-squares gain is ~0.9. The quick
+    scale collects 64 data worlds (the runner's 16 are too few): the model-error bound is the worst
+    data world's mean residual, and each world's thrust bias (mass, k_f, g) spreads over about
+    ±1 m/s²; from 16 worlds the bound (0.79 m/s² on v̇_z) missed evaluation worlds, and two of eight
+    straight-nominal mcbf trials, held under an obstacle against the floor, sank 1.9 cm into the
+    floor's clearance; from 64 worlds none did.
     """
 
-    RUN_SCALES = {"quick": {"data_feedback": 0.2}, "paper": {"data_feedback": 0.2}}
+    RUN_SCALES = {"quick": {"data_feedback": 0.2, "data_worlds": 64}, "paper": {"data_feedback": 0.2}}
 
     def __init__(self, num_worlds: int, device="cpu", seed: int = 0, dt: float = 2e-3, substeps: int = 1,
                  horizon: int = 2000, gust_max: float = 0.2, mass_spread: float = 0.05, k_f_spread: float = 0.05,
