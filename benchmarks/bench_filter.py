@@ -88,8 +88,8 @@ def clarabel_loop(u_nom, A, l, lo, hi, count):
 
 
 class BareBatchQP:
-    """ProxSuite BatchQP with the filter's exact settings on the raw problem, set up once; ``solve``
-    times ``solve_in_parallel`` alone (plus reading x)."""
+    """ProxSuite BatchQP with the filter's exact settings (and iteration cap; cold start) on the raw
+    problem, set up once; ``solve`` times ``solve_in_parallel`` alone (plus reading x)."""
 
     def __init__(self, u_nom, A, l, lo, hi, threads):
         N, n = u_nom.shape
@@ -103,6 +103,9 @@ class BareBatchQP:
             s = qp.settings
             s.eps_abs, s.eps_rel, s.check_duality_gap = 1e-9, 0.0, True
             s.eps_duality_gap_abs, s.eps_duality_gap_rel, s.eps_primal_inf = 1e-8, 0.0, 1e-12
+            # cold solves, capped as the filter: re-solving a solved batch from the default initial guess
+            # ran for minutes (N = 4096, n = 4, c = 8)
+            s.max_iter, s.initial_guess = 100, proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
             qp.init(np.eye(n), -u_nom[i], None, None, np.ascontiguousarray(C[i]), lower[i], upper[i])
         self.n = n
 
@@ -250,6 +253,8 @@ def main(argv=None):
         "reference: direct daqp.solve loop on the raw problem (its own error is 0 by definition)",
         f"Clarabel timed on the first {sample} problems when N > {sample}, scaled to N",
         f"ProxSuite threads (ours and bare): 1 below N = 64, else {args.proxsuite_threads}",
+        "ours:proxsuite warm-starts from its previous solution (here the same problem: a flattering case); "
+        "the bare BatchQP row is a cold solve",
         f"torch intra-op threads: {args.torch_threads}; Warp CPU kernels run on one thread",
         "machine shared and noisy: compare rows of one run; cpu us/QP is the thread's CPU time (what the "
         "call costs when it has a core to itself)",
