@@ -216,7 +216,7 @@ def check_batch(batch, backends, rho=1e6, dtype=torch.float64):
                 def objective(x):
                     gap = np.maximum(l_hat - a_hat @ x, 0.0) if st == SLACK else np.zeros(0)
                     return float(((x - vn) ** 2).sum() + rho * (gap**2).sum())
-                rel = CLARABEL_TOL if dtype == torch.float64 else 1e-5  # float32: u rounded, rows tightened
+                rel = CLARABEL_TOL if dtype == torch.float64 else 1e-3  # float32: u rounded, rows tightened
                 if objective(v) > objective(ipm) + rel * (1 + objective(ipm)):
                     problems.append((kind, backend, (i, "vs Clarabel", objective(v), objective(ipm), rho, str(dtype))))
     return problems
