@@ -63,7 +63,7 @@ def _train_policy(args) -> int:
 
     from .experiments.episode import FilterSettings, safety_layer
     from .experiments.methods import get_method
-    from .experiments.runner import _stage_data, _stage_model
+    from .experiments.runner import learned_model
     from .scenes import make
     from .training.policy import POLICY_SCALES, PolicyTrainConfig, train_policy
 
@@ -84,8 +84,7 @@ def _train_policy(args) -> int:
         raise ValueError(f"model-run: {args.model_run!r} is not a folder (a `bundlewarp run` result)")
     os.makedirs(model_dir, exist_ok=True)
     scene = make(args.scene, config.num_worlds, args.device, seed=args.seed, **run_cfg.sizes()["scene_params"])
-    data = _stage_data(run_cfg, model_dir)
-    model, process_var, model_error = _stage_model(run_cfg, model_dir, data, method.loss, scene)
+    model, process_var, model_error = learned_model(run_cfg, model_dir, scene, method.loss)
     layer = safety_layer(scene, method, model, FilterSettings(*run_cfg.gains()), model_error)
     print(f"policy folder: {out}", file=sys.stderr, flush=True)
     row = train_policy(scene, model, process_var, out, config, model_error=model_error, safety=layer)

@@ -221,6 +221,12 @@ def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str, scene) -> tupl
     return model.to(cfg.device), process_var.to(cfg.device), model_error.to(cfg.device)
 
 
+def learned_model(cfg: RunConfig, out: str, scene, loss: str = "bundle") -> tuple[NeuralODE, torch.Tensor, torch.Tensor]:
+    """The run's learned model for ``scene`` with ``loss``: ``(model, process_var [d], model_error [d])``,
+    collecting the data and training in ``out`` unless they are already there (the run's stages)."""
+    return _stage_model(cfg, out, _stage_data(cfg, out), loss, scene)
+
+
 def _stage_eval(cfg: RunConfig, out: str, method_name: str, model, process_var, model_error, scene, episode, faults):
     rec_path = os.path.join(out, f"eval-{cfg.nominal}-{method_name}.pt")
     if os.path.exists(rec_path):
