@@ -290,13 +290,31 @@ class PandaKinematics:
         return torch.stack(tau[::-1], 1)
 
     def mass_matrix(self, q: torch.Tensor, params) -> torch.Tensor:
-        """Joint-space inertia ``M(q) [N, 7, 7]`` (armature on the diagonal)."""
-        n = q.shape[0]
-        eye = torch.eye(DOF, device=q.device)
-        rep = lambda t: t.repeat_interleave(DOF, 0) if t.shape[0] == n and n > 1 else t  # noqa: E731
-        cols = self.rnea(q.repeat_interleave(DOF, 0), torch.zeros(n * DOF, DOF, device=q.device),
-                         eye.repeat(n, 1), tuple(rep(p) for p in params), gravity=False)
-        return cols.reshape(n, DOF, DOF).transpose(1, 2)
+        """Joint-space inertia ``M(q) [N, 7, 7]`` (armature on the diagonal) by the composite
+        rigid-body algorithm in the world frame, from :meth:`fk`'s frames: each link's spatial
+        inertia about the world origin (mass ``m``, first moment ``h = m c``, rotational inertia
+        ``R I Rᵀ + m(‖c‖² 1 − c cᵀ)``) summed from the tip by a reversed cumulative sum over links
+        gives the composite ``I^C_j`` of links ``j..7``; with the joint screws
+        ``S_i = [a_i; o_i × a_i]``, ``M_ij = S_iᵀ I^C_j S_j`` for ``i ≤ j`` (one batched
+        contraction; the lower triangle mirrors it). The same function as the RNEA columns
+        ``rnea(q, 0, e_j, gravity=False)``, in a few batched ops on N points instead of 7 RNEA
+        passes on 7N; ``params`` from :meth:`link_params` (batch 1 or N)."""
+        dt = q.dtype
+        mass, com, inertia = (p.to(dt) for p in params)
+        R, o = self.fk(q)  # [N, 7, 3, 3], [N, 7, 3]
+        a = (R @ self.axis.to(dt)[:, :, None])[..., 0]  # joint axes, world
+        c = o + (R @ com[..., None])[..., 0]  # link COMs, world
+        m = mass[..., None]
+        eye = torch.eye(3, dtype=dt, device=q.device)
+        inertia_o = (R @ inertia @ R.transpose(-1, -2)
+                     + m[..., None] * ((c * c).sum(-1)[..., None, None] * eye - c[..., :, None] * c[..., None, :]))
+        m_c, h_c, i_c = (t.flip(1).cumsum(1).flip(1) for t in (m, m * c, inertia_o))  # composites j..7
+        v = torch.linalg.cross(o, a)  # linear part of S_j at the world origin
+        n_j = (i_c @ a[..., None])[..., 0] + torch.linalg.cross(h_c, v)  # I^C_j S_j: moment about the origin
+        f_j = m_c * v - torch.linalg.cross(h_c, a)  # and force
+        g = a @ n_j.transpose(1, 2) + v @ f_j.transpose(1, 2)  # g[i, j] = S_i · I^C_j S_j
+        upper = torch.ones(DOF, DOF, dtype=torch.bool, device=q.device).triu()
+        return torch.where(upper, g, g.transpose(1, 2)) + torch.diag(self.armature.to(dt))
 
     def bias(self, q, qd, params) -> torch.Tensor:
         """Coriolis, centrifugal and gravity torque ``h(q, q̇) [N, 7]``."""

@@ -1,0 +1,162 @@
+"""Panda rigid-body dynamics: the composite rigid-body mass matrix (``PandaKinematics.mass_matrix``)
+against the reference construction it replaced (seven RNEA passes with unit accelerations, kept
+here only as the reference), in float64: values 1e-10, symmetric positive definite, first and
+second derivatives (autograd) 1e-8, forward dynamics 1e-10; and float32 agreement."""
+
+import copy
+import types
+
+import pytest
+import torch
+
+from bundlewarp.scenes.franka import DOF, GRAVITY, FrankaScene
+
+
+@pytest.fixture(scope="module")
+def kin32():
+    return FrankaScene(1, seed=0).kin
+
+
+@pytest.fixture(scope="module")
+def kin64(kin32):
+    """The same kinematics with every float tensor in float64; its ``rnea`` is the float64-capable
+    reference below (the package's ``rnea`` makes float32 zeros), so ``bias`` and ``acceleration``
+    run in float64."""
+    k = copy.copy(kin32)
+    for name, v in vars(kin32).items():
+        if isinstance(v, torch.Tensor) and v.is_floating_point():
+            setattr(k, name, v.double())
+    k.rnea = types.MethodType(rnea_reference, k)
+    return k
+
+
+def rnea_reference(kin, q, qd, qdd, params, gravity: bool = True):
+    """Inverse dynamics by the recursive Newton-Euler algorithm in the world frame (the package's
+    ``PandaKinematics.rnea``, with every constant in ``q``'s dtype)."""
+    dt = q.dtype
+    mass, com, inertia = (p.to(dt) for p in params)
+    R, o = kin.fk(q)
+    a = (R @ kin.axis.to(dt)[None, :, :, None])[..., 0]
+    n = q.shape[0]
+    zero = torch.zeros(n, 3, dtype=dt)
+    w, dw = zero, zero
+    acc = zero + torch.tensor([0.0, 0.0, GRAVITY if gravity else 0.0], dtype=dt)
+    o_prev = o[:, 0]
+    forces, torques, rcs = [], [], []
+    for i in range(DOF):
+        d = o[:, i] - o_prev
+        acc = acc + torch.cross(dw, d, dim=-1) + torch.cross(w, torch.cross(w, d, dim=-1), dim=-1)
+        w_new = w + a[:, i] * qd[:, i:i + 1]
+        dw = dw + a[:, i] * qdd[:, i:i + 1] + torch.cross(w, a[:, i] * qd[:, i:i + 1], dim=-1)
+        w = w_new
+        rc = (R[:, i] @ com[:, i, :, None])[..., 0]
+        acc_c = acc + torch.cross(dw, rc, dim=-1) + torch.cross(w, torch.cross(w, rc, dim=-1), dim=-1)
+        Iw = R[:, i] @ inertia[:, i] @ R[:, i].transpose(-1, -2)
+        forces.append(mass[:, i:i + 1] * acc_c)
+        torques.append((Iw @ dw[..., None])[..., 0] + torch.cross(w, (Iw @ w[..., None])[..., 0], dim=-1))
+        rcs.append(rc)
+        o_prev = o[:, i]
+    f_next, n_next = zero, zero
+    tau = []
+    for i in reversed(range(DOF)):
+        lever = (o[:, i + 1] - o[:, i]) if i + 1 < DOF else zero
+        n_i = torques[i] + torch.cross(rcs[i], forces[i], dim=-1) + n_next + torch.cross(lever, f_next, dim=-1)
+        f_next = forces[i] + f_next
+        n_next = n_i
+        tau.append((a[:, i] * n_i).sum(-1) + kin.armature.to(dt)[i] * qdd[:, i])
+    return torch.stack(tau[::-1], 1)
+
+
+def mass_matrix_rnea(kin, q, params):
+    """The former ``mass_matrix``: column j is ``rnea(q, 0, e_j, gravity=False)``, on a batch of 7N."""
+    n = q.shape[0]
+    eye = torch.eye(DOF, dtype=q.dtype)
+    rep = lambda t: t.repeat_interleave(DOF, 0) if t.shape[0] == n and n > 1 else t  # noqa: E731
+    cols = rnea_reference(kin, q.repeat_interleave(DOF, 0), torch.zeros(n * DOF, DOF, dtype=q.dtype),
+                          eye.repeat(n, 1), tuple(rep(p) for p in params), gravity=False)
+    return cols.reshape(n, DOF, DOF).transpose(1, 2)
+
+
+def _inputs(n, seed, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    q = (2 * torch.rand(n, DOF, generator=g, dtype=dtype) - 1) * 2.8
+    qd = 1.5 * torch.randn(n, DOF, generator=g, dtype=dtype)
+    tau = 20.0 * torch.randn(n, DOF, generator=g, dtype=dtype)
+    payload = 2.0 * torch.rand(n, generator=g, dtype=dtype)
+    return q, qd, tau, payload
+
+
+@pytest.mark.parametrize("with_payload", [False, True])
+def test_crba_mass_matrix_equals_rnea_columns_and_is_spd(kin64, with_payload):
+    q, _, _, payload = _inputs(16, seed=0)
+    params = kin64.link_params(payload if with_payload else None)
+    M = kin64.mass_matrix(q, params)
+    ref = mass_matrix_rnea(kin64, q, params)
+    assert M.dtype == torch.float64 and M.shape == (16, DOF, DOF)
+    assert (M - ref).abs().max() < 1e-10
+    assert (M - M.transpose(1, 2)).abs().max() < 1e-12
+    assert torch.linalg.eigvalsh(M).min() > 0.09  # armature 0.1 on the diagonal, inertia PSD
+    if with_payload:  # the payload matters (else the comparison above would not see it)
+        assert (M - kin64.mass_matrix(q, kin64.link_params(None))).abs().max() > 1e-3
+
+
+def test_crba_mass_matrix_broadcasts_one_parameter_set(kin64):
+    q, _, _, _ = _inputs(5, seed=1)
+    one = kin64.link_params(None)
+    per_world = tuple(p.expand(5, *p.shape[1:]) for p in one)
+    assert (kin64.mass_matrix(q, one) - kin64.mass_matrix(q, per_world)).abs().max() < 1e-14
+
+
+@pytest.mark.parametrize("with_payload", [False, True])
+def test_crba_mass_matrix_derivatives_match_rnea_columns(kin64, with_payload):
+    """First and second derivatives in q (Jacobian ``[7, 7, 7]`` and Hessian ``[7, 7, 7, 7]`` of every
+    entry, at two configurations, one world each) and the first derivative in the payload, by
+    autograd through both constructions."""
+    q_all, _, _, payload_all = _inputs(2, seed=2)
+    for q, payload in zip(q_all, payload_all):
+        def jac_hess(mm):
+            def f(qq, pp):
+                return mm(qq[None], kin64.link_params(pp[None] if with_payload else None))[0]
+
+            def jac(qq, pp):
+                return torch.autograd.functional.jacobian(f, (qq, pp), create_graph=True, vectorize=True)
+
+            j = jac(q, payload)
+            h = torch.autograd.functional.jacobian(lambda qq: jac(qq, payload)[0], q, vectorize=True)
+            return j, h
+
+        (jq, jp), h = jac_hess(kin64.mass_matrix)
+        (jq_ref, jp_ref), h_ref = jac_hess(lambda qq, p: mass_matrix_rnea(kin64, qq, p))
+        assert h.shape == (DOF,) * 4
+        assert jq_ref.abs().max() > 0.1 and h_ref.abs().max() > 0.1  # non-trivial
+        assert (jq - jq_ref).abs().max() < 1e-8
+        assert (h - h_ref).abs().max() < 1e-8
+        if with_payload:
+            assert jp_ref.abs().max() > 1e-2
+            assert (jp - jp_ref).abs().max() < 1e-8
+
+
+@pytest.mark.parametrize("with_payload", [False, True])
+def test_acceleration_unchanged(kin64, with_payload):
+    q, qd, tau, payload = _inputs(16, seed=3)
+    params = kin64.link_params(payload if with_payload else None)
+    qdd = kin64.acceleration(q, qd, tau, params)
+    h = rnea_reference(kin64, q, qd, torch.zeros_like(q), params)
+    ref = torch.cholesky_solve((tau - h)[..., None], torch.linalg.cholesky(mass_matrix_rnea(kin64, q, params)))[..., 0]
+    assert ref.abs().max() > 1.0
+    assert (qdd - ref).abs().max() < 1e-10
+    # and it is forward dynamics: the reference RNEA of the result gives back tau
+    assert (rnea_reference(kin64, q, qd, qdd, params) - tau).abs().max() < 1e-9
+
+
+def test_float32_matches_float64(kin32, kin64):
+    """The production dtype: the CRBA in float32 against the float64 reference, relative 1e-5."""
+    q, qd, tau, payload = _inputs(32, seed=4)
+    p32 = kin32.link_params(payload.float())
+    M32 = kin32.mass_matrix(q.float(), p32)
+    assert M32.dtype == torch.float32
+    ref = mass_matrix_rnea(kin64, q, kin64.link_params(payload))
+    assert ((M32.double() - ref).abs().max() / ref.abs().max()) < 1e-5
+    qdd32 = kin32.acceleration(q.float(), qd.float(), tau.float(), p32).double()
+    qdd_ref = kin64.acceleration(q, qd, tau, kin64.link_params(payload))
+    assert ((qdd32 - qdd_ref).abs().max() / qdd_ref.abs().max()) < 1e-4
