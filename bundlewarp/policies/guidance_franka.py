@@ -14,7 +14,8 @@ flange from the obstacle inflated by d_safe (the table: its 5 cm), the estimate'
 first-order flange uncertainty along the obstacle's normal ``n`` (``Σ_j |n·J_j| δq_j``, the
 measurement-aware filter's own first-order margin) and a buffer that keeps the path outside the
 filter's stand-off (the two would otherwise meet at the same surface and stall); near the goal
-that inflation shrinks so that a goal close to a cube stays reachable; within a band ``s < w`` the part of ``v`` toward the obstacle is removed with weight
+that inflation shrinks so that a goal close to a cube stays reachable; within a band ``s < w``
+the part of ``v`` toward the obstacle is removed with weight
 ``λ = clamp(1 − s/w, 0, 1)`` and given back along the surface (toward the goal side, with an
 escape bias up and away from the cube's centre, so a head-on approach goes around the nearest
 edge or over the top: cubes float above the table), and inside

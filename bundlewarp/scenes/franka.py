@@ -517,7 +517,8 @@ class FrankaScene(Scene):
             path = pts[:m * len(s_grid)].reshape(m, len(s_grid), 3)
             centres = [pts[m * len(s_grid):]]
             p0, pg = path[:, 0], path[:, -1]
-            ok = (((pg - p0).norm(dim=1) >= MIN_PATH) & (path[:, :, 2].min(1).values >= TABLE_CLEARANCE + START_CLEARANCE))
+            ok = (((pg - p0).norm(dim=1) >= MIN_PATH)
+                  & (path[:, :, 2].min(1).values >= TABLE_CLEARANCE + START_CLEARANCE))
             box_lo = torch.minimum(p0, pg) - torch.tensor([EXTRA_SPREAD, EXTRA_SPREAD, 0.0])
             box_hi = torch.maximum(p0, pg) + torch.tensor([EXTRA_SPREAD, EXTRA_SPREAD, 0.0])
             box_lo[:, 2], box_hi[:, 2] = CUBE_Z
@@ -581,7 +582,8 @@ class FrankaScene(Scene):
             if (t < 0).any():
                 raise ValueError(f"params[{k!r}]: got a negative value; accepted: >= 0")
         k = self.num_obstacles
-        if episode.x0.shape != (n, 2 * DOF) or episode.goal.shape != (n, 3 + DOF) or episode.obstacles.shape != (n, k, 4):
+        if (episode.x0.shape != (n, 2 * DOF) or episode.goal.shape != (n, 3 + DOF)
+                or episode.obstacles.shape != (n, k, 4)):
             raise ValueError(f"episode: x0, goal and obstacles need shapes ({n}, 14), ({n}, 10), ({n}, {k}, 4)")
         self.episode = episode
         self.sensors.set_environment(episode.obstacles[:, :, :3])
