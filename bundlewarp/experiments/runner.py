@@ -63,7 +63,7 @@ class RunConfig:
     alpha2: float | None = None
     control_affine: bool = True
     scene_params: dict = field(default_factory=dict)
-    nominal: str = "guidance"
+    nominal: str | None = None
     policy_checkpoint: str | None = None
 
     def validate(self) -> None:
@@ -80,9 +80,9 @@ class RunConfig:
             raise ValueError("methods: empty; accepted: one or more of none, cbf, mcbf, mcbf-mse")
         for m in self.methods:
             get_method(m)
-        if self.nominal not in NOMINALS:
-            raise ValueError(f"nominal: got {self.nominal!r}; accepted: {list(NOMINALS)}")
-        if self.nominal == "sac" and not (self.policy_checkpoint and os.path.isfile(self.policy_checkpoint)):
+        if self.nominal is not None and self.nominal not in NOMINALS:
+            raise ValueError(f"nominal: got {self.nominal!r}; accepted: None (the scene's default) or {list(NOMINALS)}")
+        if self.nominal_policy() == "sac" and not (self.policy_checkpoint and os.path.isfile(self.policy_checkpoint)):
             raise ValueError(f"policy_checkpoint: the 'sac' nominal needs an existing checkpoint file, "
                              f"got {self.policy_checkpoint!r} (make one with bundlewarp train-policy)")
         for f in self.faults:
@@ -91,6 +91,10 @@ class RunConfig:
             raise ValueError(f"horizon: got {self.horizon}; accepted: >= 1 steps")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise ValueError(f"device: {self.device!r} asked but CUDA is not available; accepted: cpu")
+
+    def nominal_policy(self) -> str:
+        """The nominal policy's name: the config's own, else the scene's ``DEFAULT_NOMINAL``."""
+        return self.nominal if self.nominal is not None else scene_class(self.scene).DEFAULT_NOMINAL
 
     def sizes(self) -> dict:
         """The scale's sizes for this scene: the runner's defaults, the scene's ``RUN_SCALES``
@@ -228,14 +232,15 @@ def learned_model(cfg: RunConfig, out: str, scene, loss: str = "bundle") -> tupl
 
 
 def _stage_eval(cfg: RunConfig, out: str, method_name: str, model, process_var, model_error, scene, episode, faults):
-    rec_path = os.path.join(out, f"eval-{cfg.nominal}-{method_name}.pt")
+    nominal = cfg.nominal_policy()
+    rec_path = os.path.join(out, f"eval-{nominal}-{method_name}.pt")
     if os.path.exists(rec_path):
         _log(f"[eval:{method_name}] reusing {rec_path}")
         return torch.load(rec_path)
     method = get_method(method_name)
-    _log(f"[eval:{method_name}] {cfg.trials} trials, nominal {cfg.nominal}")
+    _log(f"[eval:{method_name}] {cfg.trials} trials, nominal {nominal}")
     t0 = time.time()
-    policy = make_policy(cfg.nominal, scene, episode, checkpoint=cfg.policy_checkpoint)
+    policy = make_policy(nominal, scene, episode, checkpoint=cfg.policy_checkpoint)
     rec = run_episode(scene, episode, method, model, process_var, seed=cfg.seed + 2000,
                       faults=[parse_fault(f) for f in faults],
                       settings=FilterSettings(*cfg.gains()), steps=cfg.sizes()["horizon"],
@@ -312,7 +317,7 @@ def run(cfg: RunConfig, root: str = "runs") -> dict:
                              "goal": episode.goal.cpu().numpy(), "obstacles": episode.obstacles.cpu().numpy()})
     _plots(cfg, out, scene, episode, pos, margins)
     table = report.format_table({k: {m: v[m] for m in metrics_mod.METRICS} for k, v in summaries.items()})
-    print(f"nominal policy: {cfg.nominal}")
+    print(f"nominal policy: {cfg.nominal_policy()}")
     print(table)
     return summaries
 

@@ -348,6 +348,11 @@ class WormSensors(SensorArray):
 class WormScene(Scene):
     """N soft worms, one MPM grid window each; see the module docstring.
 
+    The default nominal stays ``straight``: with ``guidance`` more worms move, and where the
+    filter's rows are infeasible from the first step (most quick-scale trials) its slack solution
+    crawled 3 of 20 mcbf trials into the clearance (quick scale, seed 0), where the straight
+    nominal kept all 20 (README, worm section). ``--nominal guidance`` runs the guidance.
+
     Args:
         num_worlds: N >= 1. device: ``"cpu"`` or ``"cuda[:k]"``. seed: first episode's seed.
         resolution: ``"quick"`` or ``"paper"`` (:data:`RESOLUTIONS`).
@@ -383,6 +388,8 @@ class WormScene(Scene):
     # (quick, 20 trials): (4, 4) without the prior 84 % of steps on slack; (1, 5) 67 %; (1, 2.5) 42 %;
     # (2, 2.5) 69 % and two violations (a larger α1 raises the velocity terms' margins)
     CBF_GAINS = {"alpha1": 1.0, "alpha2": 2.5}
+
+    DEFAULT_NOMINAL = "straight"
 
     def __init__(self, num_worlds: int, device="cpu", seed: int = 0, resolution: str = "quick",
                  substep_dt: float | None = None, control_dt: float = 1.0 / GAIT_FREQ, horizon: int = 80,
