@@ -148,8 +148,8 @@ class Scene:
         raise NotImplementedError
 
     def obstacle_spheres(self, episode: Episode) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """Obstacles to draw in the trajectory plot as ``(centres [N, 3], radii [N])`` metres, or
-        ``None`` when the scene has no spatial obstacle (no plot)."""
+        """Obstacles to draw in the trajectory plot as ``(centres [N, K, 3], radii [N, K])`` metres
+        (``[N, 3]``, ``[N]`` for one obstacle), or ``None`` when the scene has no spatial obstacle."""
         return None
 
     def nominal_controller(self, z_hat: torch.Tensor, episode: Episode) -> torch.Tensor:
