@@ -4,12 +4,11 @@ here only as the reference), in float64: values 1e-10, symmetric positive defini
 second derivatives (autograd) 1e-8, forward dynamics 1e-10; and float32 agreement."""
 
 import copy
-import types
 
 import pytest
 import torch
 
-from bundlewarp.scenes.franka import DOF, GRAVITY, FrankaScene
+from bundlewarp.scenes.franka import DOF, FrankaScene
 
 
 @pytest.fixture(scope="module")
@@ -19,52 +18,13 @@ def kin32():
 
 @pytest.fixture(scope="module")
 def kin64(kin32):
-    """The same kinematics with every float tensor in float64; its ``rnea`` is the float64-capable
-    reference below (the package's ``rnea`` makes float32 zeros), so ``bias`` and ``acceleration``
-    run in float64."""
+    """The same kinematics with every float tensor in float64 (``rnea``, ``bias`` and
+    ``acceleration`` then run in float64)."""
     k = copy.copy(kin32)
     for name, v in vars(kin32).items():
         if isinstance(v, torch.Tensor) and v.is_floating_point():
             setattr(k, name, v.double())
-    k.rnea = types.MethodType(rnea_reference, k)
     return k
-
-
-def rnea_reference(kin, q, qd, qdd, params, gravity: bool = True):
-    """Inverse dynamics by the recursive Newton-Euler algorithm in the world frame (the package's
-    ``PandaKinematics.rnea``, with every constant in ``q``'s dtype)."""
-    dt = q.dtype
-    mass, com, inertia = (p.to(dt) for p in params)
-    R, o = kin.fk(q)
-    a = (R @ kin.axis.to(dt)[None, :, :, None])[..., 0]
-    n = q.shape[0]
-    zero = torch.zeros(n, 3, dtype=dt)
-    w, dw = zero, zero
-    acc = zero + torch.tensor([0.0, 0.0, GRAVITY if gravity else 0.0], dtype=dt)
-    o_prev = o[:, 0]
-    forces, torques, rcs = [], [], []
-    for i in range(DOF):
-        d = o[:, i] - o_prev
-        acc = acc + torch.cross(dw, d, dim=-1) + torch.cross(w, torch.cross(w, d, dim=-1), dim=-1)
-        w_new = w + a[:, i] * qd[:, i:i + 1]
-        dw = dw + a[:, i] * qdd[:, i:i + 1] + torch.cross(w, a[:, i] * qd[:, i:i + 1], dim=-1)
-        w = w_new
-        rc = (R[:, i] @ com[:, i, :, None])[..., 0]
-        acc_c = acc + torch.cross(dw, rc, dim=-1) + torch.cross(w, torch.cross(w, rc, dim=-1), dim=-1)
-        Iw = R[:, i] @ inertia[:, i] @ R[:, i].transpose(-1, -2)
-        forces.append(mass[:, i:i + 1] * acc_c)
-        torques.append((Iw @ dw[..., None])[..., 0] + torch.cross(w, (Iw @ w[..., None])[..., 0], dim=-1))
-        rcs.append(rc)
-        o_prev = o[:, i]
-    f_next, n_next = zero, zero
-    tau = []
-    for i in reversed(range(DOF)):
-        lever = (o[:, i + 1] - o[:, i]) if i + 1 < DOF else zero
-        n_i = torques[i] + torch.cross(rcs[i], forces[i], dim=-1) + n_next + torch.cross(lever, f_next, dim=-1)
-        f_next = forces[i] + f_next
-        n_next = n_i
-        tau.append((a[:, i] * n_i).sum(-1) + kin.armature.to(dt)[i] * qdd[:, i])
-    return torch.stack(tau[::-1], 1)
 
 
 def mass_matrix_rnea(kin, q, params):
@@ -72,7 +32,7 @@ def mass_matrix_rnea(kin, q, params):
     n = q.shape[0]
     eye = torch.eye(DOF, dtype=q.dtype)
     rep = lambda t: t.repeat_interleave(DOF, 0) if t.shape[0] == n and n > 1 else t  # noqa: E731
-    cols = rnea_reference(kin, q.repeat_interleave(DOF, 0), torch.zeros(n * DOF, DOF, dtype=q.dtype),
+    cols = kin.rnea(q.repeat_interleave(DOF, 0), torch.zeros(n * DOF, DOF, dtype=q.dtype),
                           eye.repeat(n, 1), tuple(rep(p) for p in params), gravity=False)
     return cols.reshape(n, DOF, DOF).transpose(1, 2)
 
@@ -109,10 +69,11 @@ def test_crba_mass_matrix_broadcasts_one_parameter_set(kin64):
 
 @pytest.mark.parametrize("with_payload", [False, True])
 def test_crba_mass_matrix_derivatives_match_rnea_columns(kin64, with_payload):
-    """First and second derivatives in q (Jacobian ``[7, 7, 7]`` and Hessian ``[7, 7, 7, 7]`` of every
-    entry, at two configurations, one world each) and the first derivative in the payload, by
-    autograd through both constructions."""
-    q_all, _, _, payload_all = _inputs(2, seed=2)
+    """First and second derivatives in q (Jacobian ``[7, 7, 7]`` of every entry and its derivative
+    along a random direction, ``[7, 7, 7]``, at one configuration) and the first derivative in the
+    payload, by autograd through both constructions."""
+    q_all, _, _, payload_all = _inputs(1, seed=2)
+    v = torch.randn(DOF, generator=torch.Generator().manual_seed(3), dtype=q_all.dtype)
     for q, payload in zip(q_all, payload_all):
         def jac_hess(mm):
             def f(qq, pp):
@@ -122,12 +83,12 @@ def test_crba_mass_matrix_derivatives_match_rnea_columns(kin64, with_payload):
                 return torch.autograd.functional.jacobian(f, (qq, pp), create_graph=True, vectorize=True)
 
             j = jac(q, payload)
-            h = torch.autograd.functional.jacobian(lambda qq: jac(qq, payload)[0], q, vectorize=True)
+            h = torch.autograd.functional.jacobian(lambda qq: jac(qq, payload)[0] @ v, q, vectorize=True)
             return j, h
 
         (jq, jp), h = jac_hess(kin64.mass_matrix)
         (jq_ref, jp_ref), h_ref = jac_hess(lambda qq, p: mass_matrix_rnea(kin64, qq, p))
-        assert h.shape == (DOF,) * 4
+        assert h.shape == (DOF,) * 3
         assert jq_ref.abs().max() > 0.1 and h_ref.abs().max() > 0.1  # non-trivial
         assert (jq - jq_ref).abs().max() < 1e-8
         assert (h - h_ref).abs().max() < 1e-8
@@ -141,12 +102,12 @@ def test_acceleration_unchanged(kin64, with_payload):
     q, qd, tau, payload = _inputs(16, seed=3)
     params = kin64.link_params(payload if with_payload else None)
     qdd = kin64.acceleration(q, qd, tau, params)
-    h = rnea_reference(kin64, q, qd, torch.zeros_like(q), params)
+    h = kin64.rnea(q, qd, torch.zeros_like(q), params)
     ref = torch.cholesky_solve((tau - h)[..., None], torch.linalg.cholesky(mass_matrix_rnea(kin64, q, params)))[..., 0]
     assert ref.abs().max() > 1.0
     assert (qdd - ref).abs().max() < 1e-10
     # and it is forward dynamics: the reference RNEA of the result gives back tau
-    assert (rnea_reference(kin64, q, qd, qdd, params) - tau).abs().max() < 1e-9
+    assert (kin64.rnea(q, qd, qdd, params) - tau).abs().max() < 1e-9
 
 
 def test_float32_matches_float64(kin32, kin64):

@@ -261,9 +261,9 @@ class PandaKinematics:
         R, o = self.fk(q)
         a = (R @ self.axis[None, :, :, None])[..., 0]  # [N, 7, 3] joint axes, world
         n = q.shape[0]
-        zero = torch.zeros(n, 3, device=q.device)
+        zero = torch.zeros(n, 3, dtype=q.dtype, device=q.device)
         w, dw = zero, zero
-        acc = zero + torch.tensor([0.0, 0.0, GRAVITY if gravity else 0.0], device=q.device)
+        acc = zero + torch.tensor([0.0, 0.0, GRAVITY if gravity else 0.0], dtype=q.dtype, device=q.device)
         o_prev = o[:, 0]
         forces, torques, rcs = [], [], []
         for i in range(DOF):
