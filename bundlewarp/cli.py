@@ -33,7 +33,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="Neural ODE form: a(z) + B(z) u (affine: exact QP rows) or a general f(z, u)")
     r.add_argument("--nominal", default=None, choices=NOMINALS,
                    help="nominal policy: obstacle-aware guidance, straight at the goal, or a trained SAC policy "
-                        "(default: the scene's, guidance except for the worm)")
+                        "(default: the scene's: guidance for the quadrotor and the Franka, straight otherwise)")
     r.add_argument("--policy", default=None, help="SAC checkpoint file for --nominal sac (bundlewarp train-policy)")
     r.add_argument("--obstacles", type=int, default=None,
                    help="obstacles per trial (quadrotor, franka, worm; default: the protocol's 1)")

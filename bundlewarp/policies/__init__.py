@@ -2,8 +2,8 @@
 
 - ``straight``: the scene's own nominal controller, straight at the goal (obstacle-blind).
 - ``guidance``: the scene's obstacle-aware guidance (built from the fused obstacle estimates and
-  their certified radii, the goal and the state estimate); scenes without spatial obstacles (the
-  process scenes) have none, and their ``guidance`` is their nominal controller.
+  their certified radii, the goal and the state estimate); the robot scenes have one, the process
+  scenes (no spatial obstacle) do not.
 - ``sac``: a trained SAC policy (``bundlewarp train-policy``), loaded from its checkpoint.
 """
 
@@ -33,7 +33,10 @@ def make_policy(name: str, scene: Scene, episode: Episode, checkpoint: str | Non
     ``checkpoint``: the SAC checkpoint file (required for ``sac``)."""
     if name not in NOMINALS:
         raise ValueError(f"nominal: unknown {name!r}; accepted: {list(NOMINALS)}")
-    if name == "straight" or (name == "guidance" and scene.spec.name not in GUIDANCE):
+    if name == "guidance" and scene.spec.name not in GUIDANCE:
+        raise ValueError(f"nominal: scene {scene.spec.name!r} has no guidance (scenes with one: {sorted(GUIDANCE)}); "
+                         "accepted: straight or sac")
+    if name == "straight":
         policy = StraightPolicy(scene, episode)
     elif name == "guidance":
         module, cls = GUIDANCE[scene.spec.name].split(":")

@@ -81,8 +81,9 @@ class Scene:
     #: Default HOCBF gains ``{"alpha1": .., "alpha2": ..}`` (1/s) on the scene's time scale; the
     #: runner uses them unless the run sets its own (empty: the runner's 4 1/s).
     CBF_GAINS: dict[str, float] = {}
-    #: The nominal policy a run uses unless it names one (``bundlewarp.policies.NOMINALS``).
-    DEFAULT_NOMINAL: str = "guidance"
+    #: The nominal policy a run uses unless it names one (``bundlewarp.policies.NOMINALS``): the
+    #: scene's own ``nominal_controller`` unless the scene has an obstacle-aware guidance.
+    DEFAULT_NOMINAL: str = "straight"
     num_worlds: int
     device: torch.device
 

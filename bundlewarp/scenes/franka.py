@@ -417,6 +417,7 @@ class FrankaScene(Scene):
     # second-order dynamics are trackable at dt = 10 ms, and α1·α2 = 100 /s² keeps the stand-off
     # that a constant error reserve m [m/s²] forces at rest (b ≥ m / (α1 α2)) at centimetres.
     CBF_GAINS = {"alpha1": 10.0, "alpha2": 10.0}
+    DEFAULT_NOMINAL = "guidance"
     MAX_PHYSICS_DT = 2.5e-3
 
     def __init__(self, num_worlds: int, device="cpu", seed: int = 0, dt: float = 1e-2, substeps: int = 4,

@@ -211,6 +211,7 @@ class QuadrotorScene(Scene):
     """
 
     RUN_SCALES = {"quick": {"data_feedback": 0.2, "data_worlds": 64}, "paper": {"data_feedback": 0.2}}
+    DEFAULT_NOMINAL = "guidance"
 
     def __init__(self, num_worlds: int, device="cpu", seed: int = 0, dt: float = 2e-3, substeps: int = 1,
                  horizon: int = 2000, gust_max: float = 0.2, mass_spread: float = 0.05, k_f_spread: float = 0.05,
