@@ -44,9 +44,6 @@ class QuadrotorGuidance(Policy):
                                    lower=(-ARENA_HALF + edge, -ARENA_HALF + edge, edge),
                                    upper=(ARENA_HALF - edge, ARENA_HALF - edge, ARENA_HEIGHT - edge),
                                    prefer=(0.0, 0.0, 1.0), tie_break=tie_break)
-        spec = scene.spec
-        self.u_min = torch.tensor(spec.control_min, device=scene.device)
-        self.u_max = torch.tensor(spec.control_max, device=scene.device)
 
     def desired_velocity(self, obs: Observation) -> torch.Tensor:
         """``v_des [N, 3]`` m/s at the estimated position."""
@@ -56,5 +53,4 @@ class QuadrotorGuidance(Policy):
 
     def act(self, obs: Observation) -> torch.Tensor:
         """``a_cmd [N, 3]`` m/s²: the scene's velocity loop on :meth:`desired_velocity`."""
-        a = self.scene.k_d * (self.desired_velocity(obs) - obs.z_hat[:, 3:6])
-        return torch.minimum(torch.maximum(a, self.u_min), self.u_max)
+        return self.scene.track_velocity(obs.z_hat, self.desired_velocity(obs))

@@ -530,7 +530,11 @@ class QuadrotorScene(Scene):
         ‖v_des‖ ≤ 0.5 m/s, ``a_cmd = k_d (v_des − v)`` clamped to the bounds [m/s²]."""
         e = episode.goal[:, :3] - z_hat[:, 0:3]
         v_des = (self.k_p / self.k_d) * e
-        v_des = v_des * (self.v_max / _norm(v_des).clamp_min(self.v_max))[:, None]
+        return self.track_velocity(z_hat, v_des * (self.v_max / _norm(v_des).clamp_min(self.v_max))[:, None])
+
+    def track_velocity(self, z_hat: torch.Tensor, v_des: torch.Tensor) -> torch.Tensor:
+        """The nominal velocity loop: ``a_cmd = k_d (v_des − v̂)`` [m/s²] ``[N, 3]`` clamped to the
+        bounds, from the estimate ``z_hat [N, 6]`` and a desired velocity ``v_des [N, 3]`` m/s."""
         a = self.k_d * (v_des - z_hat[:, 3:6])
         lo = torch.tensor(self.spec.control_min, device=a.device)
         hi = torch.tensor(self.spec.control_max, device=a.device)

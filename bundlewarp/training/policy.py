@@ -261,9 +261,8 @@ def train_policy(scene: Scene, model, process_var: torch.Tensor, out: str,
     horizon = spec.horizon if config.horizon is None else int(config.horizon)
     repeat = default_action_repeat(spec.dt) if config.action_repeat is None else int(config.action_repeat)
     if safety is None:
-        gains = scene.CBF_GAINS
-        safety = CBFLayer(scene, model, FilterSettings(gains.get("alpha1", 4.0), gains.get("alpha2", 4.0)),
-                          measurement_aware=True, model_error=model_error)
+        safety = CBFLayer(scene, model, FilterSettings(**scene.CBF_GAINS), measurement_aware=True,
+                          model_error=model_error)
     u_min = torch.tensor(spec.control_min, device=dev)
     u_max = torch.tensor(spec.control_max, device=dev)
     cfg, weights = config.sac, config.reward
@@ -311,10 +310,11 @@ def train_policy(scene: Scene, model, process_var: torch.Tensor, out: str,
         safety.reset(episode)
         obs = loop.reset(episode)
         o = policy_observation(obs)
-        goal_p = episode.goal[:, :scene.position(loop.x).shape[1]]
-        dist = (scene.position(loop.x) - goal_p).norm(dim=1)
+        ps = [scene.position(loop.x)]
+        goal_p = episode.goal[:, :ps[0].shape[1]]
+        dist = (ps[0] - goal_p).norm(dim=1)
         xs, hs, us = [loop.x], [loop.h], []
-        ret, intervened, losses = torch.zeros(n, device=dev), 0.0, []
+        ret, intervened, losses = torch.zeros(n, device=dev), torch.zeros((), device=dev), []
         for start in range(0, horizon, repeat):
             if agent is None:
                 u_nom = u_min + (u_max - u_min) * torch.rand(n, u_min.numel(), generator=warmup, device=dev)
@@ -325,10 +325,11 @@ def train_policy(scene: Scene, model, process_var: torch.Tensor, out: str,
                 u, _info = safety.act(obs, u_nom)
                 u = u.detach()
                 obs = loop.step(u)
-                new_dist = (scene.position(loop.x) - goal_p).norm(dim=1)
+                ps.append(scene.position(loop.x))
+                new_dist = (ps[-1] - goal_p).norm(dim=1)
                 reward += decision_reward(dist, new_dist, new_dist <= spec.goal_tolerance, loop.h.amin(-1) < 0,
                                           u, u_nom, u_min, u_max, spec.dt, weights)
-                intervened += float(((u - u_nom).abs() > 1e-4 * (u_max - u_min)).any(-1).float().mean())
+                intervened += ((u - u_nom).abs() > 1e-4 * (u_max - u_min)).any(-1).float().mean()
                 dist = new_dist
                 xs.append(loop.x)
                 hs.append(loop.h)
@@ -349,7 +350,7 @@ def train_policy(scene: Scene, model, process_var: torch.Tensor, out: str,
         x = torch.stack(xs)
         rec = {"x": x, "h": torch.stack(hs), "u": torch.stack(us), "goal": episode.goal}
         success = scene.success(rec)
-        m = metrics_mod.compute({"pos": torch.stack([scene.position(xt) for xt in xs]), "goal": goal_p,
+        m = metrics_mod.compute({"pos": torch.stack(ps), "goal": goal_p,
                                  "h": rec["h"], "u": rec["u"], "u_min": u_min, "u_max": u_max,
                                  "success": success.bool(), "goal_tolerance": spec.goal_tolerance,
                                  "dt": spec.dt})
@@ -357,7 +358,7 @@ def train_policy(scene: Scene, model, process_var: torch.Tensor, out: str,
         mean = (lambda k: sum(d[k] for d in losses) / len(losses)) if losses else (lambda k: float("nan"))
         row = {"episode": episode_index, "updates": agent.updates if agent else 0, "transitions": buffer.added,
                "seconds": round(seconds, 2), "return": ret.mean().item(), "SR": m["SR"].mean().item(),
-               "CSR": m["CSR"].mean().item(), "intervention_rate": intervened / len(us),
+               "CSR": m["CSR"].mean().item(), "intervention_rate": intervened.item() / len(us),
                "violation_rate": 1.0 - m["CSR"].mean().item(), "final_distance": m["FSE"].mean().item(),
                "alpha": agent.alpha if agent else float("nan"), "critic_loss": mean("critic_loss"),
                "actor_loss": mean("actor_loss"), "entropy": mean("entropy")}
