@@ -4,7 +4,7 @@ constraint for every state and environment in the fiber."""
 import pytest
 import torch
 
-from bundlewarp.mcbf import barrier_rows, box_barrier, linear_class_k, sphere_barrier
+from bundlewarp.mcbf import _worst_case, barrier_rows, box_barrier, linear_class_k, sphere_barrier
 
 R = 0.2
 
@@ -349,3 +349,20 @@ def test_worst_point_ignores_rounding_level_derivatives():
     zw, ew = _fiber_worst(z, env, gz, ge, zr, er, margin)
     torch.testing.assert_close(zw, torch.tensor([[-0.1, 0.0, 0.1]], dtype=torch.float64))
     torch.testing.assert_close(ew, torch.tensor([[0.0, 0.0, 0.0, 0.0, -0.3, -0.4]], dtype=torch.float64))
+
+
+def test_environment_margin_is_one_ball_per_block():
+    """A row that reads two obstacle-centre blocks of env: its first-order worst case is the sum of
+    each block's gradient norm times that block's own radius (a ball per block), and one ball over
+    all of env when the radius is ``[N]``."""
+    w1, w2 = torch.tensor([3.0, 0.0, 4.0]), torch.tensor([0.0, 1.0, 0.0])
+    env = torch.randn(2, 6, generator=torch.Generator().manual_seed(0))
+    z = torch.zeros(2, 2)
+
+    def fn(zz, ee):
+        return (ee[:, :3] @ w1 + ee[:, 3:] @ w2)[:, None]
+
+    _, per_block = _worst_case(fn, z, env, torch.zeros_like(z), torch.tensor([[0.1, 0.3], [0.2, 0.0]]))
+    assert torch.allclose(per_block[:, 0], torch.tensor([5.0 * 0.1 + 1.0 * 0.3, 5.0 * 0.2]))
+    _, one_ball = _worst_case(fn, z, env, torch.zeros_like(z), torch.tensor([[0.1], [0.2]]))
+    assert torch.allclose(one_ball[:, 0], torch.tensor([0.1, 0.2]) * (26.0 ** 0.5))
