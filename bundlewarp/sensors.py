@@ -45,6 +45,7 @@ __all__ = [
     "SensorBlock",
     "SensorArray",
     "ball_noise",
+    "tightest_estimate",
     "Fault",
     "Gaussian",
     "Bias",
@@ -141,6 +142,17 @@ class SensorArray:
         dims = torch.tensor([b.dim for b in self.blocks], dtype=x.dtype, device=x.device)
         var = self.block_radius(x) ** 2 / (dims + 2.0)
         return torch.diag_embed(self.expand(var))
+
+
+def tightest_estimate(estimates: torch.Tensor, radii: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per world and object, the estimate with the smallest certified radius among S sensors.
+
+    ``estimates [N, K, S, w]`` (each object k as read by each sensor s), ``radii [N, K, S]`` (each
+    a bound on that estimate's error). Returns ``(env [N, K·w], env_radius [N, K])``."""
+    n, k, _, w = estimates.shape
+    env_radius, best = radii.min(dim=2)
+    env = estimates.gather(2, best[..., None, None].expand(n, k, 1, w))[:, :, 0]
+    return env.reshape(n, k * w), env_radius
 
 
 def ball_noise(sensors: SensorArray, radius_blocks: torch.Tensor, generator: torch.Generator) -> torch.Tensor:

@@ -55,7 +55,7 @@ import torch
 import warp as wp
 
 from ..kernels import quadrotor as kq
-from ..sensors import SensorArray, SensorBlock
+from ..sensors import SensorArray, SensorBlock, tightest_estimate
 from ..symmetry import Translation
 from ..sim import WarpOp, torch_stream, warp_call
 from .base import Episode, Scene, SceneSpec, parse_device
@@ -571,13 +571,11 @@ class QuadrotorScene(Scene):
         depth = slice(s._depth_start, None)
         vec = y[:, depth].reshape(n, k, 4, 4)[..., :3]                   # [N, K, 4 sensors, 3]
         rd = radius[:, depth].reshape(n, k, 4, 4)[..., 0]                # [N, K, 4]
-        best = rd.argmin(dim=2, keepdim=True)                             # [N, K, 1]
         q = y[:, s.block_slice("att")]
         q = q / q.norm(dim=1, keepdim=True)
         points = s.mount_points(z_meas[:, 0:3], q)[:, None] + vec        # [N, K, 4, 3]
-        env = points.gather(2, best[..., None].expand(-1, -1, 1, 3))[:, :, 0].reshape(n, 3 * k)
-        env_radius = rd.gather(2, best)[..., 0] + radius[:, s.block_slice("loc_p").start, None]
-        return env, env_radius
+        env, env_radius = tightest_estimate(points, rd)
+        return env, env_radius + radius[:, s.block_slice("loc_p").start, None]
 
     def barrier(self, z: torch.Tensor, env: torch.Tensor) -> torch.Tensor:
         """``b0 [N, K + 3]`` metres: ``‖p − ô_k‖ − r_obs − d_safe`` per estimated obstacle centre

@@ -72,7 +72,7 @@ import torch
 import warp as wp
 
 from ..kernels.mpm import MPMSolver
-from ..sensors import SensorArray, SensorBlock
+from ..sensors import SensorArray, SensorBlock, tightest_estimate
 from ..symmetry import PlanarSE2
 from .base import Episode, Scene, SceneSpec, parse_device
 
@@ -778,7 +778,6 @@ class WormScene(Scene):
         ``δ̂_ik + δ_pose (1 + ‖c_i‖) + MOUNT_SLACK_i`` (sensor noise, pose error with its lever,
         deformation of the body); the smallest over the six sensors is taken."""
         starts = self.sensors.visual_starts.to(y.device)                              # [K, 6]
-        n, K = y.shape[0], starts.shape[0]
         vec = torch.stack([y[:, starts], y[:, starts + 1]], -1)                         # [N, K, 6, 2]
         off = self.mount_planar  # [6, 2]
         c, sn = torch.cos(z_meas[:, 2])[:, None], torch.sin(z_meas[:, 2])[:, None]
@@ -787,9 +786,7 @@ class WormScene(Scene):
         est = torch.stack([mx, my], -1)[:, None] - vec                                  # [N, K, 6, 2]
         pose_r = radius[:, self.sensors.block_slice("pose").start]
         total = radius[:, starts] + (pose_r[:, None] * (1.0 + off.norm(dim=1)) + self.mount_slack)[:, None]
-        env_radius, best = total.min(2)                                                 # [N, K]
-        env = est.gather(2, best[..., None, None].expand(n, K, 1, 2))[:, :, 0]
-        return env.reshape(n, 2 * K), env_radius
+        return tightest_estimate(est, total)
 
     def barrier(self, z, env):
         """``[N, K + 2]`` m. Per obstacle k (``env [N, 2K]``: planar centres), the capsule
