@@ -17,13 +17,15 @@ from dataclasses import dataclass
 @dataclass(frozen=True)
 class Method:
     """A recipe. ``filter``: run the safety filter. ``measurement_aware``: use fiber radii in the
-    barrier. ``loss``: the dynamics loss of the model the filter uses (``bundle`` or ``mse``)."""
+    barrier. ``loss``: the dynamics loss of the model the filter uses (``bundle`` or ``mse``).
+    ``monitor``: run the sensor fault monitor in the measurement path (``bundlewarp.monitor``)."""
 
     name: str
     filter: bool
     measurement_aware: bool
     loss: str = "bundle"
     description: str = ""
+    monitor: bool = False
 
 
 METHODS: dict[str, Method] = {
