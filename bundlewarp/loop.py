@@ -35,6 +35,11 @@ class Observation:
     env_now, env_now_radius: this step's environment reading alone (what a measurement-blind
         layer takes as exact).
     goal: the task's goal (``Episode.goal``). y, radius: the raw readings and their radius bounds.
+    trusted ``[N, B]`` bool: per sensor block (``scene.sensors.blocks``), whether the fault monitor
+        trusts it this step (all True without a monitor; ``None`` only in a hand-built observation,
+        meaning all trusted).
+    degraded ``[N]`` bool: some sensor block is isolated in that world (all False without a monitor).
+    tube ``[N]``: the largest dead-reckoning radius in use in ``z_radius`` (state units; 0 when none).
     """
 
     t: int
@@ -48,6 +53,16 @@ class Observation:
     goal: torch.Tensor
     y: torch.Tensor
     radius: torch.Tensor
+    trusted: torch.Tensor | None = None
+    degraded: torch.Tensor | None = None
+    tube: torch.Tensor | None = None
+
+    def __post_init__(self):
+        n, dev = self.z_hat.shape[0], self.z_hat.device
+        if self.degraded is None:
+            self.degraded = torch.zeros(n, dtype=torch.bool, device=dev)
+        if self.tube is None:
+            self.tube = torch.zeros(n, dtype=self.z_hat.dtype, device=dev)
 
 
 def fuse_static(env: torch.Tensor | None, env_radius: torch.Tensor | None, new: torch.Tensor,
@@ -124,10 +139,15 @@ class ClosedLoop:
             self._env_now, self._env_now_radius = env_now, (r_now[:, None] if r_now.ndim == 1 else r_now)
             self._env, self._env_radius = fuse_static(self._env, self._env_radius, env_now, self._env_now_radius)
             self.h = scene.constraints(self.x)
+            n, nb = self.x.shape[0], len(scene.sensors.blocks)
+            self._trusted = torch.ones(n, nb, dtype=torch.bool, device=self.x.device)
+            self._degraded = torch.zeros(n, dtype=torch.bool, device=self.x.device)
+            self._tube = torch.zeros(n, dtype=self._z_meas.dtype, device=self.x.device)
 
     def observation(self) -> Observation:
         """The current :class:`Observation` (no true state in it)."""
         return Observation(t=self.t, z_hat=self.z_hat, z_meas=self._z_meas, z_radius=self._z_radius,
                            env=self._env, env_radius=self._env_radius, env_now=self._env_now,
                            env_now_radius=self._env_now_radius, goal=self.episode.goal,
-                           y=self._y, radius=self._radius)
+                           y=self._y, radius=self._radius, trusted=self._trusted,
+                           degraded=self._degraded, tube=self._tube)

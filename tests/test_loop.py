@@ -51,3 +51,14 @@ def test_same_seed_same_observations():
             obs = loop.step(scene.nominal_controller(obs.z_hat, episode))
         return obs.y
     assert torch.equal(final(1), final(1)) and not torch.equal(final(1), final(2))
+
+
+def test_observation_without_monitor_trusts_every_block():
+    scene = PointScene(3)
+    loop = ClosedLoop(scene, scene.true_model, torch.full((6,), 1e-3), seed=0, steps=5)
+    obs = loop.reset(scene.reset(0))
+    assert obs.trusted.shape == (3, len(scene.sensors.blocks)) and obs.trusted.all()
+    assert obs.degraded.shape == (3,) and not obs.degraded.any()
+    assert obs.tube.shape == (3,) and (obs.tube == 0).all()
+    obs = loop.step(torch.zeros(3, scene.spec.control_dim))
+    assert obs.trusted.all() and not obs.degraded.any()
