@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 
 from .experiments.methods import METHODS
@@ -50,7 +51,8 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--horizon", type=int, default=None, help="control steps per episode (default: the protocol's)")
     t.add_argument("--action-repeat", type=int, default=None, help="control steps per decision (default: ~20 ms)")
     t.add_argument("--model-run", default=None,
-                   help="a `bundlewarp run` folder whose data.pt / model-bundle.pt to use (default: made in the "
+                   help="a `bundlewarp run` folder (its shared model folder is used) or a folder with data.pt / "
+                        "model-bundle.pt (default: made in the "
                         "policy folder at --scale)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--device", default="cpu", help="cpu or cuda")
@@ -83,6 +85,9 @@ def _train_policy(args) -> int:
     model_dir = args.model_run or out
     if args.model_run is not None and not os.path.isdir(args.model_run):
         raise ValueError(f"model-run: {args.model_run!r} is not a folder (a `bundlewarp run` result)")
+    run_config = os.path.join(model_dir, "config.json")
+    if args.model_run is not None and os.path.isfile(run_config):  # a run folder: its shared model folder
+        model_dir = json.load(open(run_config)).get("model_folder", model_dir)
     os.makedirs(model_dir, exist_ok=True)
     scene = make(args.scene, config.num_worlds, args.device, seed=args.seed, **run_cfg.sizes()["scene_params"])
     model, process_var, model_error = learned_model(run_cfg, model_dir, scene, method.loss)

@@ -20,10 +20,13 @@ def test_run_writes_results_and_resumes(tmp_path, capsys):
     table = capsys.readouterr().out
     for name in ("none", "cbf", "mcbf", "SR", "CSR", "MMC", "ACM", "CS"):
         assert name in table
-    (run_dir,) = [os.path.join(out, d) for d in os.listdir(out)]
-    for f in ("config.json", "data.pt", "model-bundle.pt", "eval-guidance-none.pt", "eval-guidance-cbf.pt", "eval-guidance-mcbf.pt",
+    (run_dir,) = [os.path.join(out, d) for d in os.listdir(out) if d != "models"]
+    (model_dir,) = [os.path.join(out, "models", d) for d in os.listdir(os.path.join(out, "models"))]
+    for f in ("config.json", "eval-guidance-none.pt", "eval-guidance-cbf.pt", "eval-guidance-mcbf.pt",
               "metrics.json", "metrics.csv", "trials.csv", "trajectories.npz", "trajectories.png", "margins.png"):
         assert os.path.getsize(os.path.join(run_dir, f)) > 0, f
+    for f in ("data.pt", "model-bundle.pt"):
+        assert os.path.getsize(os.path.join(model_dir, f)) > 0, f
     summary = json.load(open(os.path.join(run_dir, "metrics.json")))
     assert set(summary) == {"none", "cbf", "mcbf"}
     assert 0.0 <= summary["mcbf"]["CSR"]["mean"] <= 100.0
@@ -31,20 +34,29 @@ def test_run_writes_results_and_resumes(tmp_path, capsys):
     assert rec["pos"].shape == (41, 3, 3) and rec["z"].shape == (41, 3, 6) and rec["u"].shape == (40, 3, 3)
     assert "x" not in rec  # the full true state is not stored
     assert (rec["status"] >= 0).all()  # the filter ran and reported a status every step
-    stamps = {f: os.path.getmtime(os.path.join(run_dir, f)) for f in ("data.pt", "model-bundle.pt", "eval-guidance-mcbf.pt")}
+    files = [os.path.join(model_dir, "data.pt"), os.path.join(model_dir, "model-bundle.pt"),
+             os.path.join(run_dir, "eval-guidance-mcbf.pt")]
+    stamps = {f: os.path.getmtime(f) for f in files}
     # a second identical command reuses every stage and reports the same numbers
     assert main(ARGS + ["--out", out]) == 0
     err = capsys.readouterr().err
     assert "reusing" in err
-    assert stamps == {f: os.path.getmtime(os.path.join(run_dir, f)) for f in stamps}
+    assert stamps == {f: os.path.getmtime(f) for f in stamps}
     assert json.load(open(os.path.join(run_dir, "metrics.json"))) == summary
+    # another fault and trial count: a new run folder, the same data and model (not retrained)
+    assert main(["run", "quadrotor", "--scale", "quick", "--trials", "2", "--horizon", "10", "--seed", "5",
+                 "--method", "mcbf", "--fault", "bias:0.5", "--out", out]) == 0
+    err = capsys.readouterr().err
+    assert "[data] reusing" in err and "[train:bundle] reusing" in err
+    assert len([d for d in os.listdir(out) if d != "models"]) == 2 and len(os.listdir(os.path.join(out, "models"))) == 1
     # the same command from scratch, after other work moved the global random stream: the same
     # model and the same numbers (deterministic under the seed)
     torch.rand(1000)
     out2 = str(tmp_path / "again")
     assert main(ARGS + ["--out", out2]) == 0
-    (run_dir2,) = [os.path.join(out2, d) for d in os.listdir(out2)]
-    first, second = (torch.load(os.path.join(d, "model-bundle.pt"))["state_dict"] for d in (run_dir, run_dir2))
+    (run_dir2,) = [os.path.join(out2, d) for d in os.listdir(out2) if d != "models"]
+    (model_dir2,) = [os.path.join(out2, "models", d) for d in os.listdir(os.path.join(out2, "models"))]
+    first, second = (torch.load(os.path.join(d, "model-bundle.pt"))["state_dict"] for d in (model_dir, model_dir2))
     assert all(torch.equal(first[k], second[k]) for k in first)
     assert json.load(open(os.path.join(run_dir2, "metrics.json")))["mcbf"]["CSR"] == summary["mcbf"]["CSR"]
 

@@ -2,8 +2,10 @@
 metrics, table, files. Every stage writes its result atomically under ``runs/<id>/`` and is
 skipped when that result is already there, so an interrupted run resumes where it stopped.
 
-Files: ``config.json``; ``data.pt`` (measured training trajectories); ``model-<loss>.pt`` and
-``train-<loss>/`` (trainer checkpoints); ``eval-<nominal>-<method>.pt`` (rollout record: true positions ``pos``, learned
+Files: ``config.json``; in the shared model folder ``<root>/models/<model_id>/`` (reused by
+every run that differs only in trials, faults, horizon, gains, methods or nominal policy):
+``data.pt`` (measured training trajectories), ``model-<loss>.pt`` and ``train-<loss>/`` (trainer
+checkpoints); in the run folder: ``eval-<nominal>-<method>.pt`` (rollout record: true positions ``pos``, learned
 states ``z`` and margins ``h`` per step, estimates, controls, filter status, per nominal policy and
 method; data and models are shared by every nominal policy); ``metrics.json`` (this invocation's nominal and methods), ``metrics.csv``, ``trials.csv``,
 ``trajectories.npz``, ``trajectories.png``.
@@ -127,6 +129,15 @@ class RunConfig:
         d["code"] = code_digest()
         digest = hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:8]
         return f"{self.scene}-{self.scale}-seed{self.seed}-n{self.trials}-{digest}"
+
+    def model_id(self) -> str:
+        """Name of the folder holding the run's data and learned models: only what determines
+        them (scene, scale, seed, device, model form, scene parameters, the package's source), so
+        runs that differ in trials, faults, horizon, gains, methods or nominal policy share them."""
+        d = {k: getattr(self, k) for k in ("scene", "scale", "seed", "device", "control_affine", "scene_params")}
+        d["code"] = code_digest()
+        digest = hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:8]
+        return f"{self.scene}-{self.scale}-seed{self.seed}-{digest}"
 
 
 def code_digest() -> str:
@@ -284,10 +295,13 @@ def run(cfg: RunConfig, root: str = "runs") -> dict:
     """Run (or resume) the whole job; returns ``{method: summary}`` and writes every file."""
     cfg.validate()
     out = os.path.join(root, cfg.run_id())
+    model_out = os.path.join(root, "models", cfg.model_id())
     os.makedirs(out, exist_ok=True)
-    report.write_json_atomic(os.path.join(out, "config.json"), {**dataclasses.asdict(cfg), "code": code_digest()})
-    _log(f"run folder: {out}")
-    data = _stage_data(cfg, out)
+    os.makedirs(model_out, exist_ok=True)
+    report.write_json_atomic(os.path.join(out, "config.json"), {**dataclasses.asdict(cfg), "code": code_digest(),
+                                                               "model_folder": model_out})
+    _log(f"run folder: {out}  (data and models: {model_out})")
+    data = _stage_data(cfg, model_out)
     scene = make(cfg.scene, cfg.trials, cfg.device, seed=cfg.seed, **cfg.sizes()["scene_params"])
     episode = scene.reset(cfg.seed)
     models = {}
@@ -295,7 +309,7 @@ def run(cfg: RunConfig, root: str = "runs") -> dict:
     for name in cfg.methods:
         method = get_method(name)
         if method.loss not in models:
-            models[method.loss] = _stage_model(cfg, out, data, method.loss, scene)
+            models[method.loss] = _stage_model(cfg, model_out, data, method.loss, scene)
         model, process_var, model_error = models[method.loss]
         rec = _stage_eval(cfg, out, name, model, process_var, model_error, scene, episode, cfg.faults)
         mrec = metric_record(scene, episode, rec)
