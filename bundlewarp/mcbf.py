@@ -179,9 +179,12 @@ def _batch_independent(barrier: Callable, model: Callable, z: torch.Tensor, env:
     repeated in reverse order, each item must give the same value (to rounding). A function that
     holds per-world data ``[N, …]`` fails on a batch of another size (or, for N ≤ 2, on the
     longer one); with N = 1 any function is batch-independent for the stacked path (every
-    stacked item belongs to that world)."""
+    stacked item belongs to that world). The tolerance is relative to each item's largest
+    output: rounding that differs with the batch size (e.g. a float32 solve with M(q)⁻¹) scales
+    with the whole output vector, not with its smallest entry (elementwise, 3e-5 on an entry of
+    0.1 beside one of 300 sent a float32 Franka step to the general path)."""
     n = z.shape[0]
-    tol = dict(rtol=1e-4, atol=1e-6) if z.dtype != torch.float64 else dict(rtol=1e-9, atol=1e-11)
+    rtol, atol = (1e-4, 1e-6) if z.dtype != torch.float64 else (1e-9, 1e-11)
     pick = torch.tensor([0, n - 1] if n > 1 else [0], device=z.device)
     back = pick.flip(0)
     c = None
@@ -191,8 +194,10 @@ def _batch_independent(barrier: Callable, model: Callable, z: torch.Tensor, env:
                 one = fn(a[pick], b[pick])
                 two = fn(torch.cat([a[pick], a[back]]), torch.cat([b[pick], b[back]]))
                 want = torch.cat([one, one.flip(0)])
-                if one.ndim != 2 or one.shape[0] != len(pick) or two.shape != want.shape \
-                        or not torch.allclose(two, want, **tol):
+                if one.ndim != 2 or one.shape[0] != len(pick) or two.shape != want.shape:
+                    return None
+                size = want.abs().amax(dim=1, keepdim=True)
+                if not ((two - want).abs() <= atol + rtol * size).all():  # also False on NaN
                     return None
                 c = one.shape[1] if c is None else c
     except (RuntimeError, IndexError, ValueError):

@@ -366,3 +366,20 @@ def test_environment_margin_is_one_ball_per_block():
     assert torch.allclose(per_block[:, 0], torch.tensor([5.0 * 0.1 + 1.0 * 0.3, 5.0 * 0.2]))
     _, one_ball = _worst_case(fn, z, env, torch.zeros_like(z), torch.tensor([[0.1], [0.2]]))
     assert torch.allclose(one_ball[:, 0], torch.tensor([0.1, 0.2]) * (26.0 ** 0.5))
+
+
+def test_probe_tolerates_rounding_relative_to_each_items_size():
+    """float32 rounding that changes with the batch size scales with the item's whole output (a
+    solve mixes its entries): an error of 1e-7 of the item's largest entry on a small entry passes
+    the probe; an O(1) per-world difference (per-world data) does not."""
+    from bundlewarp.mcbf import _batch_independent
+    z, env, u = (t.float() for t in sample(8, 9))
+
+    def model(jitter):
+        def f(zz, uu):  # entries of 300 and 0.1; a batch of 4 rounds its small entries differently
+            out = torch.cat([300.0 + zz[:, :1], 0.1 + 0.01 * uu[:, :1]], 1)
+            return out + (jitter if zz.shape[0] == 4 else 0.0) * torch.tensor([0.0, 1.0])
+        return f
+
+    assert _batch_independent(sphere, model(3e-5), z, env, u) == 1
+    assert _batch_independent(sphere, model(1.0), z, env, u) is None
