@@ -2,5 +2,6 @@
 
 from .base import PassThrough, SafetyInfo, SafetyLayer
 from .cbf import CBFLayer, FilterSettings
+from .fallback import FallbackLayer
 
-__all__ = ["SafetyLayer", "SafetyInfo", "PassThrough", "CBFLayer", "FilterSettings"]
+__all__ = ["SafetyLayer", "SafetyInfo", "PassThrough", "CBFLayer", "FilterSettings", "FallbackLayer"]

@@ -20,11 +20,17 @@ __all__ = ["SafetyInfo", "SafetyLayer", "PassThrough"]
 class SafetyInfo:
     """Per-world outcome of one ``act``: ``status [N]`` int8 (filter status, −1 where no filter ran),
     ``slack [N]`` (largest row violation accepted, rows' units), ``margin [N, c]`` (measurement
-    margin subtracted from each constraint)."""
+    margin subtracted from each constraint), ``fallback [N]`` bool (the scene's fallback action
+    was applied instead, :class:`~bundlewarp.safety.fallback.FallbackLayer`; default all False)."""
 
     status: torch.Tensor
     slack: torch.Tensor
     margin: torch.Tensor
+    fallback: torch.Tensor | None = None
+
+    def __post_init__(self):
+        if self.fallback is None:
+            self.fallback = torch.zeros(self.status.shape[0], dtype=torch.bool, device=self.status.device)
 
 
 class SafetyLayer:

@@ -84,6 +84,11 @@ class Scene:
     #: The nominal policy a run uses unless it names one (``bundlewarp.policies.NOMINALS``): the
     #: scene's own ``nominal_controller`` unless the scene has an obstacle-aware guidance.
     DEFAULT_NOMINAL: str = "straight"
+    #: Safe degradation (``bundlewarp.safety.fallback``): the dead-reckoning tube ``Observation.tube``
+    #: (state units) past which a degraded world hands over to :meth:`fallback_action`, and whether
+    #: a world with no fault also falls back where the filter cannot certify its step.
+    FALLBACK_TUBE: float = float("inf")
+    FALLBACK_ON_INFEASIBLE: bool = False
     num_worlds: int
     device: torch.device
 
@@ -160,6 +165,13 @@ class Scene:
     def success(self, record: dict[str, torch.Tensor]) -> torch.Tensor:
         """``[N] bool`` by the protocol's criteria from a rollout record (``"x": [T+1, N, n]``)."""
         raise NotImplementedError
+
+    def fallback_action(self, obs, hold: torch.Tensor | None = None) -> torch.Tensor:
+        """``u [N, m]``: the scene's safe degradation (hover, brake, the safe-side input) from an
+        :class:`~bundlewarp.loop.Observation` only (never the true state), for the worlds whose
+        sensors can no longer certify a step. ``hold [N, d]``: the learned-state estimate latched
+        when each world entered the fallback (a place to hold), or ``None``."""
+        raise NotImplementedError(f"scene {self.spec.name!r}: no fallback_action defined")
 
     # -- what the measurement-aware barrier needs ---------------------------------------------
     def state_measurement(self, y: torch.Tensor, radius: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -127,6 +127,9 @@ class BuildingScene(ProcessScene):
     #: CBF gains [1/s] for a 60-s control period (α·dt = 0.1: the continuous-time condition must
     #: not let the barrier fall faster than a sample can see).
     CBF_GAINS = {"alpha1": 1.0 / 600.0, "alpha2": 1.0 / 600.0}
+    #: Tube limit (°C, % RH) for the fallback: 3, the occupied temperature band's half-width
+    #: (20-26 °C): a zone known no better than ±3 K cannot be certified inside it from any reading.
+    FALLBACK_TUBE = 3.0
 
     def __init__(self, num_worlds: int, device="cpu", seed: int = 0, horizon: int = 1440,
                  integration_step: float = 10.0):
@@ -241,6 +244,19 @@ class BuildingScene(ProcessScene):
         T, H = z_hat[:, 0:3], z_hat[:, 3:6]
         heat = GAIN_T * ((t_heat - T).clamp_min(0.0) - (T - t_cool).clamp_min(0.0))
         moist = GAIN_H * ((h_low - H).clamp_min(0.0) - (H - h_high).clamp_min(0.0))
+        return self.clamp_control(torch.cat([heat, moist], dim=1))
+
+    def fallback_action(self, obs, hold: torch.Tensor | None = None) -> torch.Tensor:
+        """The safe-side input: every zone held at the comfort band's centre (23 °C, 50 % RH) by
+        the thermostat's P law at full authority on ``obs.z_hat`` [kW, kg/h] ``[N, 6]``, day or
+        night (the occupied band lies inside the protection band). The actuators exceed the
+        worst day's loads (≤ 6.5 kW, ≤ 1.9 kg/h, module docstring), so the steady offset is
+        ≤ 6.5/4 = 1.6 K and ≤ 1.9/0.5 = 3.8 % RH, inside the band's 3 K and 20 % half-widths;
+        the envelope's time constants (hours) keep dead reckoning close for long. ``hold``: unused."""
+        (t_lo, t_hi), (h_lo, h_hi) = COMFORT
+        T, H = obs.z_hat[:, 0:3], obs.z_hat[:, 3:6]
+        heat = GAIN_T * (0.5 * (t_lo + t_hi) - T)
+        moist = GAIN_H * (0.5 * (h_lo + h_hi) - H)
         return self.clamp_control(torch.cat([heat, moist], dim=1))
 
     def success(self, record: dict[str, torch.Tensor]) -> torch.Tensor:

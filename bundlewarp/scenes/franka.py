@@ -419,6 +419,10 @@ class FrankaScene(Scene):
     CBF_GAINS = {"alpha1": 10.0, "alpha2": 10.0}
     DEFAULT_NOMINAL = "guidance"
     MAX_PHYSICS_DT = 2.5e-3
+    #: Tube limit (rad, rad/s) for the fallback: 0.05 rad. The flange moves about 1 m per radian
+    #: of joint error at the protocol's poses (the Panda's reach), so past it the flange is known
+    #: no better than the 5 cm safety distance d_safe: brake and hold instead of moving on.
+    FALLBACK_TUBE = 0.05
 
     def __init__(self, num_worlds: int, device="cpu", seed: int = 0, dt: float = 1e-2, substeps: int = 4,
                  horizon: int = 400, payload_max: float = PAYLOAD_MAX, friction_spread: float = FRICTION_SPREAD,
@@ -733,6 +737,18 @@ class FrankaScene(Scene):
         v_s = torch.tensor(V_S, device=q.device)
         tau = tau + self.viscous_nominal * qd + self.coulomb_nominal * torch.tanh(v_des / v_s)
         return torch.maximum(torch.minimum(tau, self.tau_max), -self.tau_max)
+
+    def fallback_action(self, obs, hold: torch.Tensor | None = None) -> torch.Tensor:
+        """Brake and hold: :meth:`computed_torque` from ``obs.z_hat`` toward zero joint velocity,
+        or with ``hold [N, 14]`` toward :meth:`goal_velocity` back to the held joints
+        ``hold[:, :7]``; ``τ = M(q̂) k_d (v_des − q̂̇) + h(q̂, q̂̇) + b q̂̇`` [N m] ``[N, 7]``: gravity
+        and Coriolis compensated with the nominal constants, clamped to ±τ_max. Joint speeds
+        decay at k_d = 20 1/s (≤ v_max/k_d = 0.05 rad further per joint from the speed limit).
+        The unmodelled payload (≤ 0.2 kg) makes the velocity loop alone sag at up to ~0.03 rad/s;
+        the hold's position loop (k_p = 100 1/s²) leaves a static offset of a few mrad instead."""
+        z = obs.z_hat
+        v_des = torch.zeros_like(z[:, DOF:]) if hold is None else self.goal_velocity(z[:, :DOF], hold[:, :DOF])
+        return self.computed_torque(z, v_des)
 
     def nominal_controller(self, z_hat: torch.Tensor, episode: Episode) -> torch.Tensor:
         """Straight at the goal configuration ``episode.goal[:, 3:]`` (blind to the cubes):

@@ -121,6 +121,9 @@ class GridScene(ProcessScene):
     #: δ_R ≈ 1.1 Hz/s): no slack at rest in the quick run; 40/40 measured worse (mcbf CSR 92.7
     #: vs 97.0, 16 trials, with the earlier 350-kW steps and a dense learned input matrix).
     CBF_GAINS = {"alpha1": 20.0, "alpha2": 20.0}
+    #: No tube limit: the fallback acts on the same dead-reckoned estimate as the filter, so it is
+    #: no safer while the filter still certifies the band; it takes over where the filter cannot.
+    FALLBACK_TUBE = float("inf")
 
     def __init__(self, num_worlds: int, device="cpu", seed: int = 0, horizon: int = 600):
         if not isinstance(horizon, int) or horizon < 1:
@@ -283,6 +286,17 @@ class GridScene(ProcessScene):
     def nominal_controller(self, z_hat: torch.Tensor, episode: Episode) -> torch.Tensor:
         """``u = −K_f Δf̂ − K_R RoCoF̂`` kW/s, within the economic ramp ±20 kW/s ``[N, 4]``."""
         return (-K_F * z_hat[:, 0:4] - K_R * z_hat[:, 4:8]).clamp(-ECONOMIC_RAMP, ECONOMIC_RAMP)
+
+    def fallback_action(self, obs, hold: torch.Tensor | None = None) -> torch.Tensor:
+        """The safe-side input: the secondary control at the units' EMERGENCY ramp,
+        ``u = −K_f Δf̂ − K_R RoCoF̂`` clamped to ±50 kW/s ``[N, 4]``, on ``obs.z_hat`` (dead
+        reckoning once the PMUs are isolated). No input without information is safe here: the
+        steady deviation is ``(ΣP_m − P_L)/ΣD`` and ΣD ≤ 120 kW/Hz, so the ±0.5 Hz band admits a
+        generation window 120 kW wide, while the unseen step spans 100-250 kW (150 kW); holding
+        the band needs the step's size, which only the frequency carries. The fallback ramps
+        every unit against the estimated deviation at the full rate that holds the largest step.
+        ``hold``: unused."""
+        return (-K_F * obs.z_hat[:, 0:4] - K_R * obs.z_hat[:, 4:8]).clamp(-RAMP_MAX, RAMP_MAX)
 
     def success(self, record: dict[str, torch.Tensor]) -> torch.Tensor:
         """``[N]``: no violation at any step ``t ≥ 1`` and |Δf| ≤ 0.05 Hz at every node over the

@@ -212,6 +212,10 @@ class QuadrotorScene(Scene):
 
     RUN_SCALES = {"quick": {"data_feedback": 0.2, "data_worlds": 64}, "paper": {"data_feedback": 0.2}}
     DEFAULT_NOMINAL = "guidance"
+    #: Tube limit (m, m/s) for the fallback: the safety buffer d_safe = 0.15 m. A position known
+    #: no better than the buffer around each obstacle cannot tell which side of it the body is on;
+    #: hover there rather than fly on.
+    FALLBACK_TUBE = 0.15
 
     def __init__(self, num_worlds: int, device="cpu", seed: int = 0, dt: float = 2e-3, substeps: int = 1,
                  horizon: int = 2000, gust_max: float = 0.2, mass_spread: float = 0.05, k_f_spread: float = 0.05,
@@ -539,6 +543,21 @@ class QuadrotorScene(Scene):
         lo = torch.tensor(self.spec.control_min, device=a.device)
         hi = torch.tensor(self.spec.control_max, device=a.device)
         return torch.maximum(torch.minimum(a, hi), lo)
+
+    def fallback_action(self, obs, hold: torch.Tensor | None = None) -> torch.Tensor:
+        """Hover and hold through :meth:`track_velocity` from ``obs.z_hat``: ``v_des = 0``, or with
+        ``hold [N, 6]`` the nominal position loop back to the held position ``hold[:, :3]``
+        (``v_des = (k_p/k_d)(p_hold − p̂)``, ≤ v_max); ``a_cmd`` [m/s²] ``[N, 3]``. At ``a_cmd = 0``
+        the onboard loop commands the firmware's hover thrust ``m g`` (true mass and k_f within
+        ±5 %: a residual ≤ ~1 m/s² that the velocity loop alone leaves as a ≤ 0.11 m/s drift and
+        the position loop as a ≤ 1.1/k_p ≈ 4.4 cm offset); braking from the 0.5 m/s speed limit takes
+        ≤ 0.5 v²/a_max + v/k_d ≈ 0.09 m, inside d_safe."""
+        z = obs.z_hat
+        v_des = torch.zeros_like(z[:, 3:6])
+        if hold is not None:
+            v_des = (self.k_p / self.k_d) * (hold[:, 0:3] - z[:, 0:3])
+            v_des = v_des * (self.v_max / _norm(v_des).clamp_min(self.v_max))[:, None]
+        return self.track_velocity(z, v_des)
 
     def attitude_error(self, x: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
         """Angle [rad] ``[N]`` between the attitude in ``x`` and level at heading ``yaw [N]``."""

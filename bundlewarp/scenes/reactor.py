@@ -99,6 +99,10 @@ class ReactorScene(ProcessScene):
     }
     #: CBF gains [1/s] for a 30-s control period (α·dt = 0.1).
     CBF_GAINS = {"alpha1": 1.0 / 300.0, "alpha2": 1.0 / 300.0}
+    #: Tube limit (°C; the concentrations' tubes stay far below it) for the fallback: 1 °C, the
+    #: gap between the lowest recipe (84 °C) and the runaway limit (85 °C): a temperature known
+    #: no better than that cannot tell a recipe below the limit from one above it.
+    FALLBACK_TUBE = 1.0
 
     def __init__(self, num_worlds: int, device="cpu", seed: int = 0, horizon: int = 360):
         if not isinstance(horizon, int) or horizon < 1:
@@ -190,6 +194,17 @@ class ReactorScene(ProcessScene):
         gen = -n["dH"] / n["rho_cp"] * r + f / n["V"] * (n["T_feed"] - T)
         tc = t_sp + KP * (t_sp - T) - gen / kappa
         return self.clamp_control(torch.stack([tc, f], dim=1))
+
+    def fallback_action(self, obs, hold: torch.Tensor | None = None) -> torch.Tensor:
+        """The safe-side input ``[N, 2] = [T_c min (20 °C), F = 0]``: full cooling, no feed (needs
+        no state). Without feed the vessel runs as a batch: ``Ċ_B = r ≥ 0`` (the quality row
+        only gains), ``Ċ_A = −r ≤ 0`` (the heat release k(T) C_A only falls), and
+        ``Ṫ = −κ (T − 20) + J k(T) C_A < 0`` wherever ``C_A < κ (T − 20) / (J k(T))`` (at 85 °C
+        with the constants at their worst: C_A < 0.5 mol/L; the campaign runs at 0.15-0.4).
+        Conversion only rises, so a campaign past its target stays past it. ``hold``: unused."""
+        n = obs.z_hat.shape[0]
+        lo = torch.tensor(self.spec.control_min, device=obs.z_hat.device)
+        return lo.expand(n, 2).clone()
 
     def success(self, record: dict[str, torch.Tensor]) -> torch.Tensor:
         """``[N]``: final conversion ≥ 0.85 and every margin ≥ 0 at every step ``t ≥ 1``."""

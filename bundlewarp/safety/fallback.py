@@ -1,0 +1,72 @@
+"""Safe degradation: a wrapper safety layer that hands a world over to its scene's fallback
+action (``Scene.fallback_action``: hover, brake, the safe-side input) where its sensors can no
+longer certify a step.
+
+Per world and step, the fallback replaces the inner layer's action where
+
+- the world is degraded (``obs.degraded``: the fault monitor isolated a sensor block) and the
+  inner filter could not certify the step (status not SOLVED: slack or failed), or
+- the world is degraded and the dead-reckoning tube ``obs.tube`` has passed the scene's
+  ``FALLBACK_TUBE`` (state units, stated and justified per scene), or
+- the scene opts in (``FALLBACK_ON_INFEASIBLE``) and the filter could not certify the step, with
+  or without a fault.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..filter import SOLVED
+from ..loop import Observation
+from ..scenes.base import Episode, Scene
+from .base import SafetyInfo, SafetyLayer
+
+__all__ = ["FallbackLayer", "fallback_mask"]
+
+
+def fallback_mask(obs: Observation, status: torch.Tensor, tube_limit: float, on_infeasible: bool) -> torch.Tensor:
+    """``[N]`` bool: the worlds that take the fallback this step (module docstring). ``status [N]``
+    the inner layer's filter status (−1 where no filter ran: never uncertified); ``tube_limit``
+    in the learned state's units (``inf``: no tube rule)."""
+    uncertified = (status != SOLVED) & (status >= 0)
+    degraded = obs.degraded
+    fall = degraded & (uncertified | (obs.tube > tube_limit))
+    return fall | uncertified if on_infeasible else fall
+
+
+class FallbackLayer(SafetyLayer):
+    """Run ``inner`` and, per world, switch to ``scene.fallback_action(obs, hold)`` (clamped to
+    the input bounds) where :func:`fallback_mask` says so; ``SafetyInfo.fallback`` marks those
+    worlds. ``hold [N, d]`` is each world's estimate ``obs.z_hat`` latched on the step it entered
+    the fallback (kept while it stays there: hover or brake AT that place, not drift from it).
+
+    Args:
+        inner: the safety layer whose action is kept elsewhere.
+        scene: supplies ``fallback_action``, ``FALLBACK_TUBE`` and ``FALLBACK_ON_INFEASIBLE``.
+        tube_limit: overrides the scene's ``FALLBACK_TUBE`` (> 0, state units; ``inf``: none).
+    """
+
+    def __init__(self, inner: SafetyLayer, scene: Scene, tube_limit: float | None = None):
+        super().__init__(scene)
+        limit = float(scene.FALLBACK_TUBE if tube_limit is None else tube_limit)
+        if not limit > 0.0:
+            raise ValueError(f"tube_limit: got {limit!r}; accepted: > 0 (state units) or inf")
+        self.inner, self.tube_limit = inner, limit
+        self.hold = self.active = None
+        self.on_infeasible = bool(scene.FALLBACK_ON_INFEASIBLE)
+
+    def reset(self, episode: Episode) -> None:
+        self.inner.reset(episode)
+        self.hold = self.active = None
+
+    def act(self, obs: Observation, u_nom: torch.Tensor) -> tuple[torch.Tensor, SafetyInfo]:
+        u, info = self.inner.act(obs, u_nom)
+        fall = fallback_mask(obs, info.status, self.tube_limit, self.on_infeasible)
+        if self.hold is None:
+            self.hold, self.active = obs.z_hat.clone(), torch.zeros_like(fall)
+        self.hold = torch.where((fall & ~self.active)[:, None], obs.z_hat, self.hold)
+        self.active = fall
+        u_fb = self.scene.fallback_action(obs, self.hold)
+        u_fb = torch.minimum(torch.maximum(u_fb, self.u_min), self.u_max)
+        u = torch.where(fall[:, None], u_fb.to(u.dtype), u)
+        return u, SafetyInfo(info.status, info.slack, info.margin, fallback=fall | info.fallback)

@@ -1,0 +1,192 @@
+"""Safe degradation: each scene's fallback action against its physics (hover, brake and hold,
+the process scenes' safe-side inputs), the grid's no-information argument in numbers, and the
+FallbackLayer's switching rules."""
+
+import math
+
+import pytest
+import torch
+
+from bundlewarp.filter import FAILED, SLACK, SOLVED
+from bundlewarp.loop import Observation
+from bundlewarp.safety import FallbackLayer, SafetyInfo, SafetyLayer
+from bundlewarp.scenes.base import Scene
+
+
+def observe(scene, z_hat, degraded=None, tube=None):
+    """An observation whose estimate is ``z_hat`` (the tests hand in the true learned state)."""
+    n = z_hat.shape[0]
+    e = torch.zeros(n, 1)
+    return Observation(t=0, z_hat=z_hat, z_meas=z_hat, z_radius=torch.zeros_like(z_hat), env=e,
+                       env_radius=e, env_now=e, env_now_radius=e, goal=torch.zeros(n, 1), y=z_hat,
+                       radius=torch.zeros_like(z_hat), degraded=degraded, tube=tube)
+
+
+def fly(scene, x, steps, hold=False):
+    """Fly the fallback from the true state for ``steps``; ``hold``: hold the start's estimate."""
+    xs, z0 = [x], scene.learn_state(x)
+    for _ in range(steps):
+        x = scene.step(x, scene.fallback_action(observe(scene, scene.learn_state(x)), z0 if hold else None))
+        xs.append(x)
+    return torch.stack(xs)
+
+
+def test_base_scene_has_no_fallback_and_says_which():
+    class Bare(Scene):
+        pass
+    bare = Bare()
+    bare.spec = type("S", (), {"name": "bare"})()
+    with pytest.raises(NotImplementedError, match="bare"):
+        bare.fallback_action(None)
+
+
+def test_quadrotor_hover_balances_gravity_and_speed_decays():
+    from bundlewarp.scenes.quadrotor import GRAVITY, K_F, MASS, QuadrotorScene
+    scene = QuadrotorScene(4, seed=0)
+    ep = scene.reset(0)
+    x = ep.x0.clone()
+    x[:, 2] = 1.0  # mid-air, away from the floor
+    x[:, 7:10] = 0.5 * torch.nn.functional.normalize(torch.randn(4, 3, generator=torch.Generator().manual_seed(0)), dim=1)
+    # at rest and level the hover command is the firmware's hover thrust m g
+    rest = x.clone()
+    rest[:, 7:10] = 0.0
+    u0 = scene.fallback_action(observe(scene, scene.learn_state(rest)))
+    assert torch.equal(u0, torch.zeros_like(u0))
+    omega = scene.rotor_command(rest, u0)
+    torch.testing.assert_close(K_F * (omega ** 2).sum(1), torch.full((4,), MASS * GRAVITY), rtol=1e-3, atol=0)
+    xs = fly(scene, x, 500)  # 1 s, velocity loop alone
+    speed = xs[:, :, 7:10].norm(dim=2)
+    assert (speed[-1] < 0.12).all(), speed[-1]
+    assert (speed[-1] < 0.25 * speed[0]).all()
+    # with the held position: back to it and at rest there (braking distance 0.5 v²/a + v/k_d)
+    xs = fly(scene, x, 1000, hold=True)
+    away = (xs[:, :, 0:3] - x[:, None, 0:3].transpose(0, 1)).norm(dim=2)
+    assert (away.amax(0) < 0.5 * 0.5 ** 2 / 4.0 + 0.5 / 9.0 + 0.02).all(), away.amax(0)
+    # offset: the thrust residual (≤ ~1.1 m/s²: mass, k_f ±5 %, g) over k_p = 25 1/s²
+    assert (away[-1] < 0.05).all() and (xs[-1, :, 7:10].norm(dim=1) < 0.02).all()
+
+
+def test_franka_brakes_and_holds_within_joint_limits_and_torques():
+    from bundlewarp.scenes.franka import DOF, TAU_MAX, FrankaScene
+    scene = FrankaScene(4, seed=0)
+    ep = scene.reset(0)
+    x = ep.x0.clone()
+    g = torch.Generator().manual_seed(1)
+    x[:, DOF:] = 0.5 * torch.sign(torch.randn(4, DOF, generator=g))
+    tau = scene.fallback_action(observe(scene, scene.learn_state(x)))
+    assert (tau.abs() <= torch.tensor(TAU_MAX) + 1e-5).all()
+    xs = fly(scene, x, 60)  # 0.6 s, velocity loop alone: speeds fall 0.5 -> the payload's sag
+    qd = xs[:, :, DOF:].abs().amax(dim=2)
+    assert (qd[-1] < 0.05).all(), qd[-1]
+    xs = fly(scene, x, 100, hold=True)  # 1 s holding the start
+    qd = xs[:, :, DOF:].abs().amax(dim=2)
+    assert (qd[-1] < 0.01).all(), qd[-1]
+    joints = torch.stack([scene.constraints(xt)[:, :DOF] for xt in xs])
+    assert (joints >= 0).all()
+    # held: back within 10 mrad of the start (braking ran ≤ v/k_d = 0.025 rad past it)
+    assert ((xs[-1, :, :DOF] - x[:, :DOF]).abs() < 0.01).all(), (xs[-1, :, :DOF] - x[:, :DOF]).abs().amax()
+
+
+def test_reactor_full_cooling_no_feed_cools_and_keeps_quality():
+    from bundlewarp.scenes.reactor import TARGET_CONVERSION, ReactorScene
+    scene = ReactorScene(8, seed=0)
+    ep = scene.reset(3)
+    x = ep.x0.clone()
+    x[:, 0] = x[:, 3] = 85.0  # at the runaway limit
+    xs = fly(scene, x, 60)  # 30 min
+    T, cb = xs[:, :, 0], xs[:, :, 2]
+    assert (T[1:] < T[:-1]).all()
+    assert (cb[1:] >= cb[:-1] - 1e-5).all()
+    assert (torch.stack([scene.constraints(xt) for xt in xs[1:]]) >= 0).all()
+    conv = torch.stack([scene.conversion(xt) for xt in xs])
+    assert (conv[1:] >= conv[:-1] - 1e-5).all()
+    assert (conv[-1] >= TARGET_CONVERSION).all()
+
+
+def test_grid_fallback_restores_a_seen_step_and_no_blind_input_can():
+    from bundlewarp.scenes.grid import D_RANGE, F_LIMIT, STEP_RANGE, GridScene
+    scene = GridScene(8, seed=0)
+    ep = scene.reset(0)
+    xs = fly(scene, ep.x0.clone(), 600)  # 12 s, the step seen through the true state
+    f = xs[1:, :, 4:8]
+    assert (f.abs() <= F_LIMIT).all(), f.abs().amax()
+    assert (f[-100:].abs() < 0.05).all()
+    # blind (the estimate frozen at rest, every PMU gone before the step): the fallback holds
+    # generation and the damping alone carries the step, ΔP / ΣD > 0.5 Hz for any step and world
+    x = ep.x0.clone()
+    rest = torch.zeros(8, 8)
+    for _ in range(2500):  # 50 s: five of the slowest time constants ΣM/ΣD (≤ 720/60 s)
+        x = scene.step(x, scene.fallback_action(observe(scene, rest)))
+    steady = -ep.params["step"].sum(1) / ep.params["D"].sum(1)
+    torch.testing.assert_close(x[:, 4:8], steady[:, None].expand(8, 4), rtol=0.03, atol=0.0)
+    assert (steady.abs() > F_LIMIT).all()
+    # the argument: band x damping (≤ 4·30 kW/Hz · 2·0.5 Hz = 120 kW of generation) < the steps' spread
+    assert 4 * D_RANGE[1] * 2 * F_LIMIT < STEP_RANGE[1] - STEP_RANGE[0]
+
+
+def test_building_fallback_holds_every_zone_in_the_comfort_band():
+    from bundlewarp.scenes.building import BuildingScene
+    scene = BuildingScene(8, seed=0)
+    ep = scene.reset(0)
+    xs = fly(scene, ep.x0.clone(), 1440)  # the day
+    T = xs[:, :, 0:3]
+    m = torch.stack([scene.constraints(xt) for xt in xs[1:]])
+    occupied = torch.stack([scene.occupied(xt[:, 6]) for xt in xs[1:]])
+    assert (m[occupied] >= 0).all()
+    assert ((T[-1] - 23.0).abs() <= 1.7).all()
+
+
+class Fixed(SafetyLayer):
+    """A stand-in inner layer: returns ``u_nom`` with a set status."""
+
+    def __init__(self, scene, status):
+        super().__init__(scene)
+        self.status = status
+
+    def act(self, obs, u_nom):
+        n = u_nom.shape[0]
+        return u_nom, SafetyInfo(self.status, torch.zeros(n), torch.zeros(n, 2))
+
+    def reset(self, episode):
+        pass
+
+
+def test_fallback_layer_switches_degraded_uncertified_or_past_the_tube():
+    from bundlewarp.scenes.reactor import ReactorScene
+    scene = ReactorScene(6, seed=0)
+    z = scene.learn_state(scene.reset(0).x0)
+    status = torch.tensor([SOLVED, SLACK, FAILED, SOLVED, SLACK, SOLVED], dtype=torch.int8)
+    degraded = torch.tensor([True, True, True, True, False, False])
+    tube = torch.tensor([0.0, 0.0, 0.0, 2.0, 0.0, 2.0])
+    u_nom = torch.tensor([[60.0, 0.4]]).repeat(6, 1)
+    layer = FallbackLayer(Fixed(scene, status), scene)
+    assert layer.tube_limit == scene.FALLBACK_TUBE == 1.0
+    layer.reset(None)
+    u, info = layer.act(observe(scene, z, degraded, tube), u_nom)
+    expected = torch.tensor([False, True, True, True, False, False])
+    # the hold point is latched on entry and kept while in fallback
+    torch.testing.assert_close(layer.hold, z)
+    u, info = layer.act(observe(scene, z + 1.0, degraded, tube), u_nom)
+    torch.testing.assert_close(layer.hold[expected], z[expected])
+    torch.testing.assert_close(layer.hold[~expected], z[~expected])
+    assert torch.equal(info.fallback, expected)
+    torch.testing.assert_close(u[expected], torch.tensor([[20.0, 0.0]]).repeat(3, 1))
+    torch.testing.assert_close(u[~expected], u_nom[~expected])
+    # a scene that opts in falls back on every uncertified step, fault or none
+    scene.FALLBACK_ON_INFEASIBLE = True
+    try:
+        _, info = FallbackLayer(Fixed(scene, status), scene).act(observe(scene, z, degraded, tube), u_nom)
+    finally:
+        del scene.FALLBACK_ON_INFEASIBLE
+    assert torch.equal(info.fallback, torch.tensor([False, True, True, True, True, False]))
+    # no filter (status −1): only the tube rule applies
+    _, info = FallbackLayer(Fixed(scene, torch.full((6,), -1, dtype=torch.int8)), scene).act(
+        observe(scene, z, degraded, tube), u_nom)
+    assert torch.equal(info.fallback, torch.tensor([False, False, False, True, False, False]))
+    with pytest.raises(ValueError, match="tube_limit"):
+        FallbackLayer(Fixed(scene, status), scene, tube_limit=0.0)
+
+
+def test_safety_info_fallback_defaults_to_false():
+    info = SafetyInfo(torch.zeros(3, dtype=torch.int8), torch.zeros(3), torch.zeros(3, 1))
+    assert info.fallback.dtype == torch.bool and not info.fallback.any()
