@@ -36,8 +36,14 @@ A world reported SOLVED satisfies every row to 1e-8 in rescaled units (row norm 
 half-width 1) at the returned u, checked after the cast to the output dtype (float32 outputs are
 solved against rows tightened by their rounding), and the box exactly; any result that does not is
 reported FAILED. Every output is finite. The optimum is exact to the rounding of the inputs:
-a nominal far outside the box (|v_nom| ≫ 1) costs |v_nom|·1e-16 of accuracy. Outputs are detached:
-the filter is not differentiable.
+a nominal far outside the box (|v_nom| ≫ 1) costs |v_nom|·1e-16 of accuracy.
+
+Gradients: by default the outputs are detached. ``solve(..., differentiable=True)`` returns the
+same ``u`` carrying the exact derivative with respect to every input that requires grad, by
+implicit differentiation of the KKT system on the solution's active set
+(:mod:`bundlewarp.filter_grad`; the slack optimum likewise on its violated rows), with
+``FilterInfo.exact_grad`` marking the worlds it covers (FAILED worlds, or a world whose
+active-set formula does not reproduce its solution, get a zero gradient and False).
 """
 
 from __future__ import annotations
@@ -53,6 +59,7 @@ import proxsuite
 import torch
 import warp as wp
 
+from .filter_grad import attach_gradient
 from .kernels import qp as qpk
 
 __all__ = ["FilterInfo", "SafetyFilter", "BACKENDS", "SOLVED", "SLACK", "FAILED"]
@@ -83,6 +90,8 @@ class FilterInfo:
     iterations: int32, solver iterations (0 for the closed form).
     exact_fallback: bool, the world was re-solved by the exact DAQP path because the backend did not
         return a certified optimum (always False for ``daqp`` and ``closed_form``).
+    exact_grad: bool, with ``differentiable=True`` only (else None): ``u`` of this world carries the
+        exact active-set gradient (False: FAILED, or the formula did not reproduce ``u``; zero gradient).
     """
 
     status: torch.Tensor
@@ -91,6 +100,7 @@ class FilterInfo:
     slack: torch.Tensor
     iterations: torch.Tensor
     exact_fallback: torch.Tensor
+    exact_grad: torch.Tensor | None = None
 
 
 @dataclass
@@ -565,17 +575,23 @@ class SafetyFilter:
         self._batches = {}  # (N, n, c) -> ProxSuite BatchQP, kept across calls (warm starts)
         self._workspaces = {}  # (N, n, c, device) -> _Workspace (kernel arrays and recorded launches)
 
-    def solve(self, u_nom, A, l, u_min, u_max, scale=None) -> tuple[torch.Tensor, FilterInfo]:
+    def solve(self, u_nom, A, l, u_min, u_max, scale=None, differentiable: bool = False
+              ) -> tuple[torch.Tensor, FilterInfo]:
         """Filter a batch. u_nom [N,n], A [N,c,n], l [N,c] (-inf: inactive row), u_min/u_max [n] or
         [N,n], all one float dtype and device; scale [n] or [N,n] > 0 (optional): the unit of each
         input's change in the objective. Returns u [N,n] (input dtype) and a :class:`FilterInfo`.
+        differentiable: u carries the exact active-set gradient with respect to the inputs that
+        require grad (module docstring; ``FilterInfo.exact_grad`` says per world where it holds).
         """
+        if not isinstance(differentiable, bool):
+            raise ValueError(f"differentiable: must be a bool, got {differentiable!r}")
         N, n, c = _shapes(u_nom, A, l, u_min, u_max, scale)
         dtype, dev = u_nom.dtype, u_nom.device
         if N == 0:
             empty = torch.zeros(0, device=dev)
             return u_nom.detach().clone(), FilterInfo(
-                empty.to(torch.int8), empty.bool(), empty.bool(), empty.to(dtype), empty.to(torch.int32), empty.bool()
+                empty.to(torch.int8), empty.bool(), empty.bool(), empty.to(dtype), empty.to(torch.int32), empty.bool(),
+                empty.bool() if differentiable else None,
             )
         key = (N, n, c, dev)
         ws = self._workspaces.get(key)
@@ -593,7 +609,11 @@ class SafetyFilter:
             u, slack = t["u_out"].clone(), t["slack"].clone()
         else:
             u, slack = t["u_out"].to(dtype), t["slack"].to(dtype)
-        return u, FilterInfo(
+        info = FilterInfo(
             status=t["status"].clone(), solved=t["solved"].clone(), infeasible=t["infeasible"].clone(),
             slack=slack, iterations=t["iterations"].clone(), exact_fallback=fallback,
         )
+        if differentiable:
+            u, info.exact_grad = attach_gradient(u, info.status, u_nom, A, l, u_min, u_max, scale,
+                                                 self.slack_penalty, SOLVED, SLACK)
+        return u, info
