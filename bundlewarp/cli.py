@@ -110,7 +110,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "list":
         print("scenes: " + ", ".join(sorted(REGISTRY)))
         for m in METHODS.values():
-            print(f"method {m.name:9s} {m.description}")
+            where = "all scenes" if m.scenes is None else ", ".join(m.scenes)
+            print(f"method {m.name:14s} [{where}] {m.description}")
         return 0
     methods = tuple(x for item in (args.method or ["none,cbf,mcbf"]) for x in item.split(",") if x)
     cfg = RunConfig(scene=args.scene, methods=methods, trials=args.trials, seed=args.seed, scale=args.scale,

@@ -15,7 +15,9 @@ import torch
 
 from ..loop import ClosedLoop
 from ..policies import Policy, StraightPolicy
-from ..safety import CBFLayer, FilterSettings, PassThrough, SafetyLayer
+from ..safety import FilterSettings, SafetyLayer
+from ..safety.region import OperatingRegion
+from ..safety.registry import SafetyContext, make_layer
 from ..scenes.base import Episode, Scene
 from ..sensors import Fault
 from .methods import Method
@@ -24,17 +26,18 @@ __all__ = ["FilterSettings", "safety_layer", "run_episode"]
 
 
 def safety_layer(scene: Scene, method: Method, model, settings: FilterSettings,
-                 model_error: torch.Tensor | None) -> SafetyLayer:
-    """The safety layer of ``method``: none (pass-through) or the HOCBF filter, blind or aware."""
-    if not method.filter:
-        return PassThrough(scene)
-    return CBFLayer(scene, model, settings, measurement_aware=method.measurement_aware, model_error=model_error)
+                 model_error: torch.Tensor | None, region: OperatingRegion | None = None) -> SafetyLayer:
+    """The safety layer of ``method`` (its ``safety``: a name in ``bundlewarp.safety.registry.LAYERS``
+    or a factory), built on ``model`` with the filter ``settings``, the model-error bound and the
+    operating ``region`` (the training data; needed by the fixed-bound baselines)."""
+    return make_layer(method.safety, scene, model, SafetyContext(settings, model_error, region))
 
 
 def run_episode(scene: Scene, episode: Episode, method: Method, model, process_var: torch.Tensor,
                 seed: int, faults: Sequence[Fault] = (), settings: FilterSettings = FilterSettings(),
                 steps: int | None = None, progress: bool = True,
-                model_error: torch.Tensor | None = None, policy: Policy | None = None) -> dict[str, torch.Tensor]:
+                model_error: torch.Tensor | None = None, policy: Policy | None = None,
+                region: OperatingRegion | None = None) -> dict[str, torch.Tensor]:
     """Run ``method`` on every world of ``episode`` for ``steps`` (default the protocol horizon).
 
     Args:
@@ -45,6 +48,7 @@ def run_episode(scene: Scene, episode: Episode, method: Method, model, process_v
         model_error: ``[d]`` bound on the model's error per learned-state channel, used by the
             measurement-aware filter (see :func:`bundlewarp.mcbf.barrier_rows`).
         policy: the nominal policy (default the scene's straight-line nominal controller).
+        region: the operating region (training data) for layers with fixed bounds (robust-cbf, mr-cbf).
 
     Returns the record: ``x [T+1, N, n]`` true states, ``z_hat [T+1, N, d]`` estimates,
     ``u_nom, u [T, N, m]``, ``status [T, N]`` (filter status, −1 where no filter ran),
@@ -52,7 +56,7 @@ def run_episode(scene: Scene, episode: Episode, method: Method, model, process_v
     """
     loop = ClosedLoop(scene, model, process_var, seed=seed, faults=faults, steps=steps)
     policy = StraightPolicy(scene, episode) if policy is None else policy
-    layer = safety_layer(scene, method, model, settings, model_error)
+    layer = safety_layer(scene, method, model, settings, model_error, region)
     layer.reset(episode)
     obs = loop.reset(episode)
     u_min = torch.tensor(scene.spec.control_min, device=scene.device)

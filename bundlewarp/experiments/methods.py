@@ -1,41 +1,97 @@
-"""Methods: named recipes that differ only where they truly differ.
+"""Methods: named recipes — nominal policy × learned model × safety layer (+ the fault monitor) —
+so that ours, baselines and ablations differ only where they truly differ.
 
-Every method sees the same measurements, runs the same nominal controller and, where it filters,
-the same learned model, barrier and QP. What changes:
+Every method sees the same measurements, starts, goals, parameters and noise draws; the state
+estimator always predicts with the method's learned model. A recipe names:
 
-- ``none``: the nominal controller alone (no safety filter).
-- ``cbf``: the HOCBF safety filter on the learned model, treating measurements as exact (δ = 0).
-- ``mcbf``: ours: the same filter with the measurement-aware barrier, margins from the fiber radius.
-- ``mcbf-mse``: ablation "w/o bundle": ``mcbf`` on a model trained with the plain MSE loss.
+- ``safety``: a layer of :data:`bundlewarp.safety.registry.LAYERS` (``pass``, ``cbf``, ``mcbf``,
+  ``robust-cbf``, ``mr-cbf``) or a factory ``(scene, model, ctx) -> SafetyLayer``;
+- ``model``: which learned model (:class:`ModelVariant`: loss ``bundle``/``mse``, symmetry-invariant
+  inputs on/off), each trained once per run into its own file;
+- ``policy``: ``None`` (the run's nominal policy) or a nominal policy's name
+  (``bundlewarp.policies.NOMINALS``);
+- ``monitor``: run the sensor fault monitor in the measurement path (``bundlewarp.monitor``);
+- ``scenes``: ``None`` (applies to every scene) or the scenes it applies to.
+
+Adding a method is one layer module under ``bundlewarp/safety/`` (with its ``LAYERS`` line) and one
+line below. The ablations are ``mcbf`` with one part changed (``dataclasses.replace``), so they
+follow ``mcbf``'s other settings.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import Callable
+
+__all__ = ["ModelVariant", "Method", "METHODS", "get_method"]
+
+LOSSES = ("bundle", "mse")
+
+
+@dataclass(frozen=True)
+class ModelVariant:
+    """Which learned model a method uses: the dynamics ``loss`` (``bundle``: the bundle-weighted
+    loss; ``mse``: plain MSE) and ``symmetry`` (the scene's symmetry-invariant inputs, or
+    ``NeuralODE(invariance=None)``)."""
+
+    loss: str = "bundle"
+    symmetry: bool = True
+
+    def __post_init__(self):
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss: got {self.loss!r}; accepted: {list(LOSSES)}")
+
+    @property
+    def key(self) -> str:
+        """The model's file stem: ``bundle``, ``mse``, ``bundle-nosym``, …"""
+        return self.loss + ("" if self.symmetry else "-nosym")
 
 
 @dataclass(frozen=True)
 class Method:
-    """A recipe. ``filter``: run the safety filter. ``measurement_aware``: use fiber radii in the
-    barrier. ``loss``: the dynamics loss of the model the filter uses (``bundle`` or ``mse``).
-    ``monitor``: run the sensor fault monitor in the measurement path (``bundlewarp.monitor``)."""
+    """A recipe (module docstring). ``safety``: layer name or factory; ``model``: the learned model;
+    ``policy``: ``None`` (the run's nominal) or a nominal policy's name; ``monitor``: the sensor
+    fault monitor; ``scenes``: ``None`` (everywhere) or the scene names it applies to."""
 
     name: str
-    filter: bool
-    measurement_aware: bool
-    loss: str = "bundle"
-    description: str = ""
+    safety: str | Callable = "pass"
+    model: ModelVariant = ModelVariant()
+    policy: str | None = None
     monitor: bool = False
+    scenes: tuple[str, ...] | None = None
+    description: str = ""
 
+    @property
+    def loss(self) -> str:
+        """The dynamics loss of the method's model (``model.loss``)."""
+        return self.model.loss
+
+    def applies_to(self, scene: str) -> bool:
+        return self.scenes is None or scene in self.scenes
+
+
+_mcbf = Method("mcbf", "mcbf", monitor=True, description="measurement-aware HOCBF filter with the fault monitor (ours)")
 
 METHODS: dict[str, Method] = {
     m.name: m
     for m in (
-        Method("none", filter=False, measurement_aware=False, description="nominal controller, no filter"),
-        Method("cbf", filter=True, measurement_aware=False, description="HOCBF filter, measurements taken as exact"),
-        Method("mcbf", filter=True, measurement_aware=True, description="measurement-aware HOCBF filter (ours)"),
-        Method("mcbf-mse", filter=True, measurement_aware=True, loss="mse",
-               description="ablation: mcbf on a model trained without the bundle weighting"),
+        Method("none", "pass", description="nominal policy, no filter"),
+        Method("cbf", "cbf", description="HOCBF filter, measurements taken as exact"),
+        _mcbf,
+        Method("robust-cbf", "robust-cbf",
+               description="RobustSafe (Gurriet et al. 2020): HOCBF with one constant worst-case margin"),
+        Method("mr-cbf", "mr-cbf",
+               description="measurement-robust CBF (Dean et al. 2020): (a + b|u|) eps tightening, SOCP"),
+        dataclasses.replace(_mcbf, name="mcbf-nomon", monitor=False,
+                            description="ablation w/o monitor: mcbf trusting every reading (no isolation, no fallback)"),
+        dataclasses.replace(_mcbf, name="mcbf-mse", model=ModelVariant(loss="mse"),
+                            description="ablation w/o bundle: mcbf on a model trained with plain MSE"),
+        dataclasses.replace(_mcbf, name="mcbf-nofilter", safety="pass",
+                            description="ablation w/o mCBF: mcbf's model and monitor, no filter"),
+        dataclasses.replace(_mcbf, name="mcbf-nolie", model=ModelVariant(symmetry=False),
+                            scenes=("worm", "franka", "quadrotor"),  # the scenes with a symmetry group
+                            description="ablation w/o Lie group: mcbf on a model without invariant inputs"),
     )
 }
 

@@ -4,7 +4,7 @@ skipped when that result is already there, so an interrupted run resumes where i
 
 Files: ``config.json``; in the shared model folder ``<root>/models/<model_id>/`` (reused by
 every run that differs only in trials, faults, horizon, gains, methods or nominal policy):
-``data.pt`` (measured training trajectories), ``model-<loss>.pt`` and ``train-<loss>/`` (trainer
+``data.pt`` (measured training trajectories), ``model-<variant>.pt`` and ``train-<variant>/`` (trainer
 checkpoints); in the run folder: ``eval-<nominal>-<method>.pt`` (rollout record: true positions ``pos``, learned
 states ``z`` and margins ``h`` per step, estimates, controls, filter status, per nominal policy and
 method; data and models are shared by every nominal policy); ``metrics.json`` (this invocation's nominal and methods), ``metrics.csv``, ``trials.csv``,
@@ -34,7 +34,8 @@ from ..training.dynamics import TrainConfig, train_dynamics
 from . import report
 from ..policies import NOMINALS, make_policy
 from .episode import FilterSettings, run_episode
-from .methods import get_method
+from ..safety.region import OperatingRegion
+from .methods import ModelVariant, get_method
 
 #: Data and training sizes per scale. The protocol (trials, horizon, noise) is the paper's at both
 #: unless a scene's ``RUN_SCALES`` overrides these keys, its ``horizon`` (steps per trial) or its
@@ -81,7 +82,9 @@ class RunConfig:
         if not self.methods:
             raise ValueError("methods: empty; accepted: one or more of none, cbf, mcbf, mcbf-mse")
         for m in self.methods:
-            get_method(m)
+            if not get_method(m).applies_to(self.scene):
+                raise ValueError(f"methods: {m!r} does not apply to scene {self.scene!r}; it applies to "
+                                 f"{list(get_method(m).scenes)}")
         if self.nominal is not None and self.nominal not in NOMINALS:
             raise ValueError(f"nominal: got {self.nominal!r}; accepted: None (the scene's default) or {list(NOMINALS)}")
         if self.nominal_policy() == "sac" and not (self.policy_checkpoint and os.path.isfile(self.policy_checkpoint)):
@@ -195,19 +198,24 @@ def _model_error_bound(model: NeuralODE, ds, num_worlds: int, quantile: float | 
     return bound
 
 
-def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str, scene) -> tuple[NeuralODE, torch.Tensor, torch.Tensor]:
-    """Train (or load) the Neural ODE with ``loss``; returns it, the estimator's process_var and
+def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str | ModelVariant, scene
+                 ) -> tuple[NeuralODE, torch.Tensor, torch.Tensor]:
+    """Train (or load) the Neural ODE of the model variant ``loss`` (a ``ModelVariant``, or a loss
+    name: that loss with the scene's symmetry); returns it, the estimator's process_var and
     the model error bound."""
-    path = os.path.join(out, f"model-{loss}.pt")
+    variant = loss if isinstance(loss, ModelVariant) else ModelVariant(loss=loss)
+    loss, key = variant.loss, variant.key
+    path = os.path.join(out, f"model-{key}.pt")
     spec = scene.spec
     # the general form has no input matrix to mask: it runs without the scene's wiring
     mask = scene.input_structure() if cfg.control_affine else None
     with torch.random.fork_rng(devices=[]):  # initial weights from the run's seed, not the global stream
         torch.manual_seed(cfg.seed)
-        model = NeuralODE(spec.learn_dim, spec.control_dim, invariance=scene.symmetry(), prior=scene.dynamics_prior(),
+        invariance = scene.symmetry() if variant.symmetry else None
+        model = NeuralODE(spec.learn_dim, spec.control_dim, invariance=invariance, prior=scene.dynamics_prior(),
                           control_affine=cfg.control_affine, input_mask=mask)
     if os.path.exists(path):
-        _log(f"[train:{loss}] reusing {path}")
+        _log(f"[train:{key}] reusing {path}")
         saved = torch.load(path)
         model.load_state_dict(saved["state_dict"])
         return model.to(cfg.device).eval(), saved["process_var"].to(cfg.device), saved["model_error"].to(cfg.device)
@@ -215,9 +223,9 @@ def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str, scene) -> tupl
     ds = finite_difference_dataset(data["z_meas"], data["z_radius"], data["u"], float(data["dt"]), window=s["window"])
     model.fit_normalisation(ds.z, ds.u, ds.zdot)
     tc = TrainConfig(max_epochs=s["max_epochs"], patience=s["patience"], loss=loss)
-    _log(f"[train:{loss}] {len(ds)} samples, up to {tc.max_epochs} epochs")
+    _log(f"[train:{key}] {len(ds)} samples, up to {tc.max_epochs} epochs")
     t0 = time.time()
-    result = train_dynamics(model, ds, tc, checkpoint_dir=os.path.join(out, f"train-{loss}"), seed=cfg.seed)
+    result = train_dynamics(model, ds, tc, checkpoint_dir=os.path.join(out, f"train-{key}"), seed=cfg.seed)
     model.eval()
     with torch.no_grad():
         _, val = ds.split(tc.val_fraction, cfg.seed)
@@ -228,7 +236,7 @@ def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str, scene) -> tupl
     # altogether on the Franka (gains ~0.01 per step: an open-loop estimator).
     process_var = resid.var(0) * spec.dt
     model_error = _model_error_bound(model, ds, data["u"].shape[1], s["model_error_quantile"])
-    _log(f"[train:{loss}] model error bound per channel: {[round(v, 4) for v in model_error.tolist()]}")
+    _log(f"[train:{key}] model error bound per channel: {[round(v, 4) for v in model_error.tolist()]}")
     report.write_torch_atomic(path, {"state_dict": model.state_dict(), "process_var": process_var,
                                      "model_error": model_error,
                                      "best_val": result.best_val, "epochs": result.epochs,
@@ -242,8 +250,9 @@ def learned_model(cfg: RunConfig, out: str, scene, loss: str = "bundle") -> tupl
     return _stage_model(cfg, out, _stage_data(cfg, out), loss, scene)
 
 
-def _stage_eval(cfg: RunConfig, out: str, method_name: str, model, process_var, model_error, scene, episode, faults):
-    nominal = cfg.nominal_policy()
+def _stage_eval(cfg: RunConfig, out: str, method_name: str, model, process_var, model_error, scene, episode, faults,
+                region: OperatingRegion | None = None):
+    nominal = get_method(method_name).policy or cfg.nominal_policy()
     rec_path = os.path.join(out, f"eval-{nominal}-{method_name}.pt")
     if os.path.exists(rec_path):
         _log(f"[eval:{method_name}] reusing {rec_path}")
@@ -255,7 +264,7 @@ def _stage_eval(cfg: RunConfig, out: str, method_name: str, model, process_var, 
     rec = run_episode(scene, episode, method, model, process_var, seed=cfg.seed + 2000,
                       faults=[parse_fault(f) for f in faults],
                       settings=FilterSettings(*cfg.gains()), steps=cfg.sizes()["horizon"],
-                      model_error=model_error, policy=policy)
+                      model_error=model_error, policy=policy, region=region)
     rec["success"] = scene.success(rec)
     # keep what the metrics and plots read, not the full true state (a soft body's particles)
     x = rec.pop("x")
@@ -276,11 +285,11 @@ def metric_record(scene, episode, rec: dict) -> dict:
             "success": rec["success"], "goal_tolerance": spec.goal_tolerance, "dt": spec.dt}
 
 
-def _plots(cfg: RunConfig, out: str, scene, episode, pos: dict, margins: dict) -> None:
+def _plots(cfg: RunConfig, out: str, scene, episode, pos: dict, margins: dict, events: dict | None = None) -> None:
     """``margins.png`` for every scene; ``trajectories.png`` where the scene has spatial obstacles."""
     title = f"{cfg.scene}: {cfg.trials} trials, seed {cfg.seed}"
     try:
-        report.plot_margins(os.path.join(out, "margins.png"), margins, scene.spec.dt, title=title)
+        report.plot_margins(os.path.join(out, "margins.png"), margins, scene.spec.dt, title=title, events=events)
         spheres = scene.obstacle_spheres(episode)
         first = pos[cfg.methods[0]]
         if spheres is not None and first.shape[-1] == 3:
@@ -289,6 +298,42 @@ def _plots(cfg: RunConfig, out: str, scene, episode, pos: dict, margins: dict) -
                                      margin=float(getattr(scene, "d_safe", 0.0)), title=title)
     except ImportError as err:
         _log(f"[plot] skipped: {err}")
+
+
+def degradation(scene, rec: dict, per_trial: dict) -> tuple[dict, dict]:
+    """The fault monitor's and the fallback's view of a rollout record: ``(per-trial, summary)``.
+
+    Per trial (:func:`bundlewarp.metrics.monitor_metrics`; no monitor: nothing flagged): detection
+    time, first block, latency, false alarm, share of steps in fallback. Summary entries
+    (``{mean, std, n}``): ``violating_trials`` (count of trials with a true margin < 0 at some
+    step), ``fallback_steps`` (share), ``detected_trials``, ``false_alarm_trials`` (counts),
+    ``false_alarm_rate`` (share of trials), ``detect_latency`` (median s over detected faulted
+    trials, n: how many), and ``detect_blocks`` (block name -> trials it was flagged first in)."""
+    status = rec["status"]
+    steps, n = status.shape
+    fallback = rec.get("fallback", torch.zeros(steps, n, dtype=torch.bool))
+    blocks = [b.name for b in scene.sensors.blocks]
+    first = rec.get("monitor_first_detection", torch.full((n, len(blocks)), -1, dtype=torch.long))
+    onset = rec.get("fault_onset", torch.full((n, len(blocks)), float("inf")))
+    mon = metrics_mod.monitor_metrics(first, onset, fallback, scene.spec.dt)
+    violating = per_trial["CSR"] < 1.0
+    lat = mon["detect_latency"][~torch.isnan(mon["detect_latency"])]
+    detected = ~torch.isnan(mon["detect_time"])
+
+    def entry(value, count=n):
+        return {"mean": float(value), "std": 0.0, "n": int(count)}
+
+    summary = {
+        "violating_trials": entry(violating.sum()),
+        "fallback_steps": entry(fallback.float().mean(), fallback.numel()),
+        "detected_trials": entry(detected.sum()),
+        "false_alarm_trials": entry(mon["false_alarm"].sum()),
+        "false_alarm_rate": entry(mon["false_alarm"].mean()),
+        "detect_latency": entry(lat.median() if lat.numel() else float("nan"), lat.numel()),
+        "detect_blocks": {blocks[int(b)]: int((mon["detect_block"] == b).sum())
+                          for b in mon["detect_block"][detected].unique().tolist()},
+    }
+    return mon, summary
 
 
 def run(cfg: RunConfig, root: str = "runs") -> dict:
@@ -305,13 +350,14 @@ def run(cfg: RunConfig, root: str = "runs") -> dict:
     scene = make(cfg.scene, cfg.trials, cfg.device, seed=cfg.seed, **cfg.sizes()["scene_params"])
     episode = scene.reset(cfg.seed)
     models = {}
-    summaries, per_trial, pos, margins = {}, {}, {}, {}
+    summaries, per_trial, pos, margins, events = {}, {}, {}, {}, {}
     for name in cfg.methods:
         method = get_method(name)
-        if method.loss not in models:
-            models[method.loss] = _stage_model(cfg, model_out, data, method.loss, scene)
-        model, process_var, model_error = models[method.loss]
-        rec = _stage_eval(cfg, out, name, model, process_var, model_error, scene, episode, cfg.faults)
+        if method.model not in models:
+            models[method.model] = _stage_model(cfg, model_out, data, method.model, scene)
+        model, process_var, model_error = models[method.model]
+        rec = _stage_eval(cfg, out, name, model, process_var, model_error, scene, episode, cfg.faults,
+                          region=OperatingRegion.from_data(data, seed=cfg.seed))
         mrec = metric_record(scene, episode, rec)
         per_trial[name] = metrics_mod.compute(mrec)
         summaries[name] = metrics_mod.summarize(per_trial[name])
@@ -320,6 +366,11 @@ def run(cfg: RunConfig, root: str = "runs") -> dict:
         summaries[name]["filter_failed_steps"] = {"mean": float((rec["status"] == 2).float().mean()), "std": 0.0,
                                                   "n": int(rec["status"].numel())}
         summaries[name]["seconds"] = {"mean": float(rec["seconds"]), "std": 0.0, "n": 1}
+        summaries[name]["MMC"]["min"] = float(per_trial[name]["MMC"].min())
+        mon, degraded = degradation(scene, rec, per_trial[name])
+        per_trial[name].update(mon)
+        summaries[name].update(degraded)
+        events[name] = {"detect": mon["detect_time"], "fallback": rec.get("fallback")}
         pos[name] = mrec["pos"]
         margins[name] = rec["h"].amin(-1)
     report.write_json_atomic(os.path.join(out, "metrics.json"), summaries)
@@ -329,9 +380,10 @@ def run(cfg: RunConfig, root: str = "runs") -> dict:
                             {**{f"pos_{k}": v.numpy() for k, v in pos.items()},
                              **{f"margin_{k}": v.numpy() for k, v in margins.items()},
                              "goal": episode.goal.cpu().numpy(), "obstacles": episode.obstacles.cpu().numpy()})
-    _plots(cfg, out, scene, episode, pos, margins)
+    _plots(cfg, out, scene, episode, pos, margins, events)
     table = report.format_table({k: {m: v[m] for m in metrics_mod.METRICS} for k, v in summaries.items()})
     print(f"nominal policy: {cfg.nominal_policy()}")
     print(table)
+    print(report.format_safety_table(summaries, filtered={m for m in cfg.methods if get_method(m).safety != "pass"}))
     return summaries
 

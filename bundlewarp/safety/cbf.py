@@ -10,7 +10,7 @@ import torch
 
 from ..filter import SafetyFilter
 from ..loop import Observation
-from ..mcbf import barrier_rows
+from ..mcbf import BarrierRows, barrier_rows
 from ..scenes.base import Scene
 from .base import SafetyInfo, SafetyLayer
 
@@ -45,14 +45,27 @@ class CBFLayer(SafetyLayer):
         self.scale = None if spec.control_scale is None else torch.tensor(spec.control_scale, device=scene.device)
         self.filter = SafetyFilter(backend=settings.backend)
 
+    def rows(self, obs: Observation, u_nom: torch.Tensor, aware: bool | None = None,
+             fused: bool | None = None) -> BarrierRows:
+        """The barrier rows at ``obs`` linearised at ``u_nom``: measurement-aware or blind (``aware``;
+        default the layer's own), on the fused environment estimate or this step's reading
+        (``fused``; default: fused when aware)."""
+        s = self.settings
+        aware = self.aware if aware is None else aware
+        env = obs.env if (aware if fused is None else fused) else obs.env_now
+        return barrier_rows(self.scene.barrier, self.model, obs.z_meas, env, u_nom, self.scene.spec.config_dim,
+                            self.scene.spec.relative_degree, alpha1=s.alpha1, alpha2=s.alpha2,
+                            z_radius=obs.z_radius if aware else None,
+                            env_radius=obs.env_radius if aware else None,
+                            model_error=self.model_error if aware else None)
+
+    def solve(self, u_nom: torch.Tensor, A: torch.Tensor, l: torch.Tensor, margin: torch.Tensor
+              ) -> tuple[torch.Tensor, SafetyInfo]:
+        """The QP on rows ``A [N, c, m] u ≥ l [N, c]``; ``margin [N, c]`` is reported as is."""
+        u, info = self.filter.solve(u_nom, A, l, self.u_min, self.u_max, scale=self.scale)
+        return u, SafetyInfo(info.status.to(torch.int8), info.slack.float(), margin)
+
     def act(self, obs: Observation, u_nom: torch.Tensor) -> tuple[torch.Tensor, SafetyInfo]:
-        spec, s = self.scene.spec, self.settings
         u_nom = torch.minimum(torch.maximum(u_nom, self.u_min), self.u_max)
-        env = obs.env if self.aware else obs.env_now
-        rows = barrier_rows(self.scene.barrier, self.model, obs.z_meas, env, u_nom, spec.config_dim,
-                            spec.relative_degree, alpha1=s.alpha1, alpha2=s.alpha2,
-                            z_radius=obs.z_radius if self.aware else None,
-                            env_radius=obs.env_radius if self.aware else None,
-                            model_error=self.model_error if self.aware else None)
-        u, info = self.filter.solve(u_nom, rows.A, rows.l, self.u_min, self.u_max, scale=self.scale)
-        return u, SafetyInfo(info.status.to(torch.int8), info.slack.float(), rows.margin)
+        rows = self.rows(obs, u_nom)
+        return self.solve(u_nom, rows.A, rows.l, rows.margin)
