@@ -40,6 +40,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="obstacles per trial (quadrotor, franka, worm; default: the protocol's 1)")
     r.add_argument("--out", default="runs", help="folder for run results")
     sub.add_parser("list", help="list scenes and methods")
+    tb = sub.add_parser("table", help="one scene's methods over several runs (seeds): mean ± 95 % CI")
+    tb.add_argument("runs", nargs="+", help="`bundlewarp run` folders of one scene (one per seed)")
+    tb.add_argument("--metrics", default="SR,CSR,MMC,ACM,CS", help="comma-separated metric names")
     t = sub.add_parser("train-policy", help="train a SAC nominal policy inside the closed loop with a safety layer")
     t.add_argument("scene", help=f"one of {sorted(REGISTRY)}")
     t.add_argument("--scale", default="quick", choices=("quick", "paper"),
@@ -107,6 +110,14 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as err:
             print(f"bundlewarp: error: {err}", file=sys.stderr)
             return 2
+    if args.command == "table":
+        from .experiments.compare import seed_table
+        try:
+            print(seed_table(args.runs, tuple(x for x in args.metrics.split(",") if x)))
+        except ValueError as err:
+            print(f"bundlewarp: error: {err}", file=sys.stderr)
+            return 2
+        return 0
     if args.command == "list":
         print("scenes: " + ", ".join(sorted(REGISTRY)))
         for m in METHODS.values():
