@@ -29,7 +29,7 @@ from collections.abc import Mapping
 
 import torch
 
-__all__ = ["METRICS", "PERCENT", "UNITS", "compute", "summarize"]
+__all__ = ["METRICS", "PERCENT", "UNITS", "MONITOR_METRICS", "compute", "monitor_metrics", "summarize"]
 
 #: Metric names in table order.
 METRICS = ("SR", "PL", "GRS", "FSE", "MMC", "AMC", "CSR", "ACM", "CS")
@@ -133,6 +133,58 @@ def compute(record: Mapping) -> dict[str, torch.Tensor]:
         "CSR": safe.float().mean(dim=0),
         "ACM": torch.linalg.vector_norm(u_norm, dim=2).mean(dim=0),
         "CS": torch.linalg.vector_norm(u_norm[1:] - u_norm[:-1], dim=2).mean(dim=0),
+    }
+
+
+#: Per-trial fault-monitor and fallback metrics (:func:`monitor_metrics`), in trials.csv order.
+MONITOR_METRICS = ("detect_time", "detect_block", "detect_latency", "false_alarm", "fallback_share")
+
+
+def monitor_metrics(first_detection: torch.Tensor, onset: torch.Tensor, fallback: torch.Tensor,
+                    dt: float) -> dict[str, torch.Tensor]:
+    """Per-trial detection and degradation metrics of one rollout.
+
+    Args:
+        first_detection: ``[N, B]`` int, the step at which the monitor first flagged each sensor
+            block (its reading at time ``step·dt``), −1 where never.
+        onset: ``[N, B]`` seconds from which a fault acts on each block, ``inf`` where none ever
+            does (0: from the start, e.g. extra noise or a delay).
+        fallback: ``[T, N]`` bool, the steps on which the scene's fallback action was applied.
+        dt: seconds per step (> 0).
+
+    Returns ``{name: [N] float32}`` for :data:`MONITOR_METRICS`:
+
+    - detect_time: first detection over the blocks (s); NaN where nothing was flagged.
+    - detect_block: the block flagged first (index into ``sensors.blocks``; the lowest index on a
+      tie); −1 where none.
+    - detect_latency: detect_time minus the first onset over the blocks (s), for a world with a
+      fault and no false alarm; NaN otherwise.
+    - false_alarm: 1 where some block was flagged before any fault acted on it (a flag on a
+      block no fault ever strikes counts, at any time), else 0.
+    - fallback_share: share of the T steps in fallback (0..1).
+    """
+    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt: got {dt!r}; accepted: a finite number > 0 (s)")
+    if first_detection.ndim != 2 or onset.shape != first_detection.shape:
+        raise ValueError(f"first_detection, onset: shapes {tuple(first_detection.shape)}, {tuple(onset.shape)}; "
+                         "accepted: both [N, B]")
+    n = first_detection.shape[0]
+    if fallback.ndim != 2 or fallback.shape[1] != n or fallback.dtype != torch.bool:
+        raise ValueError(f"fallback: got {fallback.dtype} {tuple(fallback.shape)}; accepted: [T, N={n}] torch.bool")
+    flagged = first_detection >= 0
+    t_flag = torch.where(flagged, first_detection.double() * dt, torch.full_like(onset, math.inf, dtype=torch.float64))
+    first = t_flag.min(dim=1)
+    any_flag = flagged.any(dim=1)
+    nan = torch.full((n,), math.nan, dtype=torch.float64)
+    false = (flagged & (t_flag < onset.double() - 1e-9 * dt)).any(dim=1)
+    start = onset.double().min(dim=1).values
+    latency = torch.where(any_flag & ~false & torch.isfinite(start), first.values - start, nan)
+    return {
+        "detect_time": torch.where(any_flag, first.values, nan).float(),
+        "detect_block": torch.where(any_flag, first.indices, torch.full_like(first.indices, -1)).float(),
+        "detect_latency": latency.float(),
+        "false_alarm": false.float(),
+        "fallback_share": fallback.float().mean(dim=0),
     }
 
 

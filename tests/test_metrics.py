@@ -205,3 +205,31 @@ def test_summary_rejects_non_vectors(bad):
 
 def test_units_cover_every_metric():
     assert set(metrics.UNITS) == set(METRICS) and set(metrics.PERCENT) <= set(METRICS)
+
+
+def test_monitor_metrics_detection_latency_false_alarms_and_fallback_share():
+    from bundlewarp.metrics import MONITOR_METRICS, monitor_metrics
+    inf, nan = float("inf"), float("nan")
+    dt = 0.1
+    # 4 worlds x 2 blocks: a timely detection, a false alarm (before the fault), a flag on a
+    # block no fault strikes, and a world where nothing was flagged
+    first = torch.tensor([[12, -1], [3, -1], [-1, 7], [-1, -1]])
+    onset = torch.tensor([[1.0, inf], [1.0, inf], [0.5, inf], [2.0, inf]])
+    fallback = torch.zeros(10, 4, dtype=torch.bool)
+    fallback[5:, 0] = True
+    out = monitor_metrics(first, onset, fallback, dt)
+    assert tuple(out) == MONITOR_METRICS
+    torch.testing.assert_close(out["detect_time"], torch.tensor([1.2, 0.3, 0.7, nan]), equal_nan=True)
+    torch.testing.assert_close(out["detect_block"], torch.tensor([0.0, 0.0, 1.0, -1.0]))
+    torch.testing.assert_close(out["detect_latency"], torch.tensor([0.2, nan, nan, nan]), equal_nan=True)
+    torch.testing.assert_close(out["false_alarm"], torch.tensor([0.0, 1.0, 1.0, 0.0]))
+    torch.testing.assert_close(out["fallback_share"], torch.tensor([0.5, 0.0, 0.0, 0.0]))
+    # a detection exactly at the onset sample is on time
+    at = monitor_metrics(torch.tensor([[10]]), torch.tensor([[1.0]]), torch.zeros(3, 1, dtype=torch.bool), dt)
+    assert at["false_alarm"].item() == 0.0 and abs(at["detect_latency"].item()) < 1e-6
+    with pytest.raises(ValueError, match="dt"):
+        monitor_metrics(first, onset, fallback, 0.0)
+    with pytest.raises(ValueError, match="onset"):
+        monitor_metrics(first, onset[:, :1], fallback, dt)
+    with pytest.raises(ValueError, match="fallback"):
+        monitor_metrics(first, onset, fallback.float(), dt)

@@ -203,3 +203,54 @@ def test_margin_plot_draws_every_method_and_rejects_bad_input(tmp_path):
         report.plot_margins(tmp_path / "x.png", margins, dt=0.0)
     with pytest.raises(ValueError, match="margins"):
         report.plot_margins(tmp_path / "x.png", {"none": torch.zeros(3)}, dt=0.1)
+
+
+def _safety_summary(violating, trials=10, slack=0.0, fallback=0.0, mmc=0.1):
+    e = lambda v, n=trials: {"mean": float(v), "std": 0.0, "n": n}  # noqa: E731
+    return {"violating_trials": e(violating), "MMC": {"mean": mmc, "std": 0.0, "n": trials, "min": mmc},
+            "filter_slack_steps": e(slack, 1000), "fallback_steps": e(fallback, 1000),
+            "detected_trials": e(3), "false_alarm_trials": e(0), "detect_latency": e(0.25, 3)}
+
+
+def test_safety_table_counts_shares_and_warns_only_for_filtered_violators():
+    rows = {"none": _safety_summary(4, mmc=-0.2), "mcbf": _safety_summary(0, slack=0.0123, fallback=0.5),
+            "cbf": _safety_summary(2, mmc=-0.05)}
+    text = report.format_safety_table(rows, filtered={"mcbf", "cbf"})
+    lines = text.splitlines()
+    assert lines[0].split()[0] == "method" and len(lines) == 2 + 3 + 1
+    mcbf = next(l for l in lines if l.startswith("mcbf"))
+    assert "0/10" in mcbf and "1.23 %" in mcbf and "50.00 %" in mcbf and "0.250" in mcbf
+    warnings = [l for l in lines if l.startswith("WARNING")]
+    assert len(warnings) == 1 and "cbf" in warnings[0] and "2 of 10" in warnings[0] and "-0.0500" in warnings[0]
+    assert "none" not in warnings[0]  # the unfiltered baseline is expected to violate
+    with pytest.raises(ValueError, match="rows"):
+        report.format_safety_table({})
+
+
+def test_metrics_csv_skips_entries_that_are_not_summaries(tmp_path):
+    rows = {"mcbf": {**summarize({"SR": torch.tensor([1.0, 0.0])}), "detect_blocks": {"loc_p": 2}}}
+    report.write_csv_atomic(tmp_path / "m.csv", rows)
+    with open(tmp_path / "m.csv") as f:
+        records = list(csv.reader(f))
+    assert [r[1] for r in records[1:]] == ["SR"]
+
+
+def test_margin_plot_marks_detections_and_fallback(tmp_path):
+    from PIL import Image
+
+    t = torch.linspace(0, 1, 51)[:, None]
+    margins = {"mcbf": 0.2 - 0.1 * t * torch.ones(1, 4)}
+    fallback = torch.zeros(50, 4, dtype=torch.bool)
+    fallback[25:, :2] = True
+    events = {"mcbf": {"detect": torch.tensor([0.5, 0.6, float("nan"), float("nan")]), "fallback": fallback}}
+    plain, marked = tmp_path / "plain.png", tmp_path / "marked.png"
+    report.plot_margins(plain, margins, dt=0.02)
+    report.plot_margins(marked, margins, dt=0.02, events=events)
+    a = Image.open(plain).convert("RGB")
+    b = Image.open(marked).convert("RGB")
+    # the marked plot carries red detection markers and the orange fallback shade
+    def reddish(img):
+        import numpy as np
+        px = np.asarray(img).astype(int)
+        return int(((px[..., 0] > 180) & (px[..., 1] < 120) & (px[..., 2] < 120)).sum())
+    assert reddish(b) > reddish(a)

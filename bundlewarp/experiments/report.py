@@ -17,7 +17,7 @@ import torch
 from ..atomic import write_atomic, write_torch_atomic
 from ..metrics import METRICS, PERCENT, UNITS
 
-__all__ = ["format_table", "write_json_atomic", "write_csv_atomic", "write_trials_csv_atomic",
+__all__ = ["format_table", "format_safety_table", "write_json_atomic", "write_csv_atomic", "write_trials_csv_atomic",
            "write_torch_atomic", "write_npz_atomic", "plot_trajectories"]
 
 Summary = Mapping[str, Mapping[str, float]]  # metric -> {"mean", "std", "n"}, as metrics.summarize
@@ -65,6 +65,46 @@ def format_table(rows: Mapping[str, Summary]) -> str:
     return "\n".join([line(header), rule] + [line(r) for r in body])
 
 
+def format_safety_table(rows: Mapping[str, Mapping], filtered: set[str] | frozenset = frozenset()) -> str:
+    """Per method how safety held and how it degraded, then a ``WARNING`` line for every method in
+    ``filtered`` (a safety filter ran) that violated a constraint in any trial.
+
+    ``rows``: ``{method: summary}`` with the runner's safety entries (each ``{"mean", "std", "n"}``):
+    ``violating_trials`` (count; n the trials), ``MMC``, ``filter_slack_steps`` and
+    ``fallback_steps`` (shares 0..1), ``false_alarm_trials`` (count), ``detected_trials``
+    (count), ``detect_latency`` (median seconds over the detected trials). Missing entries show ``-``.
+    """
+    if not isinstance(rows, Mapping) or not rows:
+        raise ValueError("rows: expected a non-empty dict method -> summary")
+    header = ["method", "violating", "min margin", "on slack", "on fallback", "detected", "false alarms",
+              "median latency (s)"]
+
+    def count(s, key):
+        return "-" if key not in s else f"{int(s[key]['mean'])}/{s[key]['n']}"
+
+    def share(s, key):
+        return "-" if key not in s else f"{100.0 * s[key]['mean']:.2f} %"
+
+    body, warnings = [], []
+    for method, s in rows.items():
+        lat = s.get("detect_latency")
+        body.append([str(method), count(s, "violating_trials"),
+                     "-" if "MMC" not in s else _fmt(s["MMC"].get("min", s["MMC"]["mean"]), 3),
+                     share(s, "filter_slack_steps"), share(s, "fallback_steps"), count(s, "detected_trials"),
+                     count(s, "false_alarm_trials"), "-" if lat is None or math.isnan(lat["mean"]) else f"{lat['mean']:.3f}"])
+        v = s.get("violating_trials")
+        if method in filtered and v is not None and v["mean"] > 0:
+            worst = s["MMC"].get("min", math.nan) if "MMC" in s else math.nan
+            warnings.append(f"WARNING: {method} (a safety filter) violated a constraint in {int(v['mean'])} of "
+                            f"{v['n']} trials (smallest true margin {_fmt(worst, 4)})")
+    widths = [max(len(r[i]) for r in [header] + body) for i in range(len(header))]
+
+    def line(cells):
+        return "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+
+    return "\n".join([line(header), "-" * len(line(header))] + [line(r) for r in body] + warnings)
+
+
 def _plain(obj):
     """JSON-ready copy: tensors and numpy values to lists/numbers, non-finite floats to None."""
     if isinstance(obj, Mapping):
@@ -104,11 +144,13 @@ def _write_csv(path, header: list[str], records: list[list]) -> None:
 
 def write_csv_atomic(path: str | os.PathLike, rows: Mapping[str, Summary]) -> None:
     """Write ``metrics.csv``: columns ``method, metric, mean, std, n``, one row per method × metric
-    (SR and CSR in percent, as summarised; NaN written as ``nan``)."""
+    (SR and CSR in percent, as summarised; NaN written as ``nan``); entries that are not
+    ``{mean, std, n}`` summaries (e.g. per-block counts) stay in metrics.json only."""
     if not isinstance(rows, Mapping):
         raise ValueError("rows: expected a dict method -> summary")
     records = [[method, metric, s["mean"], s["std"], s["n"]]
-               for method, summary in rows.items() for metric, s in summary.items()]
+               for method, summary in rows.items() for metric, s in summary.items()
+               if isinstance(s, Mapping) and "mean" in s]
     _write_csv(path, ["method", "metric", "mean", "std", "n"], records)
 
 
@@ -224,13 +266,39 @@ def plot_trajectories(path_png: str | os.PathLike, pos: Mapping[str, torch.Tenso
     write_atomic(path_png, lambda f: fig.savefig(f, format="png", dpi=110), binary=True)
 
 
+def _mark_events(ax, ev: Mapping, h, dt: float, max_trials: int) -> None:
+    """Detection markers and the fallback share on one margins panel (see :func:`plot_margins`)."""
+    import numpy as np
+
+    detect = ev.get("detect")
+    if detect is not None:
+        d = detect.detach().cpu().double().numpy()[:max_trials]
+        for i, td in enumerate(d):
+            if np.isfinite(td):
+                k = min(int(round(td / dt)), h.shape[0] - 1)
+                ax.plot(td, h[k, i], marker="v", color="C3", markersize=7, linestyle="",
+                        label="fault detected" if i == int(np.argmax(np.isfinite(d))) else None)
+    fb = ev.get("fallback")
+    if fb is not None and fb.numel():
+        share = fb.float().mean(dim=1).cpu().numpy()
+        twin = ax.twinx()
+        tt = dt * (1 + np.arange(share.shape[0]))
+        twin.fill_between(tt, 0.0, share, step="pre", color="C1", alpha=0.25, label="share in fallback")
+        twin.set_ylim(0.0, 1.0)
+        twin.set_ylabel("share in fallback")
+        twin.legend(loc="lower right", frameon=False)
+
+
 def plot_margins(path_png: str | os.PathLike, margins: Mapping[str, torch.Tensor], dt: float,
-                 max_trials: int = 12, title: str | None = None) -> None:
+                 max_trials: int = 12, title: str | None = None, events: Mapping[str, Mapping] | None = None) -> None:
     """Plot the true safety margin over time to a PNG, one panel per method.
 
     margins: ``{method: [T+1, N]}`` smallest constraint margin per step (m, rad, °C, ... — the
     scene's unit), safe when ``>= 0``; dt: seconds per step. The first ``max_trials`` trials are
     drawn thin, the minimum over all trials thick, the boundary ``h = 0`` dashed.
+    events: ``{method: {"detect": [N] s (NaN: none), "fallback": [T, N] bool}}`` (optional, per
+    method): a marker on each drawn trial's curve at its first fault detection, and the share of
+    all trials in fallback shaded against the right axis (0..1).
     """
     try:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -253,6 +321,9 @@ def plot_margins(path_png: str | os.PathLike, margins: Mapping[str, torch.Tensor
         t = dt * torch.arange(h.shape[0]).numpy()
         ax.plot(t, h[:, :max_trials], linewidth=0.8, alpha=0.6)
         ax.plot(t, h.min(axis=1), color="k", linewidth=1.8, label="min over trials")
+        ev = (events or {}).get(method)
+        if ev is not None:
+            _mark_events(ax, ev, h, dt, max_trials)
         ax.axhline(0.0, color="r", linestyle="--", linewidth=1.0, label="h = 0 (boundary)")
         ax.set_title(f"{method}: true margin h(x(t)), {h.shape[1]} trials")
         ax.set_xlabel("time (s)")
