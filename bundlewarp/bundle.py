@@ -8,6 +8,8 @@
   sensing) and small where it is wide.
 - :func:`uncertainty_tube`: the Gronwall bound ε(t) on the estimation error and the measurement tube
   ``T_ε = {y : ‖y − h(φ_t(x))‖ ≤ L_h ε(t) + δ}``.
+- :func:`channel_tube`: the per-channel form of ε(t) with no feedback (dead reckoning from a
+  certified reading), used by the fault monitor when a sensor is isolated.
 - :func:`lipschitz_estimate`: the local Lipschitz constant of a map from its Jacobians (computed,
   not assumed).
 """
@@ -22,7 +24,8 @@ import torch
 from .dynamics import INTEGRATORS
 from .sensors import SensorArray
 
-__all__ = ["MeasurementBundle", "ConnectionEstimator", "kalman_gain", "uncertainty_tube", "lipschitz_estimate"]
+__all__ = ["MeasurementBundle", "ConnectionEstimator", "kalman_gain", "uncertainty_tube", "channel_tube",
+           "lipschitz_estimate"]
 
 
 class MeasurementBundle:
@@ -138,11 +141,48 @@ def uncertainty_tube(t: torch.Tensor, eps0: float, lipschitz_f: float, gain: flo
     return eps, lipschitz_h * eps + radius
 
 
-def lipschitz_estimate(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> torch.Tensor:
-    """Largest spectral norm of the Jacobian ``∂fn/∂x`` over the sample ``x [B, n]``.
+def channel_tube(t: torch.Tensor, eps0: torch.Tensor, lipschitz_f: float, model_error: torch.Tensor) -> torch.Tensor:
+    """Per-channel bound on the error of a dead-reckoned state ``[N, d]`` after ``t [N]`` seconds.
+
+    Dead reckoning from a certified reading (``|e_i(0)| ≤ eps0_i``, ``eps0 [N, d]``) with the
+    learned ``f̂`` (Lipschitz ``L`` in the state) whose error is ``|f̂_i − f_i| ≤ ρ_i``
+    (``model_error [d]``): ``‖e‖' ≤ L‖e‖ + ‖ρ‖`` gives the norm bound ``ε(t)``, the
+    :func:`uncertainty_tube` with gain 0 from ``‖eps0‖`` forced by ``‖ρ‖``. Channel by channel
+    ``|e_i|' ≤ |f̂_i(ẑ) − f̂_i(z)| + ρ_i ≤ L ε + ρ_i``, so
+
+        ``c_i(t) = min(ε(t), eps0_i + ρ_i t + L ∫₀ᵗ ε)``,  ``∫₀ᵗ ε = ‖eps0‖ G(t) + ‖ρ‖ (G(t) − t)/L``,
+
+    ``G(t) = (e^{Lt} − 1)/L``. A position channel thus grows by ``ρ_q t`` plus the integral of the
+    whole tube (the velocity error in it): for a double integrator it is ``e_q0 + e_v0 t + a t²/2``
+    to first order. Returns ``[N, d]``; ``t = 0`` gives ``eps0``."""
+    t = torch.as_tensor(t, dtype=eps0.dtype, device=eps0.device)
+    if not (math.isfinite(lipschitz_f) and lipschitz_f >= 0.0):
+        raise ValueError(f"lipschitz_f: got {lipschitz_f}; accepted: finite, >= 0")
+    rho = torch.as_tensor(model_error, dtype=eps0.dtype, device=eps0.device)
+    if rho.ndim != 1 or rho.shape[0] != eps0.shape[1] or (rho < 0).any() or not torch.isfinite(rho).all():
+        raise ValueError(f"model_error: need [{eps0.shape[1]}] finite values >= 0; got {tuple(rho.shape)}")
+    e0, r = eps0.norm(dim=1), rho.norm()
+    lt = lipschitz_f * t
+    # G = (e^{Lt} − 1)/L and H = (G − t)/L = (e^{Lt} − 1 − Lt)/L², both stable as L t -> 0
+    small = lt < 1e-4
+    safe_l = max(lipschitz_f, 1e-30)
+    g = torch.where(small, t * (1 + lt / 2), torch.expm1(lt) / safe_l)
+    h = torch.where(small, t * t * (0.5 + lt / 6), (torch.expm1(lt) - lt) / (safe_l * safe_l))
+    eps = e0 * torch.exp(lt) + r * g                                            # [N]
+    integral = e0 * g + r * h                                                   # ∫₀ᵗ ε
+    per_channel = eps0 + rho * t[:, None] + lipschitz_f * integral[:, None]
+    return torch.minimum(eps[:, None].expand_as(per_channel), per_channel)
+
+
+def lipschitz_estimate(fn: Callable[..., torch.Tensor], x: torch.Tensor, u: torch.Tensor | None = None) -> torch.Tensor:
+    """Largest spectral norm of the Jacobian ``∂fn/∂x`` over the sample ``x [B, n]`` (with
+    ``u [B, m]``: of ``x ↦ fn(x, u)``, each sample with its own input).
 
     A local Lipschitz constant of ``fn`` on the sampled region (a lower bound of the global one;
     sample the region the tube must cover).
     """
-    jac = torch.func.vmap(torch.func.jacrev(lambda xi: fn(xi.unsqueeze(0)).squeeze(0)))(x)
+    if u is None:
+        jac = torch.func.vmap(torch.func.jacrev(lambda xi: fn(xi.unsqueeze(0)).squeeze(0)))(x)
+    else:
+        jac = torch.func.vmap(torch.func.jacrev(lambda xi, ui: fn(xi.unsqueeze(0), ui.unsqueeze(0)).squeeze(0)))(x, u)
     return torch.linalg.matrix_norm(jac, ord=2).max()

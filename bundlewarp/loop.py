@@ -12,12 +12,14 @@ trainer and the Gymnasium view drive the same loop.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Sequence
 
 import torch
 
 from .bundle import ConnectionEstimator
+from .monitor import FaultMonitor
 from .scenes.base import Episode, Scene
 from .sensors import Fault, MeasurementProcess
 
@@ -91,13 +93,17 @@ class ClosedLoop:
         seed: seeds the measurement noise (identical across methods for paired comparison).
         faults: measurement faults (``bundlewarp.sensors``), applied after the nominal noise.
         steps: the horizon the faults are laid out over (default the scene's protocol horizon).
+        monitor: a :class:`~bundlewarp.monitor.FaultMonitor` in the measurement path (``None``:
+            every reading trusted). Isolated blocks are read with radius +inf, the state channels
+            they fed are dead-reckoned (``Observation.z_radius`` is then the tube), the estimator
+            stops fusing them; ``loop.monitor.record()`` holds detection times and causes.
 
     After :meth:`reset` and each :meth:`step`: ``x`` the true state ``[N, n]``, ``h`` the true
     margins ``[N, c]``, ``t`` the step index.
     """
 
     def __init__(self, scene: Scene, model, process_var: torch.Tensor, seed: int,
-                 faults: Sequence[Fault] = (), steps: int | None = None):
+                 faults: Sequence[Fault] = (), steps: int | None = None, monitor: FaultMonitor | None = None):
         self.scene = scene
         self.steps = scene.spec.horizon if steps is None else int(steps)
         if self.steps < 1:
@@ -105,6 +111,7 @@ class ClosedLoop:
         self.model, self.process_var = model, process_var
         self.seed, self.faults = int(seed), tuple(faults)
         self.estimator = ConnectionEstimator(model, scene.spec.dt, process_var=process_var)
+        self.monitor = monitor
 
     def reset(self, episode: Episode) -> Observation:
         """Start every world at ``episode.x0`` with fresh measurement processes; the first reading."""
@@ -116,7 +123,7 @@ class ClosedLoop:
         self.t = 0
         self.x = episode.x0
         self._env = self._env_radius = None
-        self._measure()
+        self._measure(None)
         self.z_hat = self._z_meas.clone()
         return self.observation()
 
@@ -124,25 +131,42 @@ class ClosedLoop:
         """Apply ``u [N, m]`` to the true plant for one control step; the new observation."""
         with torch.no_grad():
             self.x = self.scene.step(self.x, u)
-            self._measure()
-            self.z_hat = self.estimator.update(self.z_hat, u, self._z_meas,
-                                               self.scene.estimator_radius(self._z_radius))
+            self._measure(u)
+            self.z_hat = self.estimator.update(self.z_hat, u, self._z_meas, self._est_radius)
         self.t += 1
         return self.observation()
 
-    def _measure(self) -> None:
+    def _measure(self, u: torch.Tensor | None) -> None:
+        """Read the sensors (``u``: the control applied since the last reading, ``None`` at reset)."""
         scene = self.scene
+        n, nb, dev = self.x.shape[0], len(scene.sensors.blocks), self.x.device
         with torch.no_grad():
-            self._y, self._radius = self.process.measure(self.x)
-            self._z_meas, self._z_radius = scene.state_measurement(self._y, self._radius)
-            env_now, r_now = scene.environment_estimate(self._y, self._radius, self._z_meas)
-            self._env_now, self._env_now_radius = env_now, (r_now[:, None] if r_now.ndim == 1 else r_now)
+            y, radius = self.process.measure(self.x)
+            z_meas, z_radius = scene.state_measurement(y, radius)
+            if self.monitor is None:
+                self._trusted = torch.ones(n, nb, dtype=torch.bool, device=dev)
+                self._degraded = torch.zeros(n, dtype=torch.bool, device=dev)
+                self._tube = torch.zeros(n, dtype=z_meas.dtype, device=dev)
+                self._est_radius = scene.estimator_radius(z_radius)
+                read = radius
+            else:
+                mon = self.monitor
+                if u is None:
+                    mon.reset(y, radius, self.process.stamp, scene.spec.dt, self.steps)
+                iso = mon.detect(y, radius, self.process.stamp, z_meas, z_radius, u, self._env, self._env_radius)
+                read = torch.where(scene.sensors.expand(iso), torch.full_like(radius, math.inf), radius)
+                z_iso, r_iso = scene.state_measurement(y, read)
+                z_meas, z_radius, lost, self._tube = mon.dead_reckon(z_iso, r_iso, u)
+                self._est_radius = torch.where(lost, torch.full_like(z_radius, math.inf),
+                                               scene.estimator_radius(z_radius))
+                self._trusted, self._degraded = ~iso, mon.isolated.any(1)
+            self._y, self._radius = y, radius
+            self._z_meas, self._z_radius = z_meas, z_radius
+            env_now, r_now = scene.environment_estimate(y, read, z_meas)
+            r_now = r_now[:, None] if r_now.ndim == 1 else r_now
+            self._env_now, self._env_now_radius = env_now, torch.nan_to_num(r_now, nan=math.inf, posinf=math.inf)
             self._env, self._env_radius = fuse_static(self._env, self._env_radius, env_now, self._env_now_radius)
             self.h = scene.constraints(self.x)
-            n, nb = self.x.shape[0], len(scene.sensors.blocks)
-            self._trusted = torch.ones(n, nb, dtype=torch.bool, device=self.x.device)
-            self._degraded = torch.zeros(n, dtype=torch.bool, device=self.x.device)
-            self._tube = torch.zeros(n, dtype=self._z_meas.dtype, device=self.x.device)
 
     def observation(self) -> Observation:
         """The current :class:`Observation` (no true state in it)."""

@@ -30,7 +30,23 @@ sensor ``3σ``). Channels with ``s_k = 0`` (exact channels: a clock, the IMU att
 - ``delay:d``     transport delay of d seconds: the freshest frame taken at least d ago, i.e.
   ``ceil(d/dt)`` whole sampling periods (exact in steps);
 - ``failure:t[:mode]`` from t seconds on, every sensed channel fails: ``stuck`` (default) holds
-  the last good reading, ``zero`` reads 0, ``max`` saturates at the last good reading + 10·s_k.
+  the last good reading, ``zero`` reads 0, ``max`` saturates at the last good reading + 10·s_k;
+- ``failure:random[:mode]`` the same from a time drawn uniformly in ``[0, duration)`` per world
+  (from the process's seeded generator);
+- ``dropout:p``   intermittent: each sample of each sensed block is lost independently with
+  probability p; a lost sample holds the block's last value (what a driver does) with its old
+  sample time.
+
+**Sample times.** Every reading carries the time it was sampled, ``MeasurementProcess.stamp
+[N, B]`` seconds (per block): ``t − nominal_latency`` for a healthy sensor (a sensor's own
+transport delay, e.g. the grid's 100 ms, is part of it), older under :class:`Delay` and for a
+held (dropped) sample. A fault monitor compares the age ``t − stamp`` with the nominal latency.
+
+**What a monitor may know of each sensor** (datasheet facts, not the truth):
+:meth:`SensorArray.valid_range` (physical range per component, default unbounded),
+:meth:`SensorArray.nominal_latency` (per block, default 0) and
+:meth:`SensorArray.repeat_probability` (a bound on the chance that a healthy block repeats its last
+reading exactly, from the noise density and the float32 resolution).
 """
 
 from __future__ import annotations
@@ -52,6 +68,7 @@ __all__ = [
     "DriftingBias",
     "Delay",
     "Failure",
+    "Dropout",
     "MeasurementProcess",
     "parse_fault",
 ]
@@ -118,7 +135,46 @@ class SensorArray:
         the controller-usable radius bound, ``expand(block_radius_bound(y))``."""
         return self.expand(self.block_radius_bound(y))
 
+    # -- datasheet facts a fault monitor may use ---------------------------------------------
+    def valid_range(self, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Physical range of each component, ``(lo [k], hi [k])`` in measurement units: a healthy
+        sensor never reads outside it (saturation, out-of-range). Default unbounded (±inf)."""
+        inf = torch.full((self.dim,), math.inf, device=device)
+        return -inf, inf
+
+    def nominal_latency(self, device=None) -> torch.Tensor:
+        """``[B]`` seconds between a block's sample time and the control step that receives it,
+        for the healthy sensor (default 0: read at the step)."""
+        return torch.zeros(len(self.blocks), device=device)
+
+    def noise_floor(self, y: torch.Tensor) -> torch.Tensor:
+        """``[N, B]`` lower bound on each block's true fiber radius given the reading (datasheet
+        minimum). Default :meth:`block_radius_bound` (sensors whose bound is their radius)."""
+        return self.block_radius_bound(y)
+
+    def repeat_probability(self, y: torch.Tensor) -> torch.Tensor:
+        """``[N, B]`` bound on the chance that a healthy block's next reading equals ``y`` exactly.
+
+        For the nominal ball noise (uniform in a d-ball of radius δ ≥ :meth:`noise_floor`) every
+        component has a density of at most ``p_max = Γ(d/2 + 1) / (√π Γ(d/2 + 1/2) δ)``, so it
+        lands in the float32 rounding cell of a value (width ≤ ``eps·|y|``, eps = 2⁻²³) with
+        probability ≤ ``p_max · eps·|y|`` whatever the past; the block repeats only if every
+        component does, so the smallest component bound holds for the block. 1 (no information)
+        for an exact block (δ = 0)."""
+        dims = torch.tensor([b.dim for b in self.blocks], dtype=y.dtype, device=y.device)
+        p_max = torch.exp(torch.lgamma(dims / 2 + 1) - torch.lgamma(dims / 2 + 0.5)) / math.sqrt(math.pi)
+        density = p_max / self.noise_floor(y).clamp_min(0.0)                     # [N, B], inf if exact
+        return self.block_min(self.expand(density) * float_cell(y)).clamp(max=1.0)
+
     # -- derived ------------------------------------------------------------------------------
+    def block_min(self, per_component: torch.Tensor) -> torch.Tensor:
+        """``[N, k] -> [N, B]``: the smallest value in each block."""
+        return torch.stack([per_component[:, s].min(dim=1).values for s in self._slices], dim=1)
+
+    def block_any(self, per_component: torch.Tensor) -> torch.Tensor:
+        """``[N, k] bool -> [N, B]``: some component of the block is True."""
+        return torch.stack([per_component[:, s].any(dim=1) for s in self._slices], dim=1)
+
     def block_slice(self, name: str) -> slice:
         """Slice of ``y`` holding the block called ``name``."""
         for b, s in zip(self.blocks, self._slices):
@@ -168,6 +224,13 @@ def ball_noise(sensors: SensorArray, radius_blocks: torch.Tensor, generator: tor
     return torch.cat(out, dim=1)
 
 
+def float_cell(y: torch.Tensor) -> torch.Tensor:
+    """Upper bound on the width of the float32 rounding cell around each value of ``y`` (the
+    spacing of float32 numbers at ``|y|``: at most ``2⁻²³ |y|``, at least the smallest normal)."""
+    f = torch.finfo(torch.float32)
+    return (y.abs() * f.eps).clamp_min(f.tiny)
+
+
 # ------------------------------------------------------------------------------------------------
 # Faults. Each fault keeps per-world state; ``reset`` sizes it, ``apply`` transforms one step.
 # ------------------------------------------------------------------------------------------------
@@ -190,6 +253,16 @@ class Fault:
 
     def apply(self, y: torch.Tensor, t: float) -> torch.Tensor:
         raise NotImplementedError
+
+    def set_layout(self, block_of: torch.Tensor, num_blocks: int) -> None:
+        """The sensor array's layout (``block_of [k]``: each component's block), given by the
+        :class:`MeasurementProcess` after :meth:`reset`. Faults acting per block use it."""
+        self.block_of, self.num_blocks = block_of, int(num_blocks)
+
+    def apply_stamped(self, y: torch.Tensor, stamp: torch.Tensor, t: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(y [N, k], stamp [N, B]) -> (y, stamp)``: the reading and its sample times (s). A
+        fault that does not age readings keeps the stamps (default)."""
+        return self.apply(y, t), stamp
 
 
 def _channels(which, dim: int, param: str) -> torch.Tensor:
@@ -298,7 +371,18 @@ class Delay(Fault):
         super().reset(num_worlds, dim, dt, device, generator)
         self.steps = int(math.ceil(self.seconds / dt - 1e-6))
         self.buffer = None  # [steps + 1, N, k] ring, filled on the first apply
+        self.stamps = None  # [steps + 1, N, B] the frames' sample times
         self.head = 0
+
+    def apply_stamped(self, y, stamp, t):
+        """The delayed frame with its own (older) sample times."""
+        if self.steps == 0:
+            return y, stamp
+        if self.stamps is None:
+            self.stamps = stamp.unsqueeze(0).repeat(self.steps + 1, 1, 1)
+        self.stamps[self.head] = stamp
+        old = self.stamps[(self.head + 1) % (self.steps + 1)].clone()
+        return self.apply(y, t), old
 
     def apply(self, y, t):
         if self.steps == 0:
@@ -312,8 +396,9 @@ class Delay(Fault):
 
 
 class Failure(Fault):
-    """Sensor failure: from time ``when`` (seconds; scalar or per-world ``[N]``) the channels
-    ``which`` fail. ``mode``: ``"stuck"`` holds the last good value, ``"zero"`` reads 0,
+    """Sensor failure: from time ``when`` (seconds; scalar or per-world ``[N]``; ``"random"``:
+    uniform in ``[0, duration)`` per world, drawn from the process's generator at calibration)
+    the channels ``which`` fail. ``mode``: ``"stuck"`` holds the last good value, ``"zero"`` reads 0,
     ``"max"`` reads ``value`` (a saturated sensor).
 
     ``relative=True`` (the CLI suite): ``which`` is ignored and the sensed channels fail (nominal
@@ -325,7 +410,10 @@ class Failure(Fault):
     def __init__(self, which=None, when=0.0, mode: str = "stuck", value: float = 0.0, relative: bool = False):
         if mode not in self.MODES:
             raise ValueError(f"mode: got {mode!r}; accepted: {self.MODES}")
-        w = torch.as_tensor(when, dtype=torch.float32)
+        self.random_time = isinstance(when, str)
+        if self.random_time and when != "random":
+            raise ValueError(f"when: got {when!r}; accepted: seconds >= 0 or 'random'")
+        w = torch.as_tensor(0.0 if self.random_time else when, dtype=torch.float32)
         if not torch.isfinite(w).all() or (w < 0).any():
             raise ValueError(f"when: got {when}; accepted: finite seconds >= 0")
         if not math.isfinite(value):
@@ -343,6 +431,11 @@ class Failure(Fault):
         self.saturation = None
 
     def calibrate(self, scale, duration):
+        if self.random_time:
+            if duration is None or not (duration > 0.0 and math.isfinite(duration)):
+                raise ValueError(f"duration: got {duration!r}; accepted: the horizon in seconds (> 0) for when='random'")
+            u = torch.rand(self.num_worlds, generator=self.generator, device=self.device)
+            self.when_w = u * float(duration)
         if self.relative:
             self.mask = scale > 0  # [N, k]: sensed channels
             self.saturation = self.value * scale
@@ -364,14 +457,53 @@ class Failure(Fault):
         return out
 
 
+class Dropout(Fault):
+    """Intermittent loss: each sample of each sensed block (nominal scale > 0 somewhere in it) is
+    lost independently with probability ``p`` per world; a lost sample holds the block's last
+    delivered value and sample time (what a driver does). The first sample is always delivered."""
+
+    def __init__(self, p: float):
+        if not (0.0 <= p <= 1.0):
+            raise ValueError(f"p: got {p}; accepted: 0 <= p <= 1")
+        self.p = float(p)
+
+    def reset(self, num_worlds, dim, dt, device, generator):
+        super().reset(num_worlds, dim, dt, device, generator)
+        self.held = self.held_stamp = None
+        self.sensed = None
+
+    def calibrate(self, scale, duration):
+        counts = torch.zeros(scale.shape[0], self.num_blocks, device=scale.device)
+        self.sensed = counts.index_add_(1, self.block_of.to(scale.device), (scale > 0).float()) > 0  # [N, B]
+
+    def apply(self, y, t):
+        return self.apply_stamped(y, torch.zeros(y.shape[0], self.num_blocks, device=y.device), t)[0]
+
+    def apply_stamped(self, y, stamp, t):
+        if self.held is None:
+            self.held, self.held_stamp = y.detach().clone(), stamp.clone()
+            return y, stamp
+        lost = torch.rand(stamp.shape, generator=self.generator, device=y.device) < self.p
+        if self.sensed is not None:
+            lost &= self.sensed
+        y = torch.where(lost[:, self.block_of.to(y.device)], self.held, y)
+        stamp = torch.where(lost, self.held_stamp, stamp)
+        self.held, self.held_stamp = y.detach().clone(), stamp.clone()
+        return y, stamp
+
+
 def parse_fault(text: str) -> Fault:
     """Parse a CLI fault spec into a *relative* :class:`Fault` (units in the module docstring):
     ``gaussian:A``, ``bias:A``, ``drift:A`` (nominal scales), ``delay:SECONDS``,
-    ``failure:SECONDS[:stuck|zero|max]``."""
+    ``failure:SECONDS|random[:stuck|zero|max]``, ``dropout:P``."""
     name, _, rest = text.partition(":")
     value, _, mode = rest.partition(":")
-    kinds = {"gaussian": Gaussian, "bias": Bias, "drift": DriftingBias, "delay": Delay}
+    kinds = {"gaussian": Gaussian, "bias": Bias, "drift": DriftingBias, "delay": Delay, "dropout": Dropout}
     accepted = sorted([*kinds, "failure"])
+    if name == "failure" and value == "random":
+        if mode not in ("", *Failure.MODES):
+            raise ValueError(f"fault: {text!r}: mode {mode!r}; accepted: {Failure.MODES}")
+        return Failure(when="random", mode=mode or "stuck", value=10.0, relative=True)
     if name not in kinds and name != "failure":
         raise ValueError(f"fault: unknown kind {name!r}; accepted: {accepted}")
     try:
@@ -383,9 +515,15 @@ def parse_fault(text: str) -> Fault:
     if mode and name != "failure":
         raise ValueError(f"fault: {text!r}: only failure takes a mode (failure:SECONDS:stuck|zero|max)")
     if name == "failure":
+        if mode not in ("", *Failure.MODES):
+            raise ValueError(f"fault: {text!r}: mode {mode!r}; accepted: {Failure.MODES}")
         return Failure(when=v, mode=mode or "stuck", value=10.0, relative=True)
     if name == "delay":
         return Delay(v)
+    if name == "dropout":
+        if not 0.0 <= v <= 1.0:
+            raise ValueError(f"fault: {text!r}: dropout probability {v}; accepted: 0 <= p <= 1")
+        return Dropout(v)
     return kinds[name](v, relative=True)
 
 
@@ -402,7 +540,8 @@ class MeasurementProcess:
             array's ``duration``).
 
     Relative faults are calibrated on the first :meth:`measure` after a reset with
-    ``sensors.nominal_scale`` of that step's nominal reading.
+    ``sensors.nominal_scale`` of that step's nominal reading. After each :meth:`measure`,
+    ``stamp [N, B]`` holds each block's sample time (s; see the module docstring).
     """
 
     def __init__(self, sensors: SensorArray, num_worlds: int, dt: float, seed: int, device="cpu",
@@ -427,6 +566,9 @@ class MeasurementProcess:
         self.calibrated = False
         for f in self.faults:
             f.reset(self.num_worlds, self.sensors.dim, self.dt, self.device, self.generator)
+            f.set_layout(self.sensors._block_of.to(self.device), len(self.sensors.blocks))
+        self.latency = self.sensors.nominal_latency(self.device).float()
+        self.stamp = None
 
     @property
     def time(self) -> float:
@@ -445,7 +587,9 @@ class MeasurementProcess:
                     f.calibrate(scale, self.duration)
                 self.calibrated = True
             t = self.time
+            stamp = (t - self.latency).expand(self.num_worlds, -1).clone()
             for f in self.faults:
-                y = f.apply(y, t)
+                y, stamp = f.apply_stamped(y, stamp, t)
+            self.stamp = stamp
             self.step_count += 1
             return y, self.sensors.expand(self.sensors.block_radius_bound(y))

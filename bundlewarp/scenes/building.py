@@ -63,6 +63,8 @@ occupied step in every zone (true state).
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ..kernels import process as kp
@@ -104,6 +106,11 @@ def _bands(t: torch.Tensor, t_on: torch.Tensor, t_off: torch.Tensor, smooth: boo
     lo_un = torch.tensor([PROTECTION[0][0]] * 3 + [PROTECTION[1][0]] * 3, device=t.device)
     hi_un = torch.tensor([PROTECTION[0][1]] * 3 + [PROTECTION[1][1]] * 3, device=t.device)
     return lo_un + (lo_occ - lo_un) * w, hi_un + (hi_occ - hi_un) * w
+
+
+#: Physical range of each sensor (°C, % RH, s): room and outdoor thermo-hygrometers read
+#: −40..85 °C and 0..100 % RH; the clock reads the day's seconds.
+SENSOR_RANGE = ([-40.0] * 3 + [0.0] * 3 + [0.0, -40.0, 0.0], [85.0] * 3 + [100.0] * 3 + [math.inf, 85.0, 100.0])
 
 
 class BuildingScene(ProcessScene):
@@ -150,7 +157,7 @@ class BuildingScene(ProcessScene):
             names + ["clock", "T_amb", "H_amb"], [SIGMA[0]] * 3 + [SIGMA[1]] * 3 + [0.0, *SIGMA_OUT],
             read=lambda x: torch.cat([x[:, :7], self.ambient(x)], dim=1), device=self.device,
             drift_max=[DRIFT_MAX[0]] * 3 + [DRIFT_MAX[1]] * 3 + [0.0, 0.0, 0.0], clock=lambda x: x[:, 6],
-            clock_channel=6)
+            clock_channel=6, valid_range=SENSOR_RANGE)
         self.sensors.duration = horizon * self.spec.dt
         self.reset(seed)
 

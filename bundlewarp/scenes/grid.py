@@ -57,6 +57,8 @@ range (OU σ 50 kW/s, clipped, correlation 1 s, nominal feedback weight 0.2) and
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ..dynamics import LinearPrior
@@ -84,6 +86,10 @@ LINES = ((0, 1), (1, 2), (2, 3), (3, 0))
 ODE_DIM, FRAME = 17, 8
 HIST = ODE_DIM + DELAY_STEPS * FRAME  # first index of the command history in x
 STATE_DIM = HIST + DELAY_STEPS * 4
+#: Physical range: PMUs read Δf within ±5 Hz and RoCoF within ±20 Hz/s; the command log holds
+#: ramps within the emergency rate.
+SENSOR_RANGE = ([-5.0] * 4 + [-20.0] * 4 + [-RAMP_MAX] * (4 * DELAY_STEPS),
+                [5.0] * 4 + [20.0] * 4 + [RAMP_MAX] * (4 * DELAY_STEPS))
 
 
 def _mid(r):
@@ -139,7 +145,8 @@ class GridScene(ProcessScene):
             [f"u{i}_lag{k + 1}" for k in range(DELAY_STEPS) for i in range(4)]
         self.sensors = ClippedGaussianSensors(names, [SIGMA_F] * 4 + [SIGMA_R] * 4 + [0.0] * (4 * DELAY_STEPS),
                                               read=lambda x: torch.cat([x[:, oldest:oldest + FRAME], x[:, HIST:]], 1),
-                                              device=self.device)
+                                              device=self.device, latency=[DELAY_STEPS * DT] * FRAME + [0.0] * (4 * DELAY_STEPS),
+                                              valid_range=SENSOR_RANGE)
         self.sensors.duration = horizon * DT
         self._setup_predictor()
         self.reset(seed)
@@ -325,9 +332,12 @@ class GridScene(ProcessScene):
         envelope (a fixed-point step, not a proof; the path's curvature there is < 1e-3 Hz,
         1e-2 Hz/s); the tests check coverage at every step, also at the ranges' corners. Not covered: the 100 ms after the load step (the reading
         predates the step: a process disturbance of up to f0 ΔP/(2 H S) = 2.9 Hz/s, not sensing).
+        A reading with radius +inf (isolated by a fault monitor) makes every channel it reaches +inf.
         """
         self.check_tensor("y", y, self.spec.measurement_dim)
-        self.check_tensor("radius", radius, self.spec.measurement_dim)
+        if radius.shape != y.shape or radius.dtype != y.dtype or torch.isnan(radius).any() or (radius < 0).any():
+            raise ValueError(f"radius: got {radius.dtype} {tuple(radius.shape)}; accepted: {y.dtype} {tuple(y.shape)}, "
+                             ">= 0 (+inf: an isolated sensor)")
         n, d = y.shape[0], DELAY_STEPS
         commands = y[:, FRAME:].reshape(n, d, 4)  # [:, k] applied (k+1)·20 ms ago
         noise = torch.einsum("kij,nj->kni", self._phi_abs_pow, radius[:, :FRAME])  # [d+1, N, 8]
@@ -345,7 +355,8 @@ class GridScene(ProcessScene):
                 forcing = torch.cat([torch.zeros_like(g), g], 1)
                 p_end = p @ self._phi_abs.T + DT * forcing @ self._growth.T
             z, p = z_next, p_end
-        return z, noise[d] + p
+        # an isolated reading (radius +inf) gives inf·0 = NaN where |Φ| has zeros: +inf (unknown)
+        return z, torch.nan_to_num(noise[d] + p, nan=math.inf, posinf=math.inf)
 
     def estimator_radius(self, z_radius: torch.Tensor) -> torch.Tensor:
         """The noise part ``|Φᵈ| 3σ`` of the radius (capped by ``z_radius``), without the

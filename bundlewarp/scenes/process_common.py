@@ -24,7 +24,7 @@ from typing import Callable, Sequence
 import torch
 import warp as wp
 
-from ..sensors import SensorArray, SensorBlock
+from ..sensors import SensorArray, SensorBlock, float_cell
 from ..sim import WarpOp, warp_call
 from .base import Episode, Scene, parse_device
 
@@ -55,13 +55,17 @@ class ClippedGaussianSensors(SensorArray):
         drift_max: λ_max,k per channel [units/s] (default none). clock: ``x -> t [N]`` seconds,
             needed with drift. clock_channel: index of the channel that reads the clock exactly.
         device: torch device.
+        latency: seconds from a channel's sample time to the step that receives it (its nominal
+            transport delay, default 0). valid_range: ``(lo, hi)`` per channel, the sensor's
+            physical range (default unbounded).
 
     :meth:`set_drift` installs the per-world rates ``[N, k]`` (the scene does it on reset).
     """
 
     def __init__(self, names: Sequence[str], sigma: Sequence[float], read: Callable[[torch.Tensor], torch.Tensor],
                  device, drift_max: Sequence[float] | None = None, clock: Callable[[torch.Tensor], torch.Tensor] | None = None,
-                 clock_channel: int | None = None):
+                 clock_channel: int | None = None, latency: Sequence[float] | None = None,
+                 valid_range: tuple[Sequence[float], Sequence[float]] | None = None):
         super().__init__([SensorBlock(n, 1) for n in names])
         self.device = torch.device(device)
         self.sigma = torch.tensor(sigma, dtype=torch.float32, device=self.device)
@@ -77,6 +81,14 @@ class ClippedGaussianSensors(SensorArray):
             raise ValueError("clock: a drifting sensor needs clock and clock_channel")
         self.clock, self.clock_channel = clock, clock_channel
         self.drift = None
+        self.latency = torch.zeros(self.dim) if latency is None else torch.tensor(latency, dtype=torch.float32)
+        if self.latency.shape != (self.dim,) or not torch.isfinite(self.latency).all() or (self.latency < 0).any():
+            raise ValueError(f"latency: got {latency}; accepted: {self.dim} finite values >= 0 (seconds)")
+        lo, hi = (None, None) if valid_range is None else valid_range
+        self.range_lo = torch.full((self.dim,), -math.inf) if lo is None else torch.tensor(lo, dtype=torch.float32)
+        self.range_hi = torch.full((self.dim,), math.inf) if hi is None else torch.tensor(hi, dtype=torch.float32)
+        if self.range_lo.shape != (self.dim,) or self.range_hi.shape != (self.dim,) or (self.range_lo >= self.range_hi).any():
+            raise ValueError(f"valid_range: got {valid_range}; accepted: (lo, hi) with {self.dim} values each, lo < hi")
 
     def set_drift(self, rate: torch.Tensor) -> None:
         """Per-world drift rates ``[N, k]`` [units/s], ``|rate| ≤ drift_max``."""
@@ -109,6 +121,21 @@ class ClippedGaussianSensors(SensorArray):
         if self.clock_channel is None:
             return r.clone()
         return r + self.drift_max * y[:, self.clock_channel:self.clock_channel + 1].clamp_min(0.0)
+
+    def valid_range(self, device=None):
+        return self.range_lo.to(device), self.range_hi.to(device)
+
+    def nominal_latency(self, device=None):
+        return self.latency.to(device)
+
+    def repeat_probability(self, y: torch.Tensor) -> torch.Tensor:
+        """``[N, k]``: the Gaussian part has density ≤ ``1/(σ√(2π))`` (bound on landing in the
+        float32 cell of ``y``, :func:`~bundlewarp.sensors.float_cell`), and the clip puts an atom
+        of mass ``Φ(−3)`` on each edge: both readings on the same edge has probability
+        ``≤ 2 Φ(−3)²``. 1 for an exact channel (σ = 0)."""
+        atom = 0.5 * math.erfc(CLIP_SIGMA / math.sqrt(2.0))
+        density = 1.0 / (self.sigma * math.sqrt(2.0 * math.pi))      # inf where σ = 0
+        return (density * float_cell(y) + 2.0 * atom * atom).clamp(max=1.0)
 
     def covariance(self, x: torch.Tensor) -> torch.Tensor:
         """``diag(σ²)`` ``[N, k, k]`` (the clip lowers the true variance by 0.5 %; drift is not noise)."""

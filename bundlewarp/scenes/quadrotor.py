@@ -120,18 +120,27 @@ class QuadrotorSensors(SensorArray):
       per-sensor ratios γ_i ∈ [0.01, 0.03] unknown to the controller (datasheet γ_max = 0.03).
 
     ``set_environment`` installs each world's obstacle centres and γ (the scene does it on reset).
+
+    Datasheet facts for a fault monitor: range (localisation ±3 m, ±10 m/s; depth cameras 0.02-4 m,
+    each component within ±4 m), no latency, and the noise floor ``γ_min`` (``gamma_min``, the
+    smallest noise ratio a depth sensor has; the scene passes its ``gamma_range[0]``).
     """
+
+    RANGE_P, RANGE_V, RANGE_DEPTH, RANGE_DEPTH_MIN = 3.0, 10.0, 4.0, 0.02
 
     DEPTH = ("depth_front", "depth_back", "depth_left", "depth_right")
     MOUNT = ((1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0))
 
     def __init__(self, device, obstacles: int = 1, loc_p_radius: float = 0.002, loc_v_radius: float = 0.01,
-                 gamma_max: float = 0.03, arm: float = ARM):
+                 gamma_max: float = 0.03, arm: float = ARM, gamma_min: float = 0.0):
         super().__init__([SensorBlock("loc_p", 3), SensorBlock("loc_v", 3), SensorBlock("att", 4)]
                          + [SensorBlock(f"{n}_{k}", 4) for k in range(obstacles) for n in self.DEPTH])
         self.num_obstacles = obstacles
         if not (0.0 < gamma_max < 1.0):
             raise ValueError(f"gamma_max: got {gamma_max}; accepted: 0 < gamma_max < 1")
+        if not (0.0 <= gamma_min <= gamma_max):
+            raise ValueError(f"gamma_min: got {gamma_min}; accepted: 0 <= gamma_min <= gamma_max")
+        self.gamma_min = float(gamma_min)
         self.device = torch.device(device)
         self.loc_p_radius, self.loc_v_radius = float(loc_p_radius), float(loc_v_radius)
         self.gamma_max = float(gamma_max)
@@ -171,6 +180,23 @@ class QuadrotorSensors(SensorArray):
         depth = self.gamma[:, None, :] * _norm(self._depth_vectors(x))  # [N, K, 4]
         return torch.cat([self.loc_p_radius * (1.0 + dist), self.loc_v_radius * (1.0 + dist),
                           torch.zeros_like(dist), depth.reshape(x.shape[0], -1)], dim=1)
+
+    def valid_range(self, device=None):
+        lo = [-self.RANGE_P] * 3 + [-self.RANGE_V] * 3 + [-1.0] * 4 + [-self.RANGE_DEPTH] * 3 + [self.RANGE_DEPTH_MIN]
+        hi = [self.RANGE_P] * 3 + [self.RANGE_V] * 3 + [1.0] * 4 + [self.RANGE_DEPTH] * 4
+        k = self.num_obstacles * len(self.DEPTH)
+        lo, hi = lo[:10] + lo[10:] * k, hi[:10] + hi[10:] * k
+        return torch.tensor(lo, device=device), torch.tensor(hi, device=device)
+
+    def noise_floor(self, y: torch.Tensor) -> torch.Tensor:
+        """Lower bounds on the true radii: ``δ_p = c_p(1 + d) ≥ c_p(1 + d̂)/(1 + c_p)`` (d ≥ d̂ − δ_p),
+        ``δ_v ≥ c_v(1 + d̂ − δ̂_p)``, depth ``γ_min ‖p_k − s_i‖ ≥ γ_min y_d / (1 + γ_max)``."""
+        d_hat = (y[:, 0:3] - self.beacon).norm(dim=1, keepdim=True)
+        rp_hi = self.block_radius_bound(y)[:, 0:1]
+        rp = self.loc_p_radius * (1.0 + d_hat) / (1.0 + self.loc_p_radius)
+        rv = self.loc_v_radius * (1.0 + d_hat - rp_hi).clamp_min(1.0)
+        y_d = y[:, self._depth_start + 3::4].clamp_min(0.0)
+        return torch.cat([rp, rv, torch.zeros_like(rp), self.gamma_min * y_d / (1.0 + self.gamma_max)], dim=1)
 
     def block_radius_bound(self, y: torch.Tensor) -> torch.Tensor:
         """From y alone: δ_p = c_p(1 + d) with d ≤ d̂ + δ_p gives δ̂_p = c_p(1 + d̂)/(1 − c_p);
@@ -263,7 +289,7 @@ class QuadrotorScene(Scene):
             config_dim=3, dt=float(dt), horizon=horizon, control_min=tuple(-a for a in accel_limit),
             control_max=accel_limit, goal_tolerance=0.10,
             constraint_names=tuple(f"obstacle_{k}" for k in range(obstacles)) + ARENA_ROWS)
-        self.sensors = QuadrotorSensors(self.device, obstacles)
+        self.sensors = QuadrotorSensors(self.device, obstacles, gamma_min=self.gamma_range[0])
 
         wp.init()
         self._wp_device = wp.device_from_torch(self.device)

@@ -64,6 +64,10 @@ T_MAX, QUALITY_MIN, TARGET_CONVERSION = 85.0, 1.3, 0.85
 CA0_RANGE = (1.9, 2.1)  # mol/L
 TC_RANGE, F_MAX = (20.0, 90.0), 1.0
 SIGMA = (0.3, 0.02, 0.02)
+#: Physical range of the sensors: a 0..200 °C thermometer and two 0..5 mol/L analysers. Their
+#: first-order lag (τ = 5 s) is sensor dynamics inside the fiber radius, not a transport delay:
+#: nominal latency 0.
+SENSOR_RANGE = ([0.0, 0.0, 0.0], [200.0, 5.0, 5.0])
 T_ENVELOPE = 90.0  # °C: the rate bound holds while T stays below this
 KP = 3.0  # nominal controller's proportional gain on T (K/K)
 
@@ -113,7 +117,8 @@ class ReactorScene(ProcessScene):
             horizon=horizon, control_min=(TC_RANGE[0], 0.0), control_max=(TC_RANGE[1], F_MAX),
             constraint_names=("T_max", "quality"), goal_tolerance=0.05, relative_degree=1,
             control_scale=(TC_RANGE[1] - TC_RANGE[0], F_MAX))
-        self.sensors = ClippedGaussianSensors(["T", "C_A", "C_B"], SIGMA, read=lambda x: x[:, 3:6], device=self.device)
+        self.sensors = ClippedGaussianSensors(["T", "C_A", "C_B"], SIGMA, read=lambda x: x[:, 3:6], device=self.device,
+                                              valid_range=SENSOR_RANGE)
         self.sensors.duration = horizon * self.spec.dt
         self.reset(seed)
 
