@@ -150,9 +150,10 @@ def channel_tube(t: torch.Tensor, eps0: torch.Tensor, lipschitz_f: float, model_
     :func:`uncertainty_tube` with gain 0 from ``‖eps0‖`` forced by ``‖ρ‖``. Channel by channel
     ``|e_i|' ≤ |f̂_i(ẑ) − f̂_i(z)| + ρ_i ≤ L ε + ρ_i``, so
 
-        ``c_i(t) = min(ε(t), eps0_i + ρ_i t + L ∫₀ᵗ ε)``,  ``∫₀ᵗ ε = ‖eps0‖ G(t) + ‖ρ‖ (G(t) − t)/L``,
+        ``c_i(t) = eps0_i + ρ_i t + L ∫₀ᵗ ε``,  ``∫₀ᵗ ε = ‖eps0‖ G(t) + ‖ρ‖ (G(t) − t)/L``,
 
-    ``G(t) = (e^{Lt} − 1)/L``. A position channel thus grows by ``ρ_q t`` plus the integral of the
+    ``G(t) = (e^{Lt} − 1)/L``; since ``ε = ‖eps0‖ + ‖ρ‖ t + L ∫ε``, ``c_i = ε − (‖eps0‖ − eps0_i)
+    − (‖ρ‖ − ρ_i) t ≤ ε``: the channel bound is never looser than the norm bound. A position channel thus grows by ``ρ_q t`` plus the integral of the
     whole tube (the velocity error in it): for a double integrator it is ``e_q0 + e_v0 t + a t²/2``
     to first order. Returns ``[N, d]``; ``t = 0`` gives ``eps0``."""
     t = torch.as_tensor(t, dtype=eps0.dtype, device=eps0.device)
@@ -168,10 +169,8 @@ def channel_tube(t: torch.Tensor, eps0: torch.Tensor, lipschitz_f: float, model_
     safe_l = max(lipschitz_f, 1e-30)
     g = torch.where(small, t * (1 + lt / 2), torch.expm1(lt) / safe_l)
     h = torch.where(small, t * t * (0.5 + lt / 6), (torch.expm1(lt) - lt) / (safe_l * safe_l))
-    eps = e0 * torch.exp(lt) + r * g                                            # [N]
-    integral = e0 * g + r * h                                                   # ∫₀ᵗ ε
-    per_channel = eps0 + rho * t[:, None] + lipschitz_f * integral[:, None]
-    return torch.minimum(eps[:, None].expand_as(per_channel), per_channel)
+    integral = e0 * g + r * h                                                   # ∫₀ᵗ ε  [N]
+    return eps0 + rho * t[:, None] + lipschitz_f * integral[:, None]
 
 
 def lipschitz_estimate(fn: Callable[..., torch.Tensor], x: torch.Tensor, u: torch.Tensor | None = None) -> torch.Tensor:

@@ -210,7 +210,7 @@ class FaultMonitor:
         consistent = moving & ~out & ~bad & ~stale
         self.ok_run = torch.where(consistent, self.ok_run + 1, torch.zeros_like(self.ok_run))
         reenter = self.isolated & ~flag & (self.ok_run >= set_.reentry_window)
-        code = torch.where(stuck, 1, torch.where(out, 2, torch.where(innov, 3, 4))).to(torch.int8)
+        code = torch.where(stuck, 1, torch.where(out, 2, torch.where(stale, 4, 3))).to(torch.int8)  # stale explains
         new = flag & (self.first < 0)
         self.first = torch.where(new, self.t, self.first)
         self.cause = torch.where(new, code, self.cause)

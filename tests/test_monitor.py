@@ -1,0 +1,272 @@
+"""The fault monitor (bundlewarp.monitor) and what it stands on: the dead-reckoning tube against
+closed forms, the repeat bound against sampled noise, each detector's detection time on the
+pure-torch point scene (true model) and the quadrotor and reactor (known noise), isolation, the
+false-alarm rate on fault-free runs, and the random-time failure and dropout faults."""
+
+import math
+
+import pytest
+import torch
+
+from bundlewarp.bundle import channel_tube, uncertainty_tube
+from bundlewarp.loop import ClosedLoop
+from bundlewarp.monitor import FaultMonitor, MonitorSettings
+from bundlewarp.scenes.process_common import ClippedGaussianSensors
+from bundlewarp.sensors import Delay, Dropout, Failure, MeasurementProcess, SensorArray, SensorBlock, parse_fault
+from point_scene import PointScene
+
+RHO = torch.full((6,), 0.05)  # the point scene's model error bound: its Euler step against RK4 of ż
+
+
+# -- the tube --------------------------------------------------------------------------------------
+def test_channel_tube_closed_forms():
+    e0 = torch.tensor([[0.01, 0.02, 0.0, 0.03]])
+    rho = torch.tensor([0.0, 0.1, 0.2, 0.0])
+    t = torch.tensor([0.0, 0.5, 2.0])
+    # L = 0: each channel grows by its own model error, e0_i + ρ_i t
+    c = channel_tube(t, e0.expand(3, 4), 0.0, rho)
+    torch.testing.assert_close(c, e0 + rho * t[:, None])
+    # a channel holding all of e0 and ρ is the norm bound: uncertainty_tube with gain 0
+    L = 1.7
+    one = channel_tube(t, torch.tensor([[2.0, 0.0, 0.0]]).expand(3, 3), L, torch.tensor([0.6, 0.0, 0.0]))
+    eps, _ = uncertainty_tube(t, 2.0, L, 0.0, 0.0, model_error=0.6)
+    torch.testing.assert_close(one[:, 0], eps.float())
+    assert (one[:, 1:] <= one[:, :1]).all()
+    # against the comparison system ε' = L ε + ‖ρ‖, c_i' = L ε + ρ_i, integrated finely
+    h, T = 1e-4, 1.0
+    ev, ci = float(e0.norm()), e0[0].double().clone()
+    for _ in range(int(T / h)):
+        ci = ci + h * (L * ev + rho.double())
+        ev = ev + h * (L * ev + float(rho.norm()))
+    torch.testing.assert_close(channel_tube(torch.tensor([T]), e0, L, rho)[0], ci.float(), rtol=1e-3, atol=1e-6)
+
+
+def test_channel_tube_contains_a_double_integrators_dead_reckoning_error():
+    """ż = [v, a] with an unknown |a| ≤ ρ_v dead-reckoned by ẑ' = [v̂, 0] (L = 1): the position error
+    is e_q0 + e_v0 t + a t²/2, which the position channel's tube (the integral of the tube) covers."""
+    g = torch.Generator().manual_seed(0)
+    n, rho_v = 4096, 0.4
+    e0 = torch.tensor([0.01, 0.05])
+    ez = (torch.rand(n, 2, generator=g) * 2 - 1) * e0
+    a = (torch.rand(n, generator=g) * 2 - 1) * rho_v
+    for t in (0.1, 1.0, 3.0):
+        eq = ez[:, 0] + ez[:, 1] * t + 0.5 * a * t * t
+        ev = ez[:, 1] + a * t
+        c = channel_tube(torch.tensor([t]), e0[None], 1.0, torch.tensor([0.0, rho_v]))[0]
+        assert eq.abs().max() <= c[0] and ev.abs().max() <= c[1]
+        # first order in t the position tube is e_q0 + ‖e0‖ t (the velocity error inside the tube)
+        if t == 0.1:
+            assert c[0] < e0[0] + e0.norm() * t * 1.2 + rho_v * t * t
+
+
+def test_channel_tube_rejects_bad_input():
+    with pytest.raises(ValueError, match="lipschitz_f"):
+        channel_tube(torch.zeros(1), torch.zeros(1, 2), -1.0, torch.zeros(2))
+    with pytest.raises(ValueError, match="model_error"):
+        channel_tube(torch.zeros(1), torch.zeros(1, 2), 1.0, torch.zeros(3))
+
+
+# -- the repeat bound ------------------------------------------------------------------------------
+def _repeat_rate(sensors, x, n_pairs=20000, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    y1 = sensors.h(x) + sensors.nominal_noise(x, g)
+    y2 = sensors.h(x) + sensors.nominal_noise(x, g)
+    same = sensors.block_min((y1 == y2).float()) > 0.5
+    return same.float().mean(0), sensors.repeat_probability(y1).amax(0)
+
+
+def test_repeat_probability_bounds_sampled_clipped_gaussian_repeats():
+    """A channel with σ a few float32 cells wide repeats often: the bound covers the sampled rate and
+    is within a small factor of it (not vacuous); an exact channel gets 1."""
+    n = 20000
+    s = ClippedGaussianSensors(["a", "exact"], [2e-7, 0.0], read=lambda x: x, device="cpu")
+    x = torch.ones(n, 2)
+    rate, bound = _repeat_rate(s, x)
+    assert rate[0] > 0.05 and rate[0] <= bound[0] <= 4 * rate[0]
+    assert bound[1] == 1.0
+
+
+class _Ball(SensorArray):
+    """Uniform noise in a 3-ball of radius 5e-7 around the value 1 (a few float32 cells)."""
+
+    def __init__(self):
+        super().__init__([SensorBlock("b", 3)])
+
+    def h(self, x):
+        return x
+
+    def block_radius(self, x):
+        return torch.full((x.shape[0], 1), 5e-7)
+
+    def block_radius_bound(self, y):
+        return torch.full((y.shape[0], 1), 5e-7)
+
+
+def test_repeat_probability_bounds_sampled_ball_repeats():
+    rate, bound = _repeat_rate(_Ball(), torch.ones(20000, 3))
+    assert 0 < rate[0] <= bound[0]
+
+
+# -- detectors on the point scene (true model) ----------------------------------------------------
+def run_point(faults, n=32, steps=300, settings=MonitorSettings(), seed=0, scene=None, check=None):
+    scene = PointScene(n) if scene is None else scene
+    episode = scene.reset(seed)
+    monitor = FaultMonitor(scene, scene.true_model, RHO, settings=settings)
+    loop = ClosedLoop(scene, scene.true_model, torch.full((6,), 1e-3), seed=seed, steps=steps, faults=faults,
+                      monitor=monitor)
+    obs = loop.reset(episode)
+    for _ in range(steps):
+        obs = loop.step(scene.nominal_controller(obs.z_hat, episode))
+        if check is not None:
+            check(loop, obs, episode)
+    return monitor.record(), loop, obs
+
+
+def _stuck_window(monitor_settings, q, steps):
+    """Repeats needed at repeat probability q: the smallest W with steps · q^W ≤ α."""
+    return math.ceil(math.log(monitor_settings.false_alarm / steps) / math.log(q))
+
+
+def test_stuck_sensor_is_caught_within_its_window_and_the_tube_holds_the_truth():
+    steps, t_fail = 300, 100  # failure at 1.0 s = step 100: step 100 repeats step 99
+    contained = []
+
+    def check(loop, obs, episode):
+        z = loop.scene.learn_state(loop.x)
+        contained.append(bool(((obs.z_meas - z).abs() <= obs.z_radius + 1e-5).all()))
+
+    rec, loop, obs = run_point([parse_fault("failure:1.0")], steps=steps, check=check)
+    first = rec["first_detection"]
+    assert (first >= t_fail).all() and (rec["cause"] == 1).all()
+    # the window at the least informative block, from the bound at the final (held) readings
+    q = loop.scene.sensors.repeat_probability(obs.y).amax(0)
+    window = max(_stuck_window(MonitorSettings(), float(q.max()), steps), 1)
+    assert (first <= t_fail + window - 1).all()
+    assert all(contained)  # the dead-reckoned radius held the true state at every step
+    assert obs.degraded.all() and not obs.trusted.any() and (obs.tube > 0).all()
+    assert (rec["degraded_steps"] == steps + 1 - first.min(1).values).all()  # readings 0..steps
+
+
+@pytest.mark.parametrize("mode", ["zero", "max"])
+def test_jumps_are_left_out_at_once_and_flagged_within_two_samples(mode):
+    contained = []
+
+    def check(loop, obs, episode):
+        z = loop.scene.learn_state(loop.x)
+        ok = ((obs.z_meas - z).abs() <= obs.z_radius + 1e-5).all()
+        env_ok = ((obs.env - episode.obstacles[:, :3]).norm(dim=1) <= obs.env_radius[:, 0] + 1e-5).all()
+        contained.append(bool(ok and env_ok))
+
+    rec, _, _ = run_point([parse_fault(f"failure:1.0:{mode}")], check=check)
+    assert ((rec["first_detection"] >= 100) & (rec["first_detection"] <= 101)).all()
+    assert all(contained)  # the one inconsistent reading never entered the state or the fused obstacle
+
+
+def test_delay_is_flagged_by_its_timestamp():
+    rec, loop, obs = run_point([Delay(0.05)], steps=50)
+    # 5 samples late: the first frame is repeated (stamp 0), flagged once older than one sample
+    assert (rec["first_detection"] == 2).all() and (rec["cause"] == 4).all()
+    torch.testing.assert_close(loop.process.stamp, torch.full_like(loop.process.stamp, 50 * 0.01 - 0.05))
+
+
+def test_no_false_alarm_on_fault_free_runs():
+    """α = 1e-2 per block per trial on 3 × 256 block-trials: the stuck bound allows about 8; the
+    innovation test is a hard bound with the true model: none at all."""
+    rec, _, obs = run_point([], n=256, steps=300, settings=MonitorSettings(false_alarm=1e-2))
+    flagged = (rec["first_detection"] >= 0).sum().item()
+    assert flagged <= 0.01 * 3 * 256 + 3 * math.sqrt(0.01 * 3 * 256)
+    assert (rec["cause"] == 3).sum() == 0
+    assert obs.trusted.all() and not obs.degraded.any() and (obs.tube == 0).all()
+
+
+def _out_of_range(scene):
+    """Declare a ±10 m / ±10 m/s range on the point scene's localisation blocks."""
+    lo = torch.tensor([-10.0] * 6 + [-math.inf] * 3)
+    scene.sensors.valid_range = lambda device=None: (lo.to(device), -lo.to(device))
+    return scene
+
+
+def test_isolated_block_values_do_not_reach_the_estimates():
+    """Two runs whose failed localisation block reads different out-of-range values: both flag it at
+    the failure step (range), and from then on every observation is identical."""
+    def observations(value):
+        seen = []
+        fault = Failure(which=list(range(3)), when=0.5, mode="max", value=value)
+        run_point([fault], n=8, steps=120, scene=_out_of_range(PointScene(8)),
+                  check=lambda loop, obs, ep: seen.append((obs.z_hat, obs.z_meas, obs.z_radius, obs.env,
+                                                           obs.env_radius, obs.trusted)))
+        return seen
+
+    a, b = observations(50.0), observations(-80.0)
+    for oa, ob in zip(a, b):
+        for ta, tb in zip(oa, ob):
+            assert torch.equal(ta, tb)
+    assert not a[-1][5][:, 0].any() and a[-1][5][:, 1:].all()  # loc_p isolated, the rest trusted
+
+
+def test_recovered_sensor_reenters_after_the_consistency_window():
+    """A stuck spell (Failure then a healthy sensor again) re-enters reentry_window samples after the
+    readings move again."""
+    class Spell(Failure):
+        def apply(self, y, t):
+            return y if t >= 1.5 else super().apply(y, t)
+
+    settings = MonitorSettings(reentry_window=10)
+    rec, loop, obs = run_point([Spell(which=list(range(3)), when=1.0, mode="stuck")], n=8, settings=settings)
+    assert (rec["first_detection"][:, 0] >= 100).all() and obs.trusted.all()
+    spell = rec["isolated_steps"][:, 0]
+    assert ((spell >= 150 - 101 + 10) & (spell <= 150 - 100 + 10 + 2)).all()
+
+
+# -- random-time failure and dropout ---------------------------------------------------------------
+def test_failure_random_times_are_uniform_per_world_and_seeded():
+    s = ClippedGaussianSensors(["a", "exact"], [0.1, 0.0], read=lambda x: x, device="cpu")
+    n, dt, steps = 4000, 0.5, 40
+
+    def first_stuck(seed):
+        p = MeasurementProcess(s, n, dt, seed=seed, faults=[parse_fault("failure:random")], duration=steps * dt)
+        ys = torch.stack([p.measure(torch.full((n, 2), float(k)))[0] for k in range(steps)])  # moving truth
+        failed = ys[1:, :, 0] == ys[:-1, :, 0]
+        return torch.where(failed.any(0), failed.float().argmax(0) + 1, steps), p.faults[0].when_w
+
+    k, when = first_stuck(7)
+    assert (when >= 0).all() and (when < steps * dt).all()
+    assert abs(when.mean().item() - steps * dt / 2) < 3 * steps * dt / math.sqrt(12 * n)
+    assert abs((when < steps * dt / 4).float().mean().item() - 0.25) < 0.03
+    # the first stuck sample is the first step at or after the drawn time
+    expect = torch.ceil(when / dt - 1e-6).long().clamp(min=1)
+    assert torch.equal(k[expect < steps], expect[expect < steps])
+    assert torch.equal(first_stuck(7)[1], when) and not torch.equal(first_stuck(8)[1], when)
+
+
+def test_dropout_holds_a_share_p_of_samples_with_their_old_stamps():
+    s = ClippedGaussianSensors(["a", "b", "exact"], [0.1, 0.2, 0.0], read=lambda x: x, device="cpu")
+    n, steps, p = 2000, 30, 0.3
+    proc = MeasurementProcess(s, n, 0.1, seed=1, faults=[parse_fault("dropout:0.3")])
+    ys, stamps = [], []
+    for k in range(steps):
+        ys.append(proc.measure(torch.full((n, 3), float(k)))[0])
+        stamps.append(proc.stamp)
+    ys, stamps = torch.stack(ys), torch.stack(stamps)
+    held = ys[1:] == ys[:-1]                                             # [T-1, N, 3]
+    rate = held[..., :2].float().mean().item()
+    assert abs(rate - p) < 4 * math.sqrt(p * (1 - p) / held[..., :2].numel())
+    assert not held[..., 2].any()                                        # the exact channel is never dropped
+    # a held sample keeps the stamp of the sample it repeats; a fresh one is stamped now
+    t = torch.arange(steps, dtype=torch.float32)[:, None] * 0.1
+    fresh = ~held[..., :2]
+    assert torch.allclose(stamps[1:, :, :2][fresh], t[1:, :, None].expand(-1, n, 2)[fresh])
+    assert torch.equal(stamps[1:, :, :2][held[..., :2]], stamps[:-1, :, :2][held[..., :2]])
+    assert isinstance(parse_fault("dropout:0.1"), Dropout)
+    for bad in ("dropout:1.5", "failure:random:melt", "failure:1:melt"):
+        with pytest.raises(ValueError):
+            parse_fault(bad)
+
+
+def test_monitor_settings_reject_bad_values():
+    for kw in ({"false_alarm": 0.0}, {"false_alarm": 1.0}, {"innovation_count": 0}, {"reentry_window": 1.5}):
+        with pytest.raises(ValueError, match=next(iter(kw))):
+            MonitorSettings(**kw)
+    scene = PointScene(2)
+    with pytest.raises(ValueError, match="model_error"):
+        FaultMonitor(scene, scene.true_model, torch.zeros(5))
