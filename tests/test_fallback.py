@@ -183,8 +183,28 @@ def test_fallback_layer_switches_degraded_uncertified_or_past_the_tube():
     _, info = FallbackLayer(Fixed(scene, torch.full((6,), -1, dtype=torch.int8)), scene).act(
         observe(scene, z, degraded, tube), u_nom)
     assert torch.equal(info.fallback, torch.tensor([False, False, False, True, False, False]))
-    with pytest.raises(ValueError, match="tube_limit"):
-        FallbackLayer(Fixed(scene, status), scene, tube_limit=0.0)
+    for bad in (0.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="tube_limit"):
+            FallbackLayer(Fixed(scene, status), scene, tube_limit=bad)
+
+
+def test_an_overflowing_tube_falls_back_and_never_reaches_the_inner_layer():
+    from bundlewarp.scenes.reactor import ReactorScene
+    scene = ReactorScene(3, seed=0)
+    z = scene.learn_state(scene.reset(0).x0)
+    seen = {}
+
+    class Spy(Fixed):
+        def act(self, obs, u_nom):
+            seen["radius"] = obs.z_radius
+            return super().act(obs, u_nom)
+
+    obs = observe(scene, z, torch.tensor([True, True, False]), torch.tensor([float("inf"), 0.5, 0.0]))
+    obs.z_radius = torch.tensor([[float("inf")] * 3, [0.5] * 3, [0.1] * 3])
+    _, info = FallbackLayer(Spy(scene, torch.zeros(3, dtype=torch.int8)), scene).act(obs, torch.zeros(3, 2))
+    assert torch.equal(info.fallback, torch.tensor([True, False, False]))
+    assert torch.isfinite(seen["radius"]).all()
+    torch.testing.assert_close(seen["radius"][1:], obs.z_radius[1:])
 
 
 def test_safety_info_fallback_defaults_to_false():

@@ -121,3 +121,31 @@ def test_model_error_bound_is_the_worst_world_bias_or_a_residual_quantile():
     assert q[0] >= bound[0]
     with pytest.raises(ValueError, match="model_error_quantile"):
         _model_error_bound(model, ds, N, quantile=1.5)
+
+
+def test_degradation_summary_counts_violations_fallback_detections_and_false_alarms():
+    from types import SimpleNamespace
+
+    from bundlewarp.experiments.runner import degradation
+    from bundlewarp.sensors import SensorBlock
+
+    scene = SimpleNamespace(sensors=SimpleNamespace(blocks=(SensorBlock("loc", 3), SensorBlock("cam", 3))),
+                            spec=SimpleNamespace(dt=0.5))
+    status = torch.zeros(4, 3, dtype=torch.int8)
+    status[:, 1] = 1  # world 1 on slack every step
+    fallback = torch.zeros(4, 3, dtype=torch.bool)
+    fallback[2:, 1] = True  # ... of which two steps were replaced by the fallback
+    rec = {"status": status, "fallback": fallback,
+           "monitor_first_detection": torch.tensor([[2, -1], [1, 3], [-1, -1]]),
+           "fault_onset": torch.tensor([[0.5, 0.5], [1.0, 1.0], [float("inf")] * 2])}
+    per_trial = {"CSR": torch.tensor([1.0, 0.9, 1.0])}
+    mon, s = degradation(scene, rec, per_trial)
+    assert s["violating_trials"] == {"mean": 1.0, "std": 0.0, "n": 3}
+    assert s["fallback_steps"]["mean"] == pytest.approx(2 / 12)
+    assert s["slack_applied_steps"]["mean"] == pytest.approx(2 / 12)
+    assert s["detected_trials"]["mean"] == 2 and s["false_alarm_trials"]["mean"] == 1  # world 1 flagged at 0.5 s < 1 s
+    assert s["detect_latency"] == {"mean": pytest.approx(0.5), "std": 0.0, "n": 1}
+    assert s["detect_blocks"] == {"loc": 2}
+    # a record without a monitor: nothing detected, nothing in fallback
+    _, bare = degradation(scene, {"status": status}, per_trial)
+    assert bare["detected_trials"]["mean"] == 0 and bare["fallback_steps"]["mean"] == 0

@@ -70,8 +70,8 @@ def format_safety_table(rows: Mapping[str, Mapping], filtered: set[str] | frozen
     ``filtered`` (a safety filter ran) that violated a constraint in any trial.
 
     ``rows``: ``{method: summary}`` with the runner's safety entries (each ``{"mean", "std", "n"}``):
-    ``violating_trials`` (count; n the trials), ``MMC``, ``filter_slack_steps`` and
-    ``fallback_steps`` (shares 0..1), ``false_alarm_trials`` (count), ``detected_trials``
+    ``violating_trials`` (count; n the trials), ``MMC``, ``slack_applied_steps`` (else
+    ``filter_slack_steps``) and ``fallback_steps`` (shares 0..1), ``false_alarm_trials`` (count), ``detected_trials``
     (count), ``detect_latency`` (median seconds over the detected trials). Missing entries show ``-``.
     """
     if not isinstance(rows, Mapping) or not rows:
@@ -90,7 +90,8 @@ def format_safety_table(rows: Mapping[str, Mapping], filtered: set[str] | frozen
         lat = s.get("detect_latency")
         body.append([str(method), count(s, "violating_trials"),
                      "-" if "MMC" not in s else _fmt(s["MMC"].get("min", s["MMC"]["mean"]), 3),
-                     share(s, "filter_slack_steps"), share(s, "fallback_steps"), count(s, "detected_trials"),
+                     share(s, "slack_applied_steps" if "slack_applied_steps" in s else "filter_slack_steps"),
+                     share(s, "fallback_steps"), count(s, "detected_trials"),
                      count(s, "false_alarm_trials"), "-" if lat is None or math.isnan(lat["mean"]) else f"{lat['mean']:.3f}"])
         v = s.get("violating_trials")
         if method in filtered and v is not None and v["mean"] > 0:

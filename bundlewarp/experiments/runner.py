@@ -285,11 +285,11 @@ def metric_record(scene, episode, rec: dict) -> dict:
             "success": rec["success"], "goal_tolerance": spec.goal_tolerance, "dt": spec.dt}
 
 
-def _plots(cfg: RunConfig, out: str, scene, episode, pos: dict, margins: dict) -> None:
+def _plots(cfg: RunConfig, out: str, scene, episode, pos: dict, margins: dict, events: dict | None = None) -> None:
     """``margins.png`` for every scene; ``trajectories.png`` where the scene has spatial obstacles."""
     title = f"{cfg.scene}: {cfg.trials} trials, seed {cfg.seed}"
     try:
-        report.plot_margins(os.path.join(out, "margins.png"), margins, scene.spec.dt, title=title)
+        report.plot_margins(os.path.join(out, "margins.png"), margins, scene.spec.dt, title=title, events=events)
         spheres = scene.obstacle_spheres(episode)
         first = pos[cfg.methods[0]]
         if spheres is not None and first.shape[-1] == 3:
@@ -298,6 +298,44 @@ def _plots(cfg: RunConfig, out: str, scene, episode, pos: dict, margins: dict) -
                                      margin=float(getattr(scene, "d_safe", 0.0)), title=title)
     except ImportError as err:
         _log(f"[plot] skipped: {err}")
+
+
+def degradation(scene, rec: dict, per_trial: dict) -> tuple[dict, dict]:
+    """The fault monitor's and the fallback's view of a rollout record: ``(per-trial, summary)``.
+
+    Per trial (:func:`bundlewarp.metrics.monitor_metrics`; no monitor: nothing flagged): detection
+    time, first block, latency, false alarm, share of steps in fallback. Summary entries
+    (``{mean, std, n}``): ``violating_trials`` (count of trials with a true margin < 0 at some
+    step), ``fallback_steps`` (share), ``slack_applied_steps`` (share of steps whose applied action
+    is the filter's slack solution: on slack and not in fallback), ``detected_trials``, ``false_alarm_trials`` (counts),
+    ``false_alarm_rate`` (share of trials), ``detect_latency`` (median s over detected faulted
+    trials, n: how many), and ``detect_blocks`` (block name -> trials it was flagged first in)."""
+    status = rec["status"]
+    steps, n = status.shape
+    fallback = rec.get("fallback", torch.zeros(steps, n, dtype=torch.bool))
+    blocks = [b.name for b in scene.sensors.blocks]
+    first = rec.get("monitor_first_detection", torch.full((n, len(blocks)), -1, dtype=torch.long))
+    onset = rec.get("fault_onset", torch.full((n, len(blocks)), float("inf")))
+    mon = metrics_mod.monitor_metrics(first, onset, fallback, scene.spec.dt)
+    violating = per_trial["CSR"] < 1.0
+    lat = mon["detect_latency"][~torch.isnan(mon["detect_latency"])]
+    detected = ~torch.isnan(mon["detect_time"])
+
+    def entry(value, count=n):
+        return {"mean": float(value), "std": 0.0, "n": int(count)}
+
+    summary = {
+        "violating_trials": entry(violating.sum()),
+        "fallback_steps": entry(fallback.float().mean(), fallback.numel()),
+        "slack_applied_steps": entry(((status == 1) & ~fallback).float().mean(), status.numel()),
+        "detected_trials": entry(detected.sum()),
+        "false_alarm_trials": entry(mon["false_alarm"].sum()),
+        "false_alarm_rate": entry(mon["false_alarm"].mean()),
+        "detect_latency": entry(lat.median() if lat.numel() else float("nan"), lat.numel()),
+        "detect_blocks": {blocks[int(b)]: int((mon["detect_block"] == b).sum())
+                          for b in mon["detect_block"][detected].unique().tolist()},
+    }
+    return mon, summary
 
 
 def run(cfg: RunConfig, root: str = "runs") -> dict:
@@ -314,7 +352,7 @@ def run(cfg: RunConfig, root: str = "runs") -> dict:
     scene = make(cfg.scene, cfg.trials, cfg.device, seed=cfg.seed, **cfg.sizes()["scene_params"])
     episode = scene.reset(cfg.seed)
     models = {}
-    summaries, per_trial, pos, margins = {}, {}, {}, {}
+    summaries, per_trial, pos, margins, events = {}, {}, {}, {}, {}
     for name in cfg.methods:
         method = get_method(name)
         if method.model not in models:
@@ -330,6 +368,11 @@ def run(cfg: RunConfig, root: str = "runs") -> dict:
         summaries[name]["filter_failed_steps"] = {"mean": float((rec["status"] == 2).float().mean()), "std": 0.0,
                                                   "n": int(rec["status"].numel())}
         summaries[name]["seconds"] = {"mean": float(rec["seconds"]), "std": 0.0, "n": 1}
+        summaries[name]["MMC"]["min"] = float(per_trial[name]["MMC"].min())
+        mon, degraded = degradation(scene, rec, per_trial[name])
+        per_trial[name].update(mon)
+        summaries[name].update(degraded)
+        events[name] = {"detect": mon["detect_time"], "fallback": rec.get("fallback")}
         pos[name] = mrec["pos"]
         margins[name] = rec["h"].amin(-1)
     report.write_json_atomic(os.path.join(out, "metrics.json"), summaries)
@@ -339,9 +382,10 @@ def run(cfg: RunConfig, root: str = "runs") -> dict:
                             {**{f"pos_{k}": v.numpy() for k, v in pos.items()},
                              **{f"margin_{k}": v.numpy() for k, v in margins.items()},
                              "goal": episode.goal.cpu().numpy(), "obstacles": episode.obstacles.cpu().numpy()})
-    _plots(cfg, out, scene, episode, pos, margins)
+    _plots(cfg, out, scene, episode, pos, margins, events)
     table = report.format_table({k: {m: v[m] for m in metrics_mod.METRICS} for k, v in summaries.items()})
     print(f"nominal policy: {cfg.nominal_policy()}")
     print(table)
+    print(report.format_safety_table(summaries, filtered={m for m in cfg.methods if get_method(m).safety != "pass"}))
     return summaries
 

@@ -7,12 +7,15 @@ Per world and step, the fallback replaces the inner layer's action where
 - the world is degraded (``obs.degraded``: the fault monitor isolated a sensor block) and the
   inner filter could not certify the step (status not SOLVED: slack or failed), or
 - the world is degraded and the dead-reckoning tube ``obs.tube`` has passed the scene's
-  ``FALLBACK_TUBE`` (state units, stated and justified per scene), or
+  ``FALLBACK_TUBE`` (state units, stated and justified per scene; a tube that overflowed to
+  +inf counts as past it), or
 - the scene opts in (``FALLBACK_ON_INFEASIBLE``) and the filter could not certify the step, with
   or without a fault.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import torch
 
@@ -24,13 +27,32 @@ from .base import SafetyInfo, SafetyLayer
 __all__ = ["FallbackLayer", "fallback_mask"]
 
 
+def past_tube(obs: Observation, tube_limit: float) -> torch.Tensor:
+    """``[N]`` bool: degraded worlds whose dead-reckoning tube is past ``tube_limit`` (or not finite)."""
+    return obs.degraded & ~(obs.tube <= tube_limit)
+
+
+def _finite(t: torch.Tensor, rows: torch.Tensor, cap: float = 0.0) -> torch.Tensor:
+    """``t`` with its non-finite entries set to 0 (radii: capped at ``cap``) in the worlds ``rows``."""
+    fixed = torch.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0) if cap == 0.0 else \
+        torch.nan_to_num(t, nan=cap, posinf=cap).clamp(max=cap)
+    return torch.where(rows.reshape(-1, *([1] * (t.ndim - 1))), fixed, t)
+
+
+def _finite_view(obs: Observation, past: torch.Tensor, cap: float) -> Observation:
+    """``obs`` as the inner layer sees it: the inner action is discarded in the worlds ``past``
+    the tube, so there the dead-reckoned state (which may have diverged) is made finite and the
+    radii are capped at the tube limit; an overflowing tube (+inf) never reaches the filter."""
+    return dataclasses.replace(obs, z_hat=_finite(obs.z_hat, past), z_meas=_finite(obs.z_meas, past),
+                               z_radius=_finite(obs.z_radius, past, cap))
+
+
 def fallback_mask(obs: Observation, status: torch.Tensor, tube_limit: float, on_infeasible: bool) -> torch.Tensor:
     """``[N]`` bool: the worlds that take the fallback this step (module docstring). ``status [N]``
     the inner layer's filter status (−1 where no filter ran: never uncertified); ``tube_limit``
-    in the learned state's units (``inf``: no tube rule)."""
+    in the learned state's units."""
     uncertified = (status != SOLVED) & (status >= 0)
-    degraded = obs.degraded
-    fall = degraded & (uncertified | (obs.tube > tube_limit))
+    fall = uncertified & obs.degraded | past_tube(obs, tube_limit)
     return fall | uncertified if on_infeasible else fall
 
 
@@ -43,14 +65,14 @@ class FallbackLayer(SafetyLayer):
     Args:
         inner: the safety layer whose action is kept elsewhere.
         scene: supplies ``fallback_action``, ``FALLBACK_TUBE`` and ``FALLBACK_ON_INFEASIBLE``.
-        tube_limit: overrides the scene's ``FALLBACK_TUBE`` (> 0, state units; ``inf``: none).
+        tube_limit: overrides the scene's ``FALLBACK_TUBE`` (finite, > 0, state units).
     """
 
     def __init__(self, inner: SafetyLayer, scene: Scene, tube_limit: float | None = None):
         super().__init__(scene)
         limit = float(scene.FALLBACK_TUBE if tube_limit is None else tube_limit)
-        if not limit > 0.0:
-            raise ValueError(f"tube_limit: got {limit!r}; accepted: > 0 (state units) or inf")
+        if not 0.0 < limit < float("inf"):
+            raise ValueError(f"tube_limit: got {limit!r}; accepted: finite, > 0 (state units)")
         self.inner, self.tube_limit = inner, limit
         self.hold = self.active = None
         self.on_infeasible = bool(scene.FALLBACK_ON_INFEASIBLE)
@@ -60,13 +82,14 @@ class FallbackLayer(SafetyLayer):
         self.hold = self.active = None
 
     def act(self, obs: Observation, u_nom: torch.Tensor) -> tuple[torch.Tensor, SafetyInfo]:
-        u, info = self.inner.act(obs, u_nom)
+        past = past_tube(obs, self.tube_limit)
+        u, info = self.inner.act(_finite_view(obs, past, self.tube_limit), _finite(u_nom, past))
         fall = fallback_mask(obs, info.status, self.tube_limit, self.on_infeasible)
         if self.hold is None:
             self.hold, self.active = obs.z_hat.clone(), torch.zeros_like(fall)
         self.hold = torch.where((fall & ~self.active)[:, None], obs.z_hat, self.hold)
         self.active = fall
-        u_fb = self.scene.fallback_action(obs, self.hold)
+        u_fb = torch.nan_to_num(self.scene.fallback_action(obs, self.hold), nan=0.0)  # a diverged dead reckoning
         u_fb = torch.minimum(torch.maximum(u_fb, self.u_min), self.u_max)
         u = torch.where(fall[:, None], u_fb.to(u.dtype), u)
         return u, SafetyInfo(info.status, info.slack, info.margin, fallback=fall | info.fallback)

@@ -85,9 +85,10 @@ class Scene:
     #: scene's own ``nominal_controller`` unless the scene has an obstacle-aware guidance.
     DEFAULT_NOMINAL: str = "straight"
     #: Safe degradation (``bundlewarp.safety.fallback``): the dead-reckoning tube ``Observation.tube``
-    #: (state units) past which a degraded world hands over to :meth:`fallback_action`, and whether
+    #: (state units, finite) past which a degraded world hands over to :meth:`fallback_action`
+    #: (the default: only an overflowing tube), and whether
     #: a world with no fault also falls back where the filter cannot certify its step.
-    FALLBACK_TUBE: float = float("inf")
+    FALLBACK_TUBE: float = 1e6
     FALLBACK_ON_INFEASIBLE: bool = False
     num_worlds: int
     device: torch.device

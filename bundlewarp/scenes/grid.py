@@ -127,9 +127,9 @@ class GridScene(ProcessScene):
     #: δ_R ≈ 1.1 Hz/s): no slack at rest in the quick run; 40/40 measured worse (mcbf CSR 92.7
     #: vs 97.0, 16 trials, with the earlier 350-kW steps and a dense learned input matrix).
     CBF_GAINS = {"alpha1": 20.0, "alpha2": 20.0}
-    #: No tube limit: the fallback acts on the same dead-reckoned estimate as the filter, so it is
-    #: no safer while the filter still certifies the band; it takes over where the filter cannot.
-    FALLBACK_TUBE = float("inf")
+    #: Tube limit (Hz, Hz/s) for the fallback: 0.5, the band's half-width: a frequency known no
+    #: better than ±0.5 Hz cannot be certified inside the ±0.5 Hz band from any reading.
+    FALLBACK_TUBE = 0.5
 
     def __init__(self, num_worlds: int, device="cpu", seed: int = 0, horizon: int = 600):
         if not isinstance(horizon, int) or horizon < 1:
