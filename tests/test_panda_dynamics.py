@@ -121,3 +121,26 @@ def test_float32_matches_float64(kin32, kin64):
     qdd32 = kin32.acceleration(q.float(), qd.float(), tau.float(), p32).double()
     qdd_ref = kin64.acceleration(q, qd, tau, kin64.link_params(payload))
     assert ((qdd32 - qdd_ref).abs().max() / qdd_ref.abs().max()) < 1e-4
+
+
+@pytest.mark.parametrize("with_payload", [False, True])
+def test_spatial_bias_equals_rnea_with_derivatives(kin64, with_payload):
+    """The cumulative-sum Newton–Euler bias h(q, q̇) (``bias``, ``dynamics_terms``) against the
+    link-by-link RNEA at q̈ = 0, with and without gravity: values 1e-10, Jacobians in (q, q̇) 1e-8."""
+    q, qd, _, payload = _inputs(16, seed=5)
+    params = kin64.link_params(payload if with_payload else None)
+    ref = kin64.rnea(q, qd, torch.zeros_like(q), params)
+    assert ref.abs().max() > 1.0
+    assert (kin64.bias(q, qd, params) - ref).abs().max() < 1e-10
+    M, h = kin64.dynamics_terms(q, qd, params)
+    assert (h - ref).abs().max() < 1e-10 and (M - kin64.mass_matrix(q, params)).abs().max() < 1e-14
+    no_g = kin64.rnea(q, qd, torch.zeros_like(q), params, gravity=False)
+    assert (kin64._bias_spatial(*kin64._spatial(q, params), qd, gravity=False) - no_g).abs().max() < 1e-10
+    assert (no_g - ref).abs().max() > 1.0  # gravity matters (else the check above would not see it)
+    one = lambda f: lambda qq, vv: f(qq[None], vv[None])[0]  # noqa: E731
+    jac = torch.autograd.functional.jacobian
+    p1 = tuple(t[:1] for t in params)
+    j = jac(one(lambda qq, vv: kin64.bias(qq, vv, p1)), (q[0], qd[0]), vectorize=True)
+    j_ref = jac(one(lambda qq, vv: kin64.rnea(qq, vv, torch.zeros_like(qq), p1)), (q[0], qd[0]), vectorize=True)
+    for a, b in zip(j, j_ref):
+        assert b.abs().max() > 0.1 and (a - b).abs().max() < 1e-8

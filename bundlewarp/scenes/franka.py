@@ -207,21 +207,20 @@ class PandaKinematics:
 
     def fk(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Link frames: ``(R [N, 7, 3, 3], o [N, 7, 3])`` world rotation and origin of each link
-        (in ``q``'s dtype)."""
+        (in ``q``'s dtype). Every joint's local rotation ``X_p[i] Rot(a_i, q_i)`` (Rodrigues) in one
+        batched expression, then the chain's six products, then the origins
+        ``o_i = Σ_{k≤i} R_{k−1} p_k`` in one batched product and a cumulative sum."""
         n, dt = q.shape[0], q.dtype
-        eye = torch.eye(3, dtype=dt, device=q.device)
         p_parent, R_parent, K, K2 = (t.to(dt) for t in (self.p_parent, self.R_parent, self._K, self._K2))
-        R = eye.expand(n, 3, 3)
-        o = torch.zeros(n, 3, dtype=dt, device=q.device)
-        Rs, os = [], []
-        for i in range(DOF):
-            o = o + (R @ p_parent[i])
-            s, c = torch.sin(q[:, i])[:, None, None], torch.cos(q[:, i])[:, None, None]
-            rot = eye + s * K[i] + (1 - c) * K2[i]  # Rodrigues
-            R = R @ R_parent[i] @ rot
-            Rs.append(R)
-            os.append(o)
-        return torch.stack(Rs, 1), torch.stack(os, 1)
+        s, c = torch.sin(q)[..., None, None], torch.cos(q)[..., None, None]
+        local = R_parent + s * (R_parent @ K) + (1 - c) * (R_parent @ K2)  # [N, 7, 3, 3]
+        Rs = [local[:, 0]]
+        for i in range(1, DOF):
+            Rs.append(Rs[-1] @ local[:, i])
+        R = torch.stack(Rs, 1)
+        eye = torch.eye(3, dtype=dt, device=q.device).expand(n, 1, 3, 3)
+        prev = torch.cat([eye, R[:, :-1]], 1)  # R_{i-1}, the base's identity first
+        return R, (prev @ p_parent[:, :, None])[..., 0].cumsum(1)
 
     def screw_frames(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """World joint axes ``a [N, 7, 3]``, joint origins ``o [N, 7, 3]`` [m] and the flange
@@ -289,6 +288,56 @@ class PandaKinematics:
             tau.append((a[:, i] * n_i).sum(-1) + self.armature[i] * qdd[:, i])
         return torch.stack(tau[::-1], 1)
 
+    def _spatial(self, q: torch.Tensor, params):
+        """Per link, in the world frame about the world origin, from one :meth:`fk` pass: joint
+        screws ``S_j = [a_j; v_j]`` (``a`` the axis, ``v = o × a``) ``[N, 7, 3]`` each, mass ``m
+        [·, 7, 1]``, first moment ``h = m c`` ``[N, 7, 3]`` and rotational inertia about the origin
+        ``R I Rᵀ + m(‖c‖² 1 − c cᵀ)`` ``[N, 7, 3, 3]`` (``params`` from :meth:`link_params`)."""
+        dt = q.dtype
+        mass, com, inertia = (p.to(dt) for p in params)
+        R, o = self.fk(q)  # [N, 7, 3, 3], [N, 7, 3]
+        a = (R @ self.axis.to(dt)[:, :, None])[..., 0]  # joint axes, world
+        c = o + (R @ com[..., None])[..., 0]  # link COMs, world
+        m = mass[..., None]
+        eye = torch.eye(3, dtype=dt, device=q.device)
+        inertia_o = (R @ inertia @ R.transpose(-1, -2)
+                     + m[..., None] * ((c * c).sum(-1)[..., None, None] * eye - c[..., :, None] * c[..., None, :]))
+        return a, torch.linalg.cross(o, a), m, m * c, inertia_o
+
+    def _crba(self, a, v, m, h, inertia_o) -> torch.Tensor:
+        """``M(q) [N, 7, 7]`` from :meth:`_spatial`'s terms (see :meth:`mass_matrix`)."""
+        m_c, h_c, i_c = (t.flip(1).cumsum(1).flip(1) for t in (m, h, inertia_o))  # composites j..7
+        n_j = (i_c @ a[..., None])[..., 0] + torch.linalg.cross(h_c, v)  # I^C_j S_j: moment about the origin
+        f_j = m_c * v - torch.linalg.cross(h_c, a)  # and force
+        g = a @ n_j.transpose(1, 2) + v @ f_j.transpose(1, 2)  # g[i, j] = S_i · I^C_j S_j
+        upper = torch.ones(DOF, DOF, dtype=torch.bool, device=a.device).triu()
+        return torch.where(upper, g, g.transpose(1, 2)) + torch.diag(self.armature.to(a.dtype))
+
+    @staticmethod
+    def _bias_spatial(a, v, m, h, inertia_o, qd, gravity: bool = True) -> torch.Tensor:
+        """``h(q, q̇) [N, 7]`` from :meth:`_spatial`'s terms by Newton–Euler in spatial vectors at the
+        world origin, every recursion a cumulative sum over the links (no loop): link velocities
+        ``V_k = Σ_{j≤k} S_j q̇_j``, accelerations at ``q̈ = 0`` ``A_k = A_0 + Σ_{j≤k} (V_j × S_j) q̇_j``
+        (``A_0 = [0; −g]``: gravity as a base acceleration), net forces ``F_k = I_k A_k + V_k ×* I_k
+        V_k``, torques ``τ_i = S_iᵀ Σ_{k≥i} F_k``."""
+        cross = torch.linalg.cross
+        w = (a * qd[..., None]).cumsum(1)  # angular velocity of link k
+        vo = (v * qd[..., None]).cumsum(1)  # linear velocity of the link-k point at the origin
+        alpha = (cross(w, a) * qd[..., None]).cumsum(1)
+        acc = ((cross(w, v) + cross(vo, a)) * qd[..., None]).cumsum(1)
+        if gravity:
+            acc = acc + torch.tensor([0.0, 0.0, GRAVITY], dtype=qd.dtype, device=qd.device)
+
+        def inertia_times(x, y):  # I_k [x; y]: (moment about the origin, force)
+            return (inertia_o @ x[..., None])[..., 0] + cross(h, y), m * y - cross(h, x)
+
+        pn, pf = inertia_times(w, vo)  # momentum
+        fn, ff = inertia_times(alpha, acc)
+        fn = fn + cross(w, pn) + cross(vo, pf)
+        ff = ff + cross(w, pf)
+        fn, ff = (t.flip(1).cumsum(1).flip(1) for t in (fn, ff))  # everything carried from the tip
+        return (a * fn).sum(-1) + (v * ff).sum(-1)
+
     def mass_matrix(self, q: torch.Tensor, params) -> torch.Tensor:
         """Joint-space inertia ``M(q) [N, 7, 7]`` (armature on the diagonal) by the composite
         rigid-body algorithm in the world frame, from :meth:`fk`'s frames: each link's spatial
@@ -299,34 +348,26 @@ class PandaKinematics:
         contraction; the lower triangle mirrors it). The same function as the RNEA columns
         ``rnea(q, 0, e_j, gravity=False)``, in a few batched ops on N points instead of 7 RNEA
         passes on 7N; ``params`` from :meth:`link_params` (batch 1 or N)."""
-        dt = q.dtype
-        mass, com, inertia = (p.to(dt) for p in params)
-        R, o = self.fk(q)  # [N, 7, 3, 3], [N, 7, 3]
-        a = (R @ self.axis.to(dt)[:, :, None])[..., 0]  # joint axes, world
-        c = o + (R @ com[..., None])[..., 0]  # link COMs, world
-        m = mass[..., None]
-        eye = torch.eye(3, dtype=dt, device=q.device)
-        inertia_o = (R @ inertia @ R.transpose(-1, -2)
-                     + m[..., None] * ((c * c).sum(-1)[..., None, None] * eye - c[..., :, None] * c[..., None, :]))
-        m_c, h_c, i_c = (t.flip(1).cumsum(1).flip(1) for t in (m, m * c, inertia_o))  # composites j..7
-        v = torch.linalg.cross(o, a)  # linear part of S_j at the world origin
-        n_j = (i_c @ a[..., None])[..., 0] + torch.linalg.cross(h_c, v)  # I^C_j S_j: moment about the origin
-        f_j = m_c * v - torch.linalg.cross(h_c, a)  # and force
-        g = a @ n_j.transpose(1, 2) + v @ f_j.transpose(1, 2)  # g[i, j] = S_i · I^C_j S_j
-        upper = torch.ones(DOF, DOF, dtype=torch.bool, device=q.device).triu()
-        return torch.where(upper, g, g.transpose(1, 2)) + torch.diag(self.armature.to(dt))
+        return self._crba(*self._spatial(q, params))
 
     def bias(self, q, qd, params) -> torch.Tensor:
-        """Coriolis, centrifugal and gravity torque ``h(q, q̇) [N, 7]``."""
-        return self.rnea(q, qd, torch.zeros_like(q), params, gravity=True)
+        """Coriolis, centrifugal and gravity torque ``h(q, q̇) [N, 7]`` (:meth:`_bias_spatial`; the
+        same function as ``rnea(q, q̇, 0)``, which stays as its reference)."""
+        return self._bias_spatial(*self._spatial(q, params), qd)
+
+    def dynamics_terms(self, q, qd, params) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(M(q) [N, 7, 7], h(q, q̇) [N, 7])`` from one forward-kinematics pass."""
+        terms = self._spatial(q, params)
+        return self._crba(*terms), self._bias_spatial(*terms, qd)
 
     def acceleration(self, q, qd, tau, params) -> torch.Tensor:
         """Forward dynamics ``q̈ = M⁻¹(τ − h) [N, 7]`` for net joint torques ``tau``, by a Cholesky
         solve (``M`` is symmetric positive definite). Not ``torch.linalg.solve``: in torch 2.13 its
         gradient under ``vmap(jacrev)`` inside an outer ``torch.no_grad`` (as in
         ``NeuralODE.control_jacobian``) is wrong by orders of magnitude (measured: 7e9 vs M⁻¹ ~ 10)."""
-        chol = torch.linalg.cholesky(self.mass_matrix(q, params))
-        return torch.cholesky_solve((tau - self.bias(q, qd, params))[..., None], chol)[..., 0]
+        M, h = self.dynamics_terms(q, qd, params)
+        chol = torch.linalg.cholesky(M)
+        return torch.cholesky_solve((tau - h)[..., None], chol)[..., 0]
 
 
 class NominalArmDynamics(torch.nn.Module):
@@ -732,8 +773,8 @@ class FrankaScene(Scene):
         f_c tanh(v_des / v_s)`` [N m] ``[N, 7]``, clamped to ±τ_max. ``z = [q, q̇] [N, 14]``."""
         q, qd = z[:, :DOF], z[:, DOF:]
         a_des = self.k_d * (v_des - qd)
-        params = self.kin.link_params(None)
-        tau = (self.kin.mass_matrix(q, params) @ a_des[..., None])[..., 0] + self.kin.bias(q, qd, params)
+        M, h = self.kin.dynamics_terms(q, qd, self.kin.link_params(None))
+        tau = (M @ a_des[..., None])[..., 0] + h
         v_s = torch.tensor(V_S, device=q.device)
         tau = tau + self.viscous_nominal * qd + self.coulomb_nominal * torch.tanh(v_des / v_s)
         return torch.maximum(torch.minimum(tau, self.tau_max), -self.tau_max)
