@@ -80,5 +80,10 @@ class PointScene(Scene):
     def barrier(self, z, env):
         return (sphere_barrier(z[:, :3], env, self.obstacle[:, 3]) - self.safety_margin).unsqueeze(1)
 
+    def fallback_action(self, obs, hold=None):
+        """Brake (and with ``hold`` return to the held position): ``u = 4 (p_hold − p̂) − 3 v̂``."""
+        u = -3.0 * obs.z_hat[:, 3:]
+        return u if hold is None else u + 4.0 * (hold[:, :3] - obs.z_hat[:, :3])
+
     def true_model(self, z, u):
         return torch.cat([z[:, 3:], u - self.drag * z[:, 3:]], 1)

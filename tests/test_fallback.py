@@ -210,3 +210,28 @@ def test_an_overflowing_tube_falls_back_and_never_reaches_the_inner_layer():
 def test_safety_info_fallback_defaults_to_false():
     info = SafetyInfo(torch.zeros(3, dtype=torch.int8), torch.zeros(3), torch.zeros(3, 1))
     assert info.fallback.dtype == torch.bool and not info.fallback.any()
+
+
+def test_run_episode_monitors_records_and_falls_back_on_a_stuck_sensor():
+    from point_scene import PointScene
+
+    from bundlewarp.experiments.episode import run_episode
+    from bundlewarp.experiments.methods import get_method
+    from bundlewarp.metrics import monitor_metrics
+    from bundlewarp.sensors import Failure
+
+    scene = PointScene(16, seed=0)
+    recs = {}
+    for name in ("mcbf", "mcbf-nomon"):
+        ep = scene.reset(0)
+        fault = Failure(when=0.5, mode="stuck", relative=True)
+        recs[name] = run_episode(scene, ep, get_method(name), scene.true_model, torch.full((6,), 1e-3), seed=0,
+                                 faults=[fault], steps=150, progress=False, model_error=torch.full((6,), 0.05))
+    rec = recs["mcbf"]
+    assert rec["fallback"].shape == rec["status"].shape and rec["fallback"].dtype == torch.bool
+    torch.testing.assert_close(rec["fault_onset"], torch.full((16, 3), 0.5))  # every block is sensed
+    mon = monitor_metrics(rec["monitor_first_detection"], rec["fault_onset"], rec["fallback"], scene.spec.dt)
+    assert not mon["false_alarm"].any()
+    assert (mon["detect_latency"] >= 0).all() and (mon["detect_latency"] <= 0.1).all(), mon["detect_latency"]
+    assert not recs["mcbf-nomon"]["fallback"].any() and "monitor_first_detection" not in recs["mcbf-nomon"]
+    assert (rec["h"][1:] >= 0).all()

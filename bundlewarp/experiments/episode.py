@@ -14,15 +14,32 @@ from typing import Sequence
 import torch
 
 from ..loop import ClosedLoop
+from ..monitor import FaultMonitor
 from ..policies import Policy, StraightPolicy
-from ..safety import FilterSettings, SafetyLayer
+from ..safety import FallbackLayer, FilterSettings, SafetyLayer
 from ..safety.region import OperatingRegion
 from ..safety.registry import SafetyContext, make_layer
 from ..scenes.base import Episode, Scene
-from ..sensors import Fault
+from ..sensors import Failure, Fault
 from .methods import Method
 
-__all__ = ["FilterSettings", "safety_layer", "run_episode"]
+__all__ = ["FilterSettings", "safety_layer", "run_episode", "fault_onset"]
+
+
+def fault_onset(loop: ClosedLoop) -> torch.Tensor:
+    """``[N, B]`` seconds from which the loop's faults act on each sensor block (``inf``: never).
+    A :class:`~bundlewarp.sensors.Failure` strikes the blocks of its channels at its (per-world)
+    time; every other fault (noise, bias, drift, delay, dropout) acts from the start."""
+    s, n = loop.scene.sensors, loop.scene.num_worlds
+    onset = torch.full((n, len(s.blocks)), float("inf"), device=loop.scene.device)
+    for f in loop.process.faults:
+        if isinstance(f, Failure):
+            mask = f.mask if f.mask.ndim == 2 else f.mask.expand(n, -1)
+            hit = s.block_any(mask.bool())
+            onset = torch.where(hit, torch.minimum(onset, f.when_w.float()[:, None].expand_as(onset)), onset)
+        else:
+            onset = torch.zeros_like(onset)
+    return onset
 
 
 def safety_layer(scene: Scene, method: Method, model, settings: FilterSettings,
@@ -50,18 +67,32 @@ def run_episode(scene: Scene, episode: Episode, method: Method, model, process_v
         policy: the nominal policy (default the scene's straight-line nominal controller).
         region: the operating region (training data) for layers with fixed bounds (robust-cbf, mr-cbf).
 
+    With ``method.monitor`` the loop runs a :class:`~bundlewarp.monitor.FaultMonitor` (on
+    ``model`` and ``model_error``, zero if ``None``) and the layer is wrapped in
+    :class:`~bundlewarp.safety.FallbackLayer` (the scene's fallback where a degraded world cannot
+    be certified).
+
     Returns the record: ``x [T+1, N, n]`` true states, ``z_hat [T+1, N, d]`` estimates,
     ``u_nom, u [T, N, m]``, ``status [T, N]`` (filter status, −1 where no filter ran),
-    ``slack [T, N]``, ``margin [T, N, c]`` (measurement margin used), ``h [T+1, N, c]``.
+    ``slack [T, N]``, ``margin [T, N, c]`` (measurement margin used), ``h [T+1, N, c]``,
+    ``fallback [T, N]`` bool, ``fault_onset [N, B]`` (s, :func:`fault_onset`), and with the monitor
+    its record as ``monitor_<key>`` (``first_detection``, ``cause``, ``isolated_steps`` ``[N, B]``,
+    ``degraded_steps [N]``).
     """
-    loop = ClosedLoop(scene, model, process_var, seed=seed, faults=faults, steps=steps)
+    monitor = None
+    if method.monitor:  # no bound given: the model is taken as exact, as the filter then takes it
+        monitor = FaultMonitor(scene, model, torch.zeros(scene.spec.learn_dim, device=scene.device)
+                               if model_error is None else model_error)
+    loop = ClosedLoop(scene, model, process_var, seed=seed, faults=faults, steps=steps, monitor=monitor)
     policy = StraightPolicy(scene, episode) if policy is None else policy
     layer = safety_layer(scene, method, model, settings, model_error, region)
+    if method.monitor:
+        layer = FallbackLayer(layer, scene)
     layer.reset(episode)
     obs = loop.reset(episode)
     u_min = torch.tensor(scene.spec.control_min, device=scene.device)
     u_max = torch.tensor(scene.spec.control_max, device=scene.device)
-    keys = ("x", "h", "z_hat", "u_nom", "u", "status", "slack", "margin")
+    keys = ("x", "h", "z_hat", "u_nom", "u", "status", "slack", "margin", "fallback")
     rec: dict[str, list] = {k: [] for k in keys}
     rec["x"].append(loop.x)
     rec["h"].append(loop.h)
@@ -73,8 +104,13 @@ def run_episode(scene: Scene, episode: Episode, method: Method, model, process_v
         u, info = layer.act(obs, u_nom)
         obs = loop.step(u.detach())
         for k, v in (("x", loop.x), ("h", loop.h), ("z_hat", obs.z_hat), ("u_nom", u_nom), ("u", u.detach()),
-                     ("status", info.status), ("slack", info.slack), ("margin", info.margin)):
+                     ("status", info.status), ("slack", info.slack), ("margin", info.margin),
+                     ("fallback", info.fallback)):
             rec[k].append(v)
         if progress and (t + 1) % report_every == 0:
             print(f"  {scene.spec.name}/{method.name}: step {t + 1}/{loop.steps}", file=sys.stderr, flush=True)
-    return {k: torch.stack(v) for k, v in rec.items()}
+    out = {k: torch.stack(v) for k, v in rec.items()}
+    out["fault_onset"] = fault_onset(loop)
+    if monitor is not None:
+        out.update({f"monitor_{k}": v for k, v in monitor.record().items()})
+    return out
