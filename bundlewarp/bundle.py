@@ -178,10 +178,16 @@ def lipschitz_estimate(fn: Callable[..., torch.Tensor], x: torch.Tensor, u: torc
     ``u [B, m]``: of ``x ↦ fn(x, u)``, each sample with its own input).
 
     A local Lipschitz constant of ``fn`` on the sampled region (a lower bound of the global one;
-    sample the region the tube must cover).
+    sample the region the tube must cover). With ``u`` the Jacobian is taken by one backward pass
+    per output over the whole batch (``fn`` must treat samples independently, e.g. a
+    :class:`~bundlewarp.dynamics.NeuralODE`, whose input checks ``vmap`` cannot trace).
     """
     if u is None:
         jac = torch.func.vmap(torch.func.jacrev(lambda xi: fn(xi.unsqueeze(0)).squeeze(0)))(x)
     else:
-        jac = torch.func.vmap(torch.func.jacrev(lambda xi, ui: fn(xi.unsqueeze(0), ui.unsqueeze(0)).squeeze(0)))(x, u)
+        with torch.enable_grad():
+            xg = x.detach().clone().requires_grad_(True)
+            out = fn(xg, u.detach())
+            jac = torch.stack([torch.autograd.grad(out[:, i].sum(), xg, retain_graph=True)[0]
+                               for i in range(out.shape[1])], dim=1)  # [B, n_out, n]
     return torch.linalg.matrix_norm(jac, ord=2).max()

@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-from bundlewarp.bundle import channel_tube, uncertainty_tube
+from bundlewarp.bundle import channel_tube, lipschitz_estimate, uncertainty_tube
 from bundlewarp.loop import ClosedLoop
 from bundlewarp.monitor import FaultMonitor, MonitorSettings
 from bundlewarp.scenes.process_common import ClippedGaussianSensors
@@ -57,6 +57,21 @@ def test_channel_tube_contains_a_double_integrators_dead_reckoning_error():
         # first order in t the position tube is e_q0 + ‖e0‖ t (the velocity error inside the tube)
         if t == 0.1:
             assert c[0] < e0[0] + e0.norm() * t * 1.2 + rho_v * t * t
+
+
+def test_lipschitz_estimate_with_inputs_is_the_state_jacobians_norm():
+    """``x ↦ tanh(x) A^T + u B^T``: the largest ‖diag(1 − tanh²) A‖₂ over the sample, u not counted;
+    the monitor's estimate on a NeuralODE runs (its input checks rule out vmap)."""
+    from bundlewarp.dynamics import NeuralODE
+
+    g = torch.Generator().manual_seed(0)
+    A, B = torch.randn(4, 4, generator=g), 100.0 * torch.randn(4, 2, generator=g)
+    x, u = torch.randn(64, 4, generator=g), torch.randn(64, 2, generator=g)
+    ref = max(torch.linalg.matrix_norm(A * (1 - torch.tanh(xi) ** 2)[None, :], ord=2) for xi in x)
+    fn = lambda z, v: torch.tanh(z) @ A.T + v @ B.T
+    torch.testing.assert_close(lipschitz_estimate(fn, x, u), ref)
+    model = NeuralODE(4, 2, hidden=(8,))
+    assert lipschitz_estimate(model, x, u) > 0
 
 
 def test_channel_tube_rejects_bad_input():
@@ -270,3 +285,80 @@ def test_monitor_settings_reject_bad_values():
     scene = PointScene(2)
     with pytest.raises(ValueError, match="model_error"):
         FaultMonitor(scene, scene.true_model, torch.zeros(5))
+
+
+# -- on scenes with known noise -------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def quadrotor():
+    from bundlewarp.scenes import make
+
+    return make("quadrotor", 8, "cpu", seed=0)
+
+
+def run_scene(scene, model, rho, faults, steps, lipschitz):
+    episode = scene.reset(1)
+    monitor = FaultMonitor(scene, model, rho, lipschitz=lipschitz)
+    loop = ClosedLoop(scene, model, torch.full((scene.spec.learn_dim,), 1e-3), seed=2, steps=steps, faults=faults,
+                      monitor=monitor)
+    obs = loop.reset(episode)
+    for _ in range(steps):
+        obs = loop.step(scene.nominal_controller(obs.z_hat, episode))
+    return monitor.record(), loop
+
+
+def quad_run(scene, faults, steps=150):
+    """The firmware's double integrator ż = [v, a_cmd] as the model (L = 1); its error bound: ṗ = v
+    exactly, |v̇ − a_cmd| ≤ 15 m/s² (the gust's 0.2 N on 27 g is 7.4, plus attitude lag and drag)."""
+    rho = torch.tensor([0.0] * 3 + [15.0] * 3)
+    return run_scene(scene, scene.nominal_model, rho, faults, steps, lipschitz=1.0)
+
+
+def test_quadrotor_detectors(quadrotor):
+    """Fault-free: nothing flagged. Stuck from step 50: every sensed block within its window (the
+    repeat bound at its held reading); zero: the depth cameras read below their 2 cm minimum range
+    at the failure step; a 20-ms delay: stale at the second sample."""
+    steps = 150
+    rec, _ = quad_run(quadrotor, [], steps)
+    assert (rec["first_detection"] < 0).all()
+    rec, loop = quad_run(quadrotor, [parse_fault("failure:0.1")], steps)
+    sensed = loop.process.faults[0].mask[0].reshape(1, -1)
+    sensed_blocks = loop.scene.sensors.block_any(sensed)[0]
+    first = rec["first_detection"][:, sensed_blocks]
+    q = loop.scene.sensors.repeat_probability(loop.process.faults[0].held)[:, sensed_blocks]
+    window = torch.ceil(math.log(MonitorSettings().false_alarm / steps) / torch.log(q)).long()
+    assert (first >= 50).all() and (first <= 50 + window - 1).all() and (rec["cause"][:, sensed_blocks] == 1).all()
+    assert (rec["first_detection"][:, ~sensed_blocks] < 0).all()          # the exact attitude keeps working
+    rec, loop = quad_run(quadrotor, [parse_fault("failure:0.1:zero")], steps)
+    depth = torch.tensor([b.name.startswith("depth") for b in loop.scene.sensors.blocks])
+    assert (rec["first_detection"][:, depth] == 50).all() and (rec["cause"][:, depth] == 2).all()
+    rec, _ = quad_run(quadrotor, [parse_fault("delay:0.02")], 20)
+    assert (rec["first_detection"][:, sensed_blocks] == 2).all() and (rec["cause"][:, sensed_blocks] == 4).all()
+
+
+def test_reactor_detectors():
+    """The reactor's sensors (clipped Gaussian, σ 0.3 °C and 0.02 mol/L, 30-s samples) with the most
+    modest model, ż = 0, whose error is the envelope's rate bound (|Ṫ| ≤ a + b C_A,max, |Ċ| ≤ R_C;
+    a lagged sensor moves no faster than what it reads) and L = 0. Fault-free: nothing flagged in
+    8 trials of 120 samples. Stuck at sample 40: flagged within the window of its repeat bound;
+    saturated (+10 nominal scales, held): within the same window (this model's tube grows by
+    ρ·30 s ≈ 19 °C a sample, so the innovation test alone is weak here; the stuck run is not)."""
+    from bundlewarp.scenes import make
+    from bundlewarp.scenes.reactor import CA0_RANGE, RATE_BOUND
+
+    scene = make("reactor", 8, "cpu", seed=0)
+    a, b, r_c = RATE_BOUND
+    rho = torch.tensor([a + b * CA0_RANGE[1], r_c, r_c])
+    still = lambda z, u: torch.zeros_like(z)
+    steps = 120
+    rec, _ = run_scene(scene, still, rho, [], steps, lipschitz=0.0)
+    assert (rec["first_detection"] < 0).all()
+    rec, loop = run_scene(scene, still, rho, [parse_fault("failure:1200")], steps, lipschitz=0.0)
+    q = loop.scene.sensors.repeat_probability(loop.process.faults[0].held)
+    window = torch.ceil(math.log(MonitorSettings().false_alarm / steps) / torch.log(q)).long()
+    first = rec["first_detection"]
+    assert (first >= 40).all() and (first <= 40 + window - 1).all() and (rec["cause"] == 1).all()
+    rec, loop = run_scene(scene, still, rho, [parse_fault("failure:1200:max")], steps, lipschitz=0.0)
+    q = loop.scene.sensors.repeat_probability(loop.process.measure(loop.x)[0])  # the saturated reading
+    window = torch.ceil(math.log(MonitorSettings().false_alarm / steps) / torch.log(q)).long()
+    first = rec["first_detection"]
+    assert (first >= 40).all() and (first <= 40 + window).all()  # the jump itself repeats nothing
