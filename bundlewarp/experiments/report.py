@@ -280,7 +280,7 @@ def _mark_events(ax, ev: Mapping, h, dt: float, max_trials: int) -> None:
                 ax.plot(td, h[k, i], marker="v", color="C3", markersize=7, linestyle="",
                         label="fault detected" if i == int(np.argmax(np.isfinite(d))) else None)
     fb = ev.get("fallback")
-    if fb is not None and fb.numel():
+    if fb is not None and bool(fb.any()):
         share = fb.float().mean(dim=1).cpu().numpy()
         twin = ax.twinx()
         tt = dt * (1 + np.arange(share.shape[0]))
