@@ -160,21 +160,14 @@ class _ScrewFrames(torch.autograd.Function):
     @staticmethod
     def backward(ctx, ga, go, gp):
         a, o, p = ctx.saved_tensors
-        lower = torch.ones(DOF, DOF, dtype=a.dtype, device=a.device).tril()
+        cross = torch.linalg.cross
 
-        def tail(t):  # Σ_{k≥j} over the joint axis of t [..., 7, 3] (folds every batch axis into one mm)
-            return (t.transpose(-1, -2) @ lower).transpose(-1, -2)
+        def tail(t):  # Σ_{k≥j} over the joint axis of t [..., 7, 3]: a reversed cumulative sum, whose
+            return t.flip(-2).cumsum(-2).flip(-2)  # own derivatives are the same (a 7x7 matmul here cost 1 ms a call
+            # in the row-stacked double backward, where autograd expands the 7x7 factor per item)
 
-        v = tail(_cross(a, ga) + _cross(o, go)) - _cross(o, tail(go)) + _cross(p.unsqueeze(-2) - o, gp.unsqueeze(-2))
+        v = tail(cross(a, ga) + cross(o, go)) - cross(o, tail(go)) + cross(p.unsqueeze(-2) - o, gp.unsqueeze(-2))
         return (a * v).sum(-1), None
-
-
-def _cross(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """``x × y`` over the last axis (size 3), from slices and products only: cheap under the
-    batched gradients (vmap) of :func:`bundlewarp.mcbf.barrier_rows`, which nest several deep."""
-    def shift(t, k):
-        return torch.cat([t[..., k:], t[..., :k]], -1)
-    return shift(x, 1) * shift(y, 2) - shift(x, 2) * shift(y, 1)
 
 
 class PandaKinematics:
