@@ -174,32 +174,33 @@ class _Unsupported(Exception):
 def _batch_independent(barrier: Callable, model: Callable, z: torch.Tensor, env: torch.Tensor,
                        u: torch.Tensor) -> int | None:
     """The barrier's row count if ``barrier`` and ``model`` treat the items of a batch
-    independently (read no per-world data beyond their arguments), else ``None``. A cheap probe
-    on the first and last world: alone (a batch of 2, or 1 when N = 1) and then with the pair
-    repeated in reverse order, each item must give the same value (to rounding). A function that
-    holds per-world data ``[N, …]`` fails on a batch of another size (or, for N ≤ 2, on the
-    longer one); with N = 1 any function is batch-independent for the stacked path (every
+    independently (read no per-world data beyond their arguments), else ``None``. A cheap probe,
+    one call of each function on the first and last world repeated as ``[a, b, b, a]`` (or
+    ``[a, b, b, a, a, b]`` when N = 4, so that the probe's batch size is never N): every copy of a
+    world must give the same value (to rounding). A function that holds per-world data ``[N, …]``
+    fails on a batch of another size (broadcasting), or gives its copies different values when it
+    slices that data; with N = 1 any function is batch-independent for the stacked path (every
     stacked item belongs to that world). The tolerance is relative to each item's largest
     output: rounding that differs with the batch size (e.g. a float32 solve with M(q)⁻¹) scales
     with the whole output vector, not with its smallest entry (elementwise, 3e-5 on an entry of
     0.1 beside one of 300 sent a float32 Franka step to the general path)."""
     n = z.shape[0]
     rtol, atol = (1e-4, 1e-6) if z.dtype != torch.float64 else (1e-9, 1e-11)
-    pick = torch.tensor([0, n - 1] if n > 1 else [0], device=z.device)
-    back = pick.flip(0)
+    worlds = [0] if n == 1 else ([0, n - 1, n - 1, 0, 0, n - 1] if n == 4 else [0, n - 1, n - 1, 0])
+    twin = [next(k for k in [*range(i + 1, len(worlds)), *range(i)] if worlds[k] == worlds[i])
+            if worlds.count(worlds[i]) > 1 else i for i in range(len(worlds))]  # the next copy, cyclic
+    idx = torch.tensor(worlds, device=z.device)
     c = None
     try:
         with torch.no_grad():
             for fn, a, b in ((barrier, z, env), (model, z, u)):
-                one = fn(a[pick], b[pick])
-                two = fn(torch.cat([a[pick], a[back]]), torch.cat([b[pick], b[back]]))
-                want = torch.cat([one, one.flip(0)])
-                if one.ndim != 2 or one.shape[0] != len(pick) or two.shape != want.shape:
+                out = fn(a[idx], b[idx])
+                if out.ndim != 2 or out.shape[0] != len(worlds):
                     return None
-                size = want.abs().amax(dim=1, keepdim=True)
-                if not ((two - want).abs() <= atol + rtol * size).all():  # also False on NaN
+                size = out.abs().amax(dim=1, keepdim=True)
+                if not ((out - out[twin]).abs() <= atol + rtol * size).all():  # also False on NaN
                     return None
-                c = one.shape[1] if c is None else c
+                c = out.shape[1] if c is None else c
     except (RuntimeError, IndexError, ValueError):
         return None
     return c

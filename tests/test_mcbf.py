@@ -376,10 +376,27 @@ def test_probe_tolerates_rounding_relative_to_each_items_size():
     z, env, u = (t.float() for t in sample(8, 9))
 
     def model(jitter):
-        def f(zz, uu):  # entries of 300 and 0.1; a batch of 4 rounds its small entries differently
+        def f(zz, uu):  # entries of 300 and 0.1; the probe's second copies round their small entries differently
             out = torch.cat([300.0 + zz[:, :1], 0.1 + 0.01 * uu[:, :1]], 1)
-            return out + (jitter if zz.shape[0] == 4 else 0.0) * torch.tensor([0.0, 1.0])
+            later = (torch.arange(zz.shape[0]) >= 2).float()[:, None]
+            return out + jitter * later * torch.tensor([0.0, 1.0])
         return f
 
     assert _batch_independent(sphere, model(3e-5), z, env, u) == 1
     assert _batch_independent(sphere, model(1.0), z, env, u) is None
+
+
+@pytest.mark.parametrize("n", [2, 4, 8])
+def test_probe_detects_sliced_per_world_data(n):
+    """A barrier that slices per-world data to its batch (``data[:batch]``) reads the wrong
+    world's data on any other batch: the probe sees its copies disagree, at every N (also N = 4,
+    the probe's usual batch size) and N = 2 (where the data cannot even be sliced to 4)."""
+    from bundlewarp.mcbf import _batch_independent
+    z, env, u = sample(n, 10)
+    data = 0.1 + torch.rand(n, 1, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+
+    def sliced(zz, ee):
+        return sphere(zz, ee) - data[: zz.shape[0]]
+
+    assert _batch_independent(sphere, _Affine(), z, env, u) == 1
+    assert _batch_independent(sliced, _Affine(), z, env, u) is None
