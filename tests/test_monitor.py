@@ -362,3 +362,22 @@ def test_reactor_detectors():
     window = torch.ceil(math.log(MonitorSettings().false_alarm / steps) / torch.log(q)).long()
     first = rec["first_detection"]
     assert (first >= 40).all() and (first <= 40 + window).all()  # the jump itself repeats nothing
+
+
+def test_grid_predictor_reads_an_isolated_pmu_as_unknown():
+    """The grid's Smith predictor carries every PMU reading into every channel: one reading with
+    radius +inf (isolated) leaves the predicted state finite and makes the channels it reaches
+    +inf, never NaN; the other radii are unchanged when nothing is isolated."""
+    from bundlewarp.scenes import make
+
+    scene = make("grid", 2, "cpu", seed=0)
+    episode = scene.reset(0)
+    proc = MeasurementProcess(scene.sensors, 2, scene.spec.dt, seed=0)
+    y, radius = proc.measure(episode.x0)
+    z, r = scene.state_measurement(y, radius)
+    iso = radius.clone()
+    iso[:, 0] = math.inf                                       # PMU f0
+    z2, r2 = scene.state_measurement(y, iso)
+    assert torch.equal(z, z2) and torch.isfinite(r).all() and not torch.isnan(r2).any()
+    assert torch.isinf(r2[:, 0]).all() and (torch.isinf(r2) | (r2 >= r)).all()
+    torch.testing.assert_close(proc.stamp, torch.tensor([[-0.1] * 8 + [0.0] * 20] * 2))  # the built-in 100 ms
