@@ -91,9 +91,10 @@ def test_socp_matches_the_closed_form_in_one_dimension():
     # the same row from the other side is met by u_nom: no change, no solve
     u2, st2 = solve_socp(torch.full((1, 1), 3.0), A, l, a, b, 0.1, torch.tensor([-5.0]), torch.tensor([5.0]))
     assert float(u2) == 3.0 and st2.tolist() == [0]
-    # ε so large that no u in the box holds: slack
-    _, st3 = solve_socp(torch.zeros(1, 1), A, l, a, b, 2.0, torch.tensor([-5.0]), torch.tensor([5.0]))
-    assert st3.tolist() == [1]
+    # ε so large that no u in the box holds: u − 1 − 2(1 + 2|u|) is largest (−3) at u = 0, which
+    # the slack stage returns from u_nom = 2 (status 1)
+    u3, st3 = solve_socp(torch.full((1, 1), 2.0), A, l, a, b, 2.0, torch.tensor([-5.0]), torch.tensor([5.0]))
+    assert st3.tolist() == [1] and abs(float(u3)) < 1e-5
 
 
 def test_socp_matches_brute_force_in_two_dimensions():

@@ -14,9 +14,9 @@ largest radius per environment block). No model-error term: the method robustifi
 
 Per world: ``minimise Σ_k ((u_k − u_nom,k)/s_k)²`` subject to the c cone rows and the input box.
 Worlds where ``u_nom`` already satisfies every row keep it without a solve. Rows that cannot hold
-together with the box get one shared slack, each row's violation measured over its norm and
-weighed by ρ (as the QP filter's slack problem); status 0 solved, 1 slack, 2 failed (``u_nom``
-clamped to the box is returned).
+together with the box are lowered by the smallest uniform violation the box allows (each row over
+its norm, in box units; a feasibility cone program first), then solved; status 0 solved, 1 slack,
+2 failed (``u_nom`` clamped to the box is returned).
 """
 
 from __future__ import annotations
@@ -75,9 +75,11 @@ def lipschitz_constants(scene: Scene, model, settings: FilterSettings, z: torch.
     return mask(a).amax(0), mask(b).amax(0)
 
 
-def _socp_world(u_nom, A, l, a_lip, b_lip, eps, lo, hi, scale, rho, slack: bool):
-    """One world (numpy float64): the SOCP of the module docstring in v = (u − centre)/σ;
-    ``(u [m], status str)``."""
+def _socp_world(u_nom, A, l, a_lip, b_lip, eps, lo, hi, scale, relax: float | None = None):
+    """One world (numpy float64) in v = (u − centre)/σ, each row divided by its norm ‖σ a_j‖ (so a
+    row's violation is in units of the box). ``relax=None``: the feasibility stage, the smallest
+    uniform violation ``s ≥ 0`` of the rows, returns ``(s, status)``; ``relax = s``: the rows
+    lowered by ``s``, the closest input, returns ``(u [m], status)``."""
     import clarabel
     import scipy.sparse as sp
 
@@ -86,50 +88,53 @@ def _socp_world(u_nom, A, l, a_lip, b_lip, eps, lo, hi, scale, rho, slack: bool)
     w = (sigma / scale) ** 2
     w = w / w.max()
     vn = (u_nom - centre) / sigma
-    norms = np.maximum(np.linalg.norm(A, axis=1) * sigma, 1e-300)
-    k = 1 if slack else 0
-    nx = m + 1 + k                                                 # [v, t, (slack)]
-    P = sp.diags(np.r_[w, 0.0, [rho] * k]).tocsc()
-    q = np.r_[-w * vn, 1e-8, [0.0] * k]
-    # rows: σ a_j·v − ε b_j t (+ ‖σ a_j‖ s) ≥ l_j + ε a_j − a_j·centre, as −(…) + s_cone = −rhs
-    G_rows = np.hstack([sigma * A, -eps * b_lip[:, None], norms[:, None] * np.ones((c, k))])
-    rhs = l + eps * a_lip - A @ centre
-    G = [-G_rows, np.hstack([np.eye(m), np.zeros((m, 1 + k))]), np.hstack([-np.eye(m), np.zeros((m, 1 + k))])]
+    norms = np.maximum(np.linalg.norm(A, axis=1) * sigma, 1e-12)
+    feas = relax is None
+    nx = m + 1 + int(feas)                                          # [v, t, (s)]
+    P = sp.csc_matrix((nx, nx)) if feas else sp.diags(np.r_[w, 0.0]).tocsc()
+    q = np.r_[np.zeros(m), 0.0, 1.0] if feas else np.r_[-w * vn, 1e-8]
+    # row j / n_j: σ a_j·v − ε b_j t (+ s) ≥ (l_j + ε a_j − a_j·centre) (− relax), as −(…) + s_cone = −rhs
+    rows = np.hstack([sigma * A, -eps * b_lip[:, None]]) / norms[:, None]
+    rhs = (l + eps * a_lip - A @ centre) / norms - (0.0 if feas else relax)
+    if feas:
+        rows = np.hstack([rows, np.ones((c, 1))])
+    pad = np.zeros((m, nx - m))
+    G = [-rows, np.hstack([np.eye(m), pad]), np.hstack([-np.eye(m), pad])]
     h = [-rhs, (hi - centre) / sigma, -(lo - centre) / sigma]
-    if k:
+    if feas:
         G.append(np.r_[np.zeros(m + 1), -1.0][None])
         h.append(np.zeros(1))
-    # cone: (t, centre + σ v) ∈ SOC_{m+1}
-    soc = np.zeros((m + 1, nx))
+    soc = np.zeros((m + 1, nx))                                     # (t, centre + σ v) ∈ SOC_{m+1}
     soc[0, m] = -1.0
     soc[1:, :m] = -sigma * np.eye(m)
     G.append(soc)
     h.append(np.r_[0.0, centre])
-    Gm = sp.csc_matrix(np.vstack(G))
-    hv = np.concatenate(h)
-    cones = [clarabel.NonnegativeConeT(c + 2 * m + k), clarabel.SecondOrderConeT(m + 1)]
+    cones = [clarabel.NonnegativeConeT(c + 2 * m + int(feas)), clarabel.SecondOrderConeT(m + 1)]
     st = clarabel.DefaultSettings()
     st.verbose = False
     st.tol_gap_abs = st.tol_gap_rel = st.tol_feas = 1e-9
     st.max_iter = 200
-    sol = clarabel.DefaultSolver(P, q, Gm, hv, cones, st).solve()
-    v = np.asarray(sol.x[:m])
-    return np.clip(centre + sigma * v, lo, hi), str(sol.status)
+    sol = clarabel.DefaultSolver(P, q, sp.csc_matrix(np.vstack(G)), np.concatenate(h), cones, st).solve()
+    ok = str(sol.status) in ("Solved", "AlmostSolved")
+    if feas:
+        return float(sol.x[m + 1]) if ok else None, ok
+    return np.clip(centre + sigma * np.asarray(sol.x[:m]), lo, hi), ok
 
 
 def solve_socp(u_nom: torch.Tensor, A: torch.Tensor, l: torch.Tensor, a_lip: torch.Tensor, b_lip: torch.Tensor,
                eps: float, u_min: torch.Tensor, u_max: torch.Tensor, scale: torch.Tensor | None = None,
-               slack_penalty: float = 1e6, tol: float = 1e-7) -> tuple[torch.Tensor, torch.Tensor]:
+               tol: float = 1e-7) -> tuple[torch.Tensor, torch.Tensor]:
     """Per world ``minimise Σ_k ((u_k − u_nom,k)/s_k)²`` s.t. ``A_j u − l_j ≥ (a_j + b_j‖u‖)·ε`` for
     every row and ``u_min ≤ u ≤ u_max``. ``u_nom [N, m]``, ``A [N, c, m]``, ``l [N, c]``, ``a_lip``,
     ``b_lip [c]`` ≥ 0, ``eps`` ≥ 0, bounds ``[m]``, ``scale [m]`` > 0 (default 1). Returns
-    ``u [N, m]`` and ``status [N]`` int8 (0 solved, 1 slack, 2 failed: ``u_nom`` clamped)."""
+    ``u [N, m]`` and ``status [N]`` int8 (0 solved, 1 slack, 2 failed: ``u_nom`` clamped).
+    Each world that ``u_nom`` does not satisfy takes two cone programs: the smallest uniform
+    violation s of the rows (each over its norm, in box units) that the box allows, then the
+    closest input with the rows lowered by s (s = 0: the exact problem; s > 0: status 1)."""
     if not (eps >= 0 and np.isfinite(eps)):
         raise ValueError(f"eps: got {eps}; accepted: finite >= 0")
     if (a_lip < 0).any() or (b_lip < 0).any():
         raise ValueError("a_lip/b_lip: accepted: >= 0")
-    if not slack_penalty > 0:
-        raise ValueError(f"slack_penalty: got {slack_penalty}; accepted: > 0")
     u0 = torch.minimum(torch.maximum(u_nom, u_min), u_max)
     need = cone_residual(u0, A, l, a_lip, b_lip, eps).amin(1) < -tol * (1 + l.abs().amax(1))
     u, status = u0.clone(), torch.zeros(u0.shape[0], dtype=torch.int8, device=u0.device)
@@ -140,13 +145,14 @@ def solve_socp(u_nom: torch.Tensor, A: torch.Tensor, l: torch.Tensor, a_lip: tor
     sc = np.ones_like(lo) if scale is None else f(scale)
     al, bl = f(a_lip), f(b_lip)
     for i in torch.nonzero(need)[:, 0].tolist():
-        args = (f(u0[i]), f(A[i]), f(l[i]), al, bl, float(eps), lo, hi, sc, float(slack_penalty))
-        ui, st = _socp_world(*args, slack=False)
-        code = 0
-        if st not in ("Solved", "AlmostSolved"):
-            ui, st = _socp_world(*args, slack=True)
-            code = 1 if st in ("Solved", "AlmostSolved") else 2
-        u[i] = torch.from_numpy(ui).to(u) if code < 2 else u0[i]
+        args = (f(u0[i]), f(A[i]), f(l[i]), al, bl, float(eps), lo, hi, sc)
+        slack, ok = _socp_world(*args)                  # the smallest uniform violation (0: feasible)
+        code = 2
+        if ok:
+            tight = slack <= 1e-9
+            ui, ok = _socp_world(*args, relax=0.0 if tight else slack * (1 + 1e-6) + 1e-9)
+            if ok:
+                u[i], code = torch.from_numpy(ui).to(u), 0 if tight else 1
         status[i] = code
     return u, status
 
@@ -186,8 +192,7 @@ class MRCBFLayer(CBFLayer):
             self.constants = (a, b, eps)
         a, b, eps = self.constants
         rows = self.rows(obs, u_nom, aware=False, fused=True)
-        u, status = solve_socp(u_nom, rows.A, rows.l, a, b, eps, self.u_min, self.u_max, self.scale,
-                               slack_penalty=self.filter.slack_penalty)
+        u, status = solve_socp(u_nom, rows.A, rows.l, a, b, eps, self.u_min, self.u_max, self.scale)
         res = cone_residual(u, rows.A, rows.l, a, b, eps)
         margin = (a + b * u.norm(dim=-1, keepdim=True)) * eps
         return u, SafetyInfo(status, (-res).clamp_min(0).amax(1).float(), margin.float())
