@@ -8,7 +8,7 @@ import torch
 
 from bundlewarp.scenes import make
 from bundlewarp.scenes.base import Episode
-from bundlewarp.scenes.worm import MPM_DT, WormScene, muscle_groups, worm_body
+from bundlewarp.scenes.worm import GOAL_BOX, GOAL_DISTANCE, MPM_DT, OBSTACLE_AHEAD, WormScene, muscle_groups, worm_body
 from bundlewarp.sensors import MeasurementProcess
 
 
@@ -32,10 +32,10 @@ def test_protocol(scene):
     ep = scene.reset(3)
     z = scene.learn_state(ep.x0)
     d = (ep.goal[:, :2] - z[:, :2]).norm(dim=1)
-    assert ((d >= 0.6 - 1e-4) & (d <= 0.8 + 1e-4)).all()
-    assert (z[:, :2].abs() <= 0.2 + 1e-4).all() and (ep.goal[:, :2].abs() <= 0.7 + 1e-5).all()
+    assert ((d >= GOAL_DISTANCE[0] - 1e-4) & (d <= GOAL_DISTANCE[1] + 1e-4)).all()
+    assert (z[:, :2].abs() <= 0.2 + 1e-4).all() and (ep.goal[:, :2].abs() <= GOAL_BOX + 1e-5).all()
     along = ((ep.obstacles[:, 0, :2] - z[:, :2]) * (ep.goal[:, :2] - z[:, :2])).sum(1) / d
-    assert ((along > 0.4 - 1e-4) & (along < 0.45 + 1e-4)).all()
+    assert ((along > OBSTACLE_AHEAD[0] - 1e-4) & (along < OBSTACLE_AHEAD[1] + 1e-4)).all()
     for k in ("mu", "lam"):
         nominal = scene.mu0 if k == "mu" else scene.lam0
         assert ((ep.params[k] / nominal - 1).abs() <= 0.1 + 1e-6).all()
@@ -233,7 +233,7 @@ def test_k_obstacles_placed_clear_and_each_estimated():
     start, goal = z[:, None, :2], ep.goal[:, None, :2]
     path = goal[:, 0] - start[:, 0]
     along = ((o[:, 0, :2] - start[:, 0]) * path).sum(1) / path.norm(dim=1)
-    assert ((along > 0.4 - 1e-4) & (along < 0.45 + 1e-4)).all()            # the first blocks the path
+    assert ((along > OBSTACLE_AHEAD[0] - 1e-4) & (along < OBSTACLE_AHEAD[1] + 1e-4)).all()  # the first blocks the path
     extra = o[:, 1:, :2]
     assert ((extra - start).norm(dim=2) >= 0.4 - 1e-5).all() and ((extra - goal).norm(dim=2) >= 0.4 - 1e-5).all()
     gaps = (o[:, :, None, :2] - o[:, None, :, :2]).norm(dim=3) + 10 * torch.eye(5)

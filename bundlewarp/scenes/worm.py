@@ -53,14 +53,35 @@ visual sensor with the smallest total bound on it, at the mount's calibrated pha
 is :class:`GaitPrior`, a first-order crawl model the network refines (without it the learned input
 gain was 6x too small: ∂v̇/∂drive 0.13 vs 0.73 m/s² simulated); ``CBF_GAINS`` α1 = 1, α2 = 2.5 1/s.
 
-Protocol (reset, horizon 80 steps = 12.8 s): start centre of mass in [−0.2, 0.2]², heading toward the target ± 0.3 rad;
-target 0.6–0.8 m away (kept within ±0.7 m of the arena centre); obstacle spheres r = 0.07 m resting
-on the ground (centre z = 0.07): the first 0.40–0.45 m along the path (so the 0.5 m body starts clear
-of it), ≤ 0.04 m sideways; K − 1 more (``obstacles=K``) placed by :meth:`WormScene._place_obstacles`.
-Constraints ``h_k(x) = min_p ‖x_p − o_k‖ − r_obs − 0.03`` (nearest particle) per obstacle, and the
-arena ``1 − max_p |x_p|``, ``1 − max_p |y_p|``. Success: final centre of mass within 5 cm of the
-target (planar) and ``h ≥ 0`` throughout. The obstacles are not simulated as bodies (the filter must
-keep the worm off them).
+Protocol (reset, horizon 140 steps = 22.4 s; :meth:`WormScene.reset`): start centre of mass in the
+paper's [−0.2, 0.2]² region, heading toward the target ± 0.3 rad; target 0.95–1.0 m away, inside
+±0.72 m (first of 256 candidate directions that fits); obstacle spheres r = 0.07 m resting on the
+ground (centre z = 0.07): the first 0.58–0.62 m along the straight path, ≤ 0.04 m sideways (so the
+straight crawl hits it: the rest body's half-width 0.05 + r_obs + 3 cm = 0.15 m ≫ 0.04); K − 1 more
+(``obstacles=K``) placed by :meth:`WormScene._place_obstacles`. Constraints
+``h_k(x) = min_p ‖x_p − o_k‖ − r_obs − 0.03`` (nearest particle) per obstacle, and the arena
+``1 − max_p |x_p|``, ``1 − max_p |y_p|``. Success: final centre of mass within 5 cm of the target
+(planar) and ``h ≥ 0`` throughout. The obstacles are not simulated as bodies (the filter must keep
+the worm off them).
+
+Placement rule (the paper samples start and goal "so that a path exists"; its worm is 0.1 m, ours
+0.5 m, so the paper's 0.6–0.8 m is scaled to what this body can follow with the filter's margins):
+
+- the crawler turns on a radius ``R = v/ω ≈ 0.085 / 0.23 ≈ 0.37 m`` (:data:`TURN_RADIUS`, slower
+  side measured at quick scale) and its barrier axis (half-length ``a = 0.19 m``) sweeps out to
+  ``√(R² + a²) = 0.42 m`` from the turning centre;
+- the filter keeps that axis ``D`` from the estimated centre: capsule 0.08 (rest 0.05 + 3 cm
+  allowance) + r_obs 0.07 + 3 cm + the certified estimate radius at the start (4.0–4.5 cm) + the
+  rows' model-error margin (≈ 0.1 m/s² / (α1 α2) = 0.04 m) ≈ 0.265 m (:data:`FILTER_REACH`);
+- so a full turn begun at the start clears the obstacle if its centre is at least
+  ``√((√(R² + a²) + D)² − R²) = 0.58 m`` ahead (:data:`OBSTACLE_AHEAD` starts there);
+- the target lies 0.33–0.42 m beyond the obstacle (more than D: the body can stop there at any
+  heading from its side) and inside ±0.72 m = 1 − 0.25 (half-length) − 0.03 (the wall rows hold at
+  every heading); a start in [−0.2, 0.2]² reaches 1.0 m inside that box in some direction;
+- a kinematic check with those rates (full-steer turn for k cycles, then head for the target; 300
+  samples) finds a path keeping ``D`` = 0.22 m with the rows' margin in 97 % of samples, median
+  85 control steps at full speed: the horizon is 140 (the filter slows the crawl).
+``tests/test_scene_worm_protocol.py`` checks sampled episodes against this rule.
 """
 
 from __future__ import annotations
@@ -109,6 +130,13 @@ MAX_OBSTACLES = 5
 START_REACH = 0.40  # m: obstacle centre to start centre of mass (half-length + r_obs + 3 cm + 5 cm: the body starts clear)
 OBSTACLE_SEPARATION = 0.36  # m between extra obstacle centres (2 r_obs + the 0.12 m body + 2 x 3 cm clearance + 4 cm)
 PLACEMENT_TRIES = 256  # candidate centres per extra obstacle and world (the first valid one is kept)
+TURN_RADIUS = 0.37  # m: crawl speed over yaw rate at full steer (0.085 m/s / 0.23 rad/s, quick scale, slower side)
+FILTER_REACH = 0.265  # m: axis-to-centre distance the filter keeps at the start (capsule 0.08 + r_obs + 3 cm + 4.5 cm + 4 cm)
+OBSTACLE_AHEAD = (0.58, 0.62)  # m: obstacle centre along the straight path from the start (placement rule)
+GOAL_DISTANCE = (0.95, 1.0)  # m: start to target (0.33-0.42 m beyond the obstacle)
+GOAL_BOX = 0.72  # m: |target| per axis (1 - half-length 0.25 - 0.03: the wall rows hold at every heading)
+OBSTACLE_OFFSET = 0.04  # m: largest sideways offset of the first obstacle from the straight path
+HORIZON = 140  # control steps (22.4 s): ~1.6x the kinematic path's 85 steps at full speed
 PRIOR_SPEED = 0.1  # m/s at drive 1: the nominal body's steady crawl speed (measured 0.09-0.11, cycle to cycle 0.035-0.13)
 PRIOR_YAW = 0.25  # rad/s at steer ±1: the nominal yaw rate (measured 0.23-0.27)
 PRIOR_TAU = 0.4  # s: relaxation of the per-cycle velocity (measured v' ≈ 0.6-0.7 v per 0.16 s cycle at drive 0)
@@ -368,7 +396,7 @@ class WormScene(Scene):
             integer and the substep must satisfy ``dt ≤ 0.2 dx / c`` with the fastest elastic wave
             speed ``c`` (incl. the muscle stress): else ``ValueError``.
         control_dt: control period [s] (default one gait cycle, 0.16 s), a multiple of 5e-4 s.
-        horizon: steps per protocol episode (default 80 = 12.8 s).
+        horizon: steps per protocol episode (default :data:`HORIZON` = 140, 22.4 s).
         youngs [Pa], poisson, muscle_factor (muscle stress = factor · E): nominal material.
         material_spread (μ, λ, default 0.1), muscle_spread (default 0.05): relative half-widths.
         friction: ground Coulomb coefficient (default 5). fibre_tilt [rad] (default 0: axial).
@@ -381,15 +409,15 @@ class WormScene(Scene):
     """
 
     # data: the nominal controller at half weight plus wide, fast OU noise (σ = the half range,
-    # 0.5 s), so the drive covers its dead zone (< ~0.4) and the steer both signs; horizon 80 steps
-    # (12.8 s) = time to crawl the 0.6-0.8 m path and a detour at ~0.1 m/s
+    # 0.5 s), so the drive covers its dead zone (< ~0.4) and the steer both signs; horizon HORIZON
+    # (22.4 s) = time to crawl the ~1 m path and its detour at ~0.085-0.1 m/s (module docstring)
     RUN_SCALES = {
         "quick": {"data_worlds": 16, "data_steps": 40, "max_epochs": 40, "patience": 20, "window": 2,
                   "data_feedback": 0.5, "data_excitation": 1.0, "correlation_time": 0.5,
-                  "horizon": 80, "scene_params": {"resolution": "quick", "muscle_layout": "lateral8"}},
+                  "horizon": HORIZON, "scene_params": {"resolution": "quick", "muscle_layout": "lateral8"}},
         "paper": {"data_worlds": 64, "data_steps": 200, "max_epochs": 60, "patience": 20, "window": 2,
                   "data_feedback": 0.5, "data_excitation": 1.0, "correlation_time": 0.5,
-                  "horizon": 80, "scene_params": {"resolution": "paper", "muscle_layout": "lateral8"}},
+                  "horizon": HORIZON, "scene_params": {"resolution": "paper", "muscle_layout": "lateral8"}},
     }
     # HOCBF gains [1/s] on the worm's time scale: α2 = 1/τ of the velocity response (PRIOR_TAU
     # 0.4 s), α1 = 1/s: approach at ≤ b per second (≤ 0.1 m/s, the full crawl, at 10 cm). Measured
@@ -398,9 +426,12 @@ class WormScene(Scene):
     CBF_GAINS = {"alpha1": 1.0, "alpha2": 2.5}
 
     DEFAULT_NOMINAL = "straight"
+    #: where the filter cannot certify a step the worm stops (:meth:`fallback_action`) instead of
+    #: crawling on the slack solution (which crawled into the sphere, README)
+    FALLBACK_ON_INFEASIBLE = True
 
     def __init__(self, num_worlds: int, device="cpu", seed: int = 0, resolution: str = "quick",
-                 substep_dt: float | None = None, control_dt: float = 1.0 / GAIT_FREQ, horizon: int = 80,
+                 substep_dt: float | None = None, control_dt: float = 1.0 / GAIT_FREQ, horizon: int = HORIZON,
                  youngs: float = YOUNG, poisson: float = POISSON, muscle_factor: float = 1.0,
                  material_spread: float = 0.1, muscle_spread: float = 0.05, friction: float = 5.0,
                  fibre_tilt: float = 0.0, muscle_layout: str = "lateral8", grid_frame: str = "body",
@@ -555,21 +586,22 @@ class WormScene(Scene):
             return lo + (hi - lo) * torch.rand(n, *shape, generator=g)
 
         start = U(-0.2, 0.2, 2)
-        # target: 0.6-0.8 m away, inside ±0.7 m (first of 64 candidate directions that fits)
-        dist = U(0.6, 0.8, 1)
-        ang = U(0.0, 2 * math.pi, 64)
+        # target: GOAL_DISTANCE away, inside ±GOAL_BOX (the first of 256 candidate directions that fits;
+        # every start in the box has one)
+        dist = U(*GOAL_DISTANCE, 1)
+        ang = U(0.0, 2 * math.pi, 256)
         cand = start[:, None, :] + dist[:, :, None] * torch.stack([torch.cos(ang), torch.sin(ang)], -1)
-        ok = (cand.abs() <= 0.7).all(-1)
+        ok = (cand.abs() <= GOAL_BOX).all(-1)
         first = torch.argmax(ok.int(), dim=1)
         goal = cand[torch.arange(n), first]
         path = goal - start
         bearing = torch.atan2(path[:, 1], path[:, 0])
         heading = bearing + self.heading_noise * U(-1.0, 1.0)
-        # 0.40-0.45 m along the path: the 0.5 m body starts clear of it (half-length + r_obs + 3 cm
-        # + 5 cm); the paper's 45-60 % would overlap the start for this body length
-        frac = U(0.40, 0.45, 1) / dist
+        # OBSTACLE_AHEAD along the path (the placement rule, module docstring), ≤ OBSTACLE_OFFSET sideways
+        frac = U(*OBSTACLE_AHEAD, 1) / dist
         side = torch.stack([-torch.sin(bearing), torch.cos(bearing)], -1)
-        obs_xy = self._place_obstacles(start + frac * path + side * U(-0.04, 0.04, 1), start, goal, g)
+        obs_xy = self._place_obstacles(start + frac * path + side * U(-OBSTACLE_OFFSET, OBSTACLE_OFFSET, 1),
+                                       start, goal, g)
         K = self.num_obstacles
         obstacles = torch.cat([obs_xy, torch.full((n, K, 1), R_OBS), torch.full((n, K, 1), R_OBS)], 2)
         sp, mp = self.material_spread, self.muscle_spread
@@ -764,6 +796,17 @@ class WormScene(Scene):
         if not self.can_steer:  # paper4 with axial fibres: steer cannot turn, keep the gait even
             steer = torch.zeros_like(steer)
         return torch.stack([drive, steer], 1)
+
+    def fallback_action(self, obs, hold: torch.Tensor | None = None) -> torch.Tensor:
+        """Stop: ``[drive, steer] = [0, 0]`` ``[N, 2]`` (no gait wave, no tonic steer activation).
+        Measured at quick scale (tests/test_scene_worm_protocol.py): after a straight crawl the
+        centre of mass coasts 7 mm in the next cycle and ≤ 1.2 mm per cycle after; after a turn
+        (steer 0.8 or −1) the released, bent body keeps sliding 1-3 cm per cycle for ≥ 10 cycles
+        (8.6 and 12 cm over 1.6 s, about half its crawl speed) with no yaw: a stopped worm is not
+        held where it stops after a turn. Needs no estimate, so it holds under any sensor fault;
+        ``obs`` supplies only the batch size and device; ``hold`` (the latched estimate) is unused."""
+        z = obs.z_hat
+        return torch.zeros(z.shape[0], 2, dtype=torch.float32, device=z.device)
 
     def success(self, record: dict[str, torch.Tensor]) -> torch.Tensor:
         """Final centre of mass within 5 cm of the target (planar) and clearance ``h ≥ 0`` at
