@@ -163,14 +163,14 @@ def test_fallback_layer_switches_degraded_uncertified_or_past_the_tube():
     assert layer.tube_limit == scene.FALLBACK_TUBE == 1.0
     layer.reset(None)
     u, info = layer.act(observe(scene, z, degraded, tube), u_nom)
-    expected = torch.tensor([False, True, True, True, False, False])
+    expected = torch.tensor([False, True, True, True, False, True])
     # the hold point is latched on entry and kept while in fallback
     torch.testing.assert_close(layer.hold, z)
     u, info = layer.act(observe(scene, z + 1.0, degraded, tube), u_nom)
     torch.testing.assert_close(layer.hold[expected], z[expected])
     torch.testing.assert_close(layer.hold[~expected], z[~expected])
     assert torch.equal(info.fallback, expected)
-    torch.testing.assert_close(u[expected], torch.tensor([[20.0, 0.0]]).repeat(3, 1))
+    torch.testing.assert_close(u[expected], torch.tensor([[20.0, 0.0]]).repeat(4, 1))
     torch.testing.assert_close(u[~expected], u_nom[~expected])
     # a scene that opts in falls back on every uncertified step, fault or none
     scene.FALLBACK_ON_INFEASIBLE = True
@@ -178,11 +178,11 @@ def test_fallback_layer_switches_degraded_uncertified_or_past_the_tube():
         _, info = FallbackLayer(Fixed(scene, status), scene).act(observe(scene, z, degraded, tube), u_nom)
     finally:
         del scene.FALLBACK_ON_INFEASIBLE
-    assert torch.equal(info.fallback, torch.tensor([False, True, True, True, True, False]))
+    assert torch.equal(info.fallback, torch.tensor([False, True, True, True, True, True]))
     # no filter (status −1): only the tube rule applies
     _, info = FallbackLayer(Fixed(scene, torch.full((6,), -1, dtype=torch.int8)), scene).act(
         observe(scene, z, degraded, tube), u_nom)
-    assert torch.equal(info.fallback, torch.tensor([False, False, False, True, False, False]))
+    assert torch.equal(info.fallback, torch.tensor([False, False, False, True, False, True]))
     for bad in (0.0, float("inf"), float("nan")):
         with pytest.raises(ValueError, match="tube_limit"):
             FallbackLayer(Fixed(scene, status), scene, tube_limit=bad)
@@ -199,12 +199,21 @@ def test_an_overflowing_tube_falls_back_and_never_reaches_the_inner_layer():
             seen["radius"] = obs.z_radius
             return super().act(obs, u_nom)
 
-    obs = observe(scene, z, torch.tensor([True, True, False]), torch.tensor([float("inf"), 0.5, 0.0]))
-    obs.z_radius = torch.tensor([[float("inf")] * 3, [0.5] * 3, [0.1] * 3])
-    _, info = FallbackLayer(Spy(scene, torch.zeros(3, dtype=torch.int8)), scene).act(obs, torch.zeros(3, 2))
-    assert torch.equal(info.fallback, torch.tensor([True, False, False]))
+    # world 0: tube overflowed; world 1: at the limit; world 2: not flagged but a radius overflowed
+    # (a dropped reading's dead reckoning); world 3: healthy
+    obs = observe(scene, torch.cat([z, z[:1]]), torch.tensor([True, True, False, False]),
+                  torch.tensor([float("inf"), 1.0, 0.0, 0.0]))
+    obs.z_radius = torch.tensor([[float("inf")] * 3, [1.0] * 3, [0.1, float("inf"), 0.1], [0.1] * 3])
+    scene4 = ReactorScene(4, seed=0)
+    _, info = FallbackLayer(Spy(scene4, torch.zeros(4, dtype=torch.int8)), scene4).act(obs, torch.zeros(4, 2))
+    assert torch.equal(info.fallback, torch.tensor([True, False, True, False]))
     assert torch.isfinite(seen["radius"]).all()
-    torch.testing.assert_close(seen["radius"][1:], obs.z_radius[1:])
+    torch.testing.assert_close(seen["radius"][[1, 3]], obs.z_radius[[1, 3]])
+    # a reading dropped this step (tube > 0, no block isolated) counts as degraded for certification
+    obs = observe(scene4, torch.cat([z, z[:1]]), torch.zeros(4, dtype=torch.bool), torch.tensor([0.2, 0.0, 0.2, 0.0]))
+    slack = torch.tensor([SLACK, SLACK, SOLVED, SOLVED], dtype=torch.int8)
+    _, info = FallbackLayer(Fixed(scene4, slack), scene4).act(obs, torch.zeros(4, 2))
+    assert torch.equal(info.fallback, torch.tensor([True, False, False, False]))
 
 
 def test_safety_info_fallback_defaults_to_false():

@@ -4,9 +4,10 @@ longer certify a step.
 
 Per world and step, the fallback replaces the inner layer's action where
 
-- the world is degraded (``obs.degraded``: the fault monitor isolated a sensor block) and the
-  inner filter could not certify the step (status not SOLVED: slack or failed), or
-- the world is degraded and the dead-reckoning tube ``obs.tube`` has passed the scene's
+- the world is degraded (``obs.degraded``: the fault monitor isolated a sensor block, or
+  ``obs.tube > 0``: some state channel is dead-reckoned this step) and the inner filter could not
+  certify the step (status not SOLVED: slack or failed), or
+- the dead-reckoning tube ``obs.tube`` has passed the scene's
   ``FALLBACK_TUBE`` (state units, stated and justified per scene; a tube that overflowed to
   +inf counts as past it), or
 - the scene opts in (``FALLBACK_ON_INFEASIBLE``) and the filter could not certify the step, with
@@ -28,8 +29,9 @@ __all__ = ["FallbackLayer", "fallback_mask"]
 
 
 def past_tube(obs: Observation, tube_limit: float) -> torch.Tensor:
-    """``[N]`` bool: degraded worlds whose dead-reckoning tube is past ``tube_limit`` (or not finite)."""
-    return obs.degraded & ~(obs.tube <= tube_limit)
+    """``[N]`` bool: worlds whose dead-reckoning tube in use is past ``tube_limit`` or not finite,
+    or whose state radius is not finite (an overflowed tube)."""
+    return ~(obs.tube <= tube_limit) | ~torch.isfinite(obs.z_radius).all(dim=1)
 
 
 def _finite(t: torch.Tensor, rows: torch.Tensor, cap: float = 0.0) -> torch.Tensor:
@@ -52,7 +54,8 @@ def fallback_mask(obs: Observation, status: torch.Tensor, tube_limit: float, on_
     the inner layer's filter status (−1 where no filter ran: never uncertified); ``tube_limit``
     in the learned state's units."""
     uncertified = (status != SOLVED) & (status >= 0)
-    fall = uncertified & obs.degraded | past_tube(obs, tube_limit)
+    degraded = obs.degraded | (obs.tube > 0)  # a block isolated, or this step's reading dropped
+    fall = uncertified & degraded | past_tube(obs, tube_limit)
     return fall | uncertified if on_infeasible else fall
 
 
