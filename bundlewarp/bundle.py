@@ -10,8 +10,8 @@
   ``T_ε = {y : ‖y − h(φ_t(x))‖ ≤ L_h ε(t) + δ}``.
 - :func:`channel_tube`: the per-channel form of ε(t) with no feedback (dead reckoning from a
   certified reading), used by the fault monitor when a sensor is isolated.
-- :func:`lipschitz_estimate`: the local Lipschitz constant of a map from its Jacobians (computed,
-  not assumed).
+- :func:`lipschitz_estimate`, :func:`log_norm_estimate`: the local Lipschitz constant and the
+  one-sided (logarithmic-norm) one of a map from its Jacobians (computed, not assumed).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from .dynamics import INTEGRATORS
 from .sensors import SensorArray
 
 __all__ = ["MeasurementBundle", "ConnectionEstimator", "kalman_gain", "uncertainty_tube", "channel_tube",
-           "lipschitz_estimate"]
+           "model_jacobian", "log_norm_estimate", "lipschitz_estimate"]
 
 
 class MeasurementBundle:
@@ -141,36 +141,63 @@ def uncertainty_tube(t: torch.Tensor, eps0: float, lipschitz_f: float, gain: flo
     return eps, lipschitz_h * eps + radius
 
 
-def channel_tube(t: torch.Tensor, eps0: torch.Tensor, lipschitz_f: float, model_error: torch.Tensor) -> torch.Tensor:
+def channel_tube(t: torch.Tensor, eps0: torch.Tensor, lipschitz_f, model_error: torch.Tensor,
+                 growth: float | None = None) -> torch.Tensor:
     """Per-channel bound on the error of a dead-reckoned state ``[N, d]`` after ``t [N]`` seconds.
 
     Dead reckoning from a certified reading (``|e_i(0)| ≤ eps0_i``, ``eps0 [N, d]``) with the
-    learned ``f̂`` (Lipschitz ``L`` in the state) whose error is ``|f̂_i − f_i| ≤ ρ_i``
-    (``model_error [d]``): ``‖e‖' ≤ L‖e‖ + ‖ρ‖`` gives the norm bound ``ε(t)``, the
-    :func:`uncertainty_tube` with gain 0 from ``‖eps0‖`` forced by ``‖ρ‖``. Channel by channel
-    ``|e_i|' ≤ |f̂_i(ẑ) − f̂_i(z)| + ρ_i ≤ L ε + ρ_i``, so
+    learned ``f̂`` whose error is ``|f̂_i − f_i| ≤ ρ_i`` (``model_error [d]``). With ``μ``
+    (``growth``, 1/s, may be negative) a bound on the logarithmic norm ``μ₂(∂f̂/∂z)`` (one-sided
+    Lipschitz constant; default the Lipschitz constant, ``μ₂ ≤ ‖·‖₂``), ``‖e‖' ≤ μ‖e‖ + ‖ρ‖`` gives
+    the norm bound ``ε(t)``: :func:`uncertainty_tube` with ``a = μ`` (gain 0 when μ ≥ 0) from
+    ``‖eps0‖`` forced by ``‖ρ‖``. Channel by channel, with ``L_i`` (``lipschitz_f``, scalar or
+    ``[d]``) bounding ``‖∇f̂_i‖``, ``|e_i|' ≤ |f̂_i(ẑ) − f̂_i(z)| + ρ_i ≤ L_i ε + ρ_i``, so
 
-        ``c_i(t) = eps0_i + ρ_i t + L ∫₀ᵗ ε``,  ``∫₀ᵗ ε = ‖eps0‖ G(t) + ‖ρ‖ (G(t) − t)/L``,
+        ``c_i(t) = min(ε(t), eps0_i + ρ_i t + L_i ∫₀ᵗ ε)``,  ``∫₀ᵗ ε = ‖eps0‖ G(t) + ‖ρ‖ (G(t) − t)/μ``,
 
-    ``G(t) = (e^{Lt} − 1)/L``; since ``ε = ‖eps0‖ + ‖ρ‖ t + L ∫ε``, ``c_i = ε − (‖eps0‖ − eps0_i)
-    − (‖ρ‖ − ρ_i) t ≤ ε``: the channel bound is never looser than the norm bound. A position channel thus grows by ``ρ_q t`` plus the integral of the
+    ``G(t) = (e^{μt} − 1)/μ``. A position channel thus grows by ``ρ_q t`` plus the integral of the
     whole tube (the velocity error in it): for a double integrator it is ``e_q0 + e_v0 t + a t²/2``
-    to first order. Returns ``[N, d]``; ``t = 0`` gives ``eps0``."""
+    to first order. (With μ = L_i = L the channel bound is never looser than ε.) Returns ``[N, d]``;
+    ``t = 0`` gives ``eps0``."""
     t = torch.as_tensor(t, dtype=eps0.dtype, device=eps0.device)
-    if not (math.isfinite(lipschitz_f) and lipschitz_f >= 0.0):
-        raise ValueError(f"lipschitz_f: got {lipschitz_f}; accepted: finite, >= 0")
+    rows = torch.as_tensor(lipschitz_f, dtype=eps0.dtype, device=eps0.device)
+    if not (torch.isfinite(rows).all() and (rows >= 0).all()) or rows.ndim > 1 or rows.numel() not in (1, eps0.shape[1]):
+        raise ValueError(f"lipschitz_f: got {lipschitz_f}; accepted: finite, >= 0, a scalar or [{eps0.shape[1]}]")
+    mu = float(rows.max()) if growth is None else float(growth)
+    if not math.isfinite(mu):
+        raise ValueError(f"growth: got {growth}; accepted: finite (1/s)")
     rho = torch.as_tensor(model_error, dtype=eps0.dtype, device=eps0.device)
     if rho.ndim != 1 or rho.shape[0] != eps0.shape[1] or (rho < 0).any() or not torch.isfinite(rho).all():
         raise ValueError(f"model_error: need [{eps0.shape[1]}] finite values >= 0; got {tuple(rho.shape)}")
     e0, r = eps0.norm(dim=1), rho.norm()
-    lt = lipschitz_f * t
-    # G = (e^{Lt} − 1)/L and H = (G − t)/L = (e^{Lt} − 1 − Lt)/L², both stable as L t -> 0
-    small = lt < 1e-4
-    safe_l = max(lipschitz_f, 1e-30)
-    g = torch.where(small, t * (1 + lt / 2), torch.expm1(lt) / safe_l)
-    h = torch.where(small, t * t * (0.5 + lt / 6), (torch.expm1(lt) - lt) / (safe_l * safe_l))
+    mt = mu * t
+    # G = (e^{μt} − 1)/μ and H = (G − t)/μ = (e^{μt} − 1 − μt)/μ², both stable as μ t -> 0
+    small = mt.abs() < 1e-4
+    safe = mu if abs(mu) > 1e-30 else 1e-30
+    g = torch.where(small, t * (1 + mt / 2), torch.expm1(mt) / safe)
+    h = torch.where(small, t * t * (0.5 + mt / 6), (torch.expm1(mt) - mt) / (safe * safe))
+    eps = e0 * torch.exp(mt) + r * g                                            # [N]
     integral = e0 * g + r * h                                                   # ∫₀ᵗ ε  [N]
-    return eps0 + rho * t[:, None] + lipschitz_f * integral[:, None]
+    per_channel = eps0 + rho * t[:, None] + rows * integral[:, None]
+    return torch.minimum(per_channel, eps[:, None])
+
+
+def model_jacobian(fn: Callable[..., torch.Tensor], x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """``∂fn/∂x [B, n_out, n]`` of ``x ↦ fn(x, u)`` at each sample ``x [B, n]``, ``u [B, m]``, by one
+    backward pass per output over the whole batch (``fn`` must treat samples independently, e.g. a
+    :class:`~bundlewarp.dynamics.NeuralODE`, whose input checks ``vmap`` cannot trace)."""
+    with torch.enable_grad():
+        xg = x.detach().clone().requires_grad_(True)
+        out = fn(xg, u.detach())
+        return torch.stack([torch.autograd.grad(out[:, i].sum(), xg, retain_graph=True)[0]
+                            for i in range(out.shape[1])], dim=1)
+
+
+def log_norm_estimate(jac: torch.Tensor) -> torch.Tensor:
+    """Largest logarithmic norm ``μ₂(J) = λ_max((J + Jᵀ)/2)`` over a batch of square Jacobians
+    ``[B, n, n]``: the local one-sided Lipschitz constant (``⟨f(a) − f(b), a − b⟩ ≤ μ‖a − b‖²``),
+    the growth rate of ``‖e‖`` for ``e' = f(a) − f(b)``; negative for a contraction."""
+    return torch.linalg.eigvalsh(0.5 * (jac + jac.transpose(1, 2)))[:, -1].max()
 
 
 def lipschitz_estimate(fn: Callable[..., torch.Tensor], x: torch.Tensor, u: torch.Tensor | None = None) -> torch.Tensor:
@@ -178,16 +205,10 @@ def lipschitz_estimate(fn: Callable[..., torch.Tensor], x: torch.Tensor, u: torc
     ``u [B, m]``: of ``x ↦ fn(x, u)``, each sample with its own input).
 
     A local Lipschitz constant of ``fn`` on the sampled region (a lower bound of the global one;
-    sample the region the tube must cover). With ``u`` the Jacobian is taken by one backward pass
-    per output over the whole batch (``fn`` must treat samples independently, e.g. a
-    :class:`~bundlewarp.dynamics.NeuralODE`, whose input checks ``vmap`` cannot trace).
+    sample the region the tube must cover). With ``u`` the Jacobian is :func:`model_jacobian`'s.
     """
     if u is None:
         jac = torch.func.vmap(torch.func.jacrev(lambda xi: fn(xi.unsqueeze(0)).squeeze(0)))(x)
     else:
-        with torch.enable_grad():
-            xg = x.detach().clone().requires_grad_(True)
-            out = fn(xg, u.detach())
-            jac = torch.stack([torch.autograd.grad(out[:, i].sum(), xg, retain_graph=True)[0]
-                               for i in range(out.shape[1])], dim=1)  # [B, n_out, n]
+        jac = model_jacobian(fn, x, u)
     return torch.linalg.matrix_norm(jac, ord=2).max()

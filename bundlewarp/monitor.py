@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .bundle import channel_tube, lipschitz_estimate
+from .bundle import channel_tube, log_norm_estimate, model_jacobian
 from .dynamics import INTEGRATORS
 
 __all__ = ["MonitorSettings", "FaultMonitor", "CAUSES"]
@@ -81,9 +81,11 @@ class FaultMonitor:
         scene: the scene (its sensors, ``state_measurement``, ``environment_estimate``).
         model: the learned ``f̂(z, u) -> ż`` (the prediction and the dead reckoning).
         model_error: ``[d]`` bound on ``|f̂ − f|`` per learned-state channel (units/s).
-        lipschitz: ``L`` of ``f̂`` in z (1/s); ``None``: estimated at :meth:`reset` with
-            :func:`~bundlewarp.bundle.lipschitz_estimate` at the first readings and random inputs in
-            the control box (a local estimate).
+        lipschitz: ``L`` of ``f̂`` in z (1/s), used as every row's constant and the growth rate;
+            ``None``: estimated at :meth:`reset` from the model's Jacobians at the first readings
+            with random inputs in the control box (local estimates): each output's largest gradient
+            norm ``L_i`` and the largest logarithmic norm ``μ`` (the tube's growth rate, see
+            :func:`~bundlewarp.bundle.channel_tube`).
         settings: :class:`MonitorSettings`.
 
     The loop calls :meth:`reset` with the first reading, then per step :meth:`detect` (which
@@ -99,7 +101,8 @@ class FaultMonitor:
         if lipschitz is not None and not (math.isfinite(lipschitz) and lipschitz >= 0.0):
             raise ValueError(f"lipschitz: got {lipschitz}; accepted: finite, >= 0, or None")
         self.scene, self.model, self.model_error, self.settings = scene, model, rho, settings
-        self.lipschitz = None if lipschitz is None else float(lipschitz)
+        self.lipschitz = None if lipschitz is None else float(lipschitz)   # row constants L_i (or L)
+        self.growth = self.lipschitz                                          # μ (1/s)
         self._given_lipschitz = lipschitz is not None
         self.step_fn = INTEGRATORS["rk4"]
 
@@ -123,7 +126,7 @@ class FaultMonitor:
         self.feeds = torch.stack(dep).to(dev)                                   # [B, d] bool
         self.env_blocks = self._environment_blocks(y, radius, z0)
         if not self._given_lipschitz:
-            self.lipschitz = self._estimate_lipschitz(z0)
+            self.lipschitz, self.growth = self._estimate_lipschitz(z0)
         self.prev_y = torch.full_like(y, math.nan)  # the first reading repeats nothing
         self.prev_stamp = torch.full_like(stamp, -math.inf)
         self.run_logp = torch.zeros(n, nb, device=dev)
@@ -162,15 +165,16 @@ class FaultMonitor:
         env, r = self.scene.environment_estimate(y, radius, z)
         return env, _finite_radius(r[:, None] if r.ndim == 1 else r)
 
-    def _estimate_lipschitz(self, z0: torch.Tensor) -> float:
+    def _estimate_lipschitz(self, z0: torch.Tensor) -> tuple[torch.Tensor, float]:
+        """``(L_i [d], μ)`` from the model's Jacobians at sampled first readings and inputs."""
         spec = self.scene.spec
         g = torch.Generator(device=z0.device).manual_seed(0)
         idx = torch.randint(0, z0.shape[0], (self.settings.lipschitz_samples,), generator=g, device=z0.device)
         lo = torch.tensor(spec.control_min, device=z0.device)
         hi = torch.tensor(spec.control_max, device=z0.device)
         u = lo + (hi - lo) * torch.rand(len(idx), spec.control_dim, generator=g, device=z0.device)
-        with torch.enable_grad():
-            return float(lipschitz_estimate(self.model, z0[idx], u).detach())
+        jac = model_jacobian(self.model, z0[idx], u).detach()
+        return jac.norm(dim=2).amax(0), float(log_norm_estimate(jac))
 
     # -- per step -------------------------------------------------------------------------------
     def detect(self, y, radius, stamp, z_raw, r_raw, u, env_prev=None, env_prev_radius=None) -> torch.Tensor:
@@ -198,7 +202,8 @@ class FaultMonitor:
         bad = torch.zeros_like(same)
         if u is not None and self.prev_z is not None:
             zp = self.step_fn(self.model, self.prev_z, u, self.dt)
-            rp = channel_tube(torch.full_like(self.age, self.dt), self.prev_r, self.lipschitz, self.model_error)
+            rp = channel_tube(torch.full_like(self.age, self.dt), self.prev_r, self.lipschitz, self.model_error,
+                              self.growth)
             rr = _finite_radius(r_raw)
             viol = ((z_raw - zp).abs() > rr + rp) & torch.isfinite(rr)               # [N, d]
             bad = (viol.float() @ self.feeds.float().T) > 0                          # [N, B]
@@ -254,7 +259,7 @@ class FaultMonitor:
         self.age = torch.where(degraded, self.age + (0.0 if u is None else self.dt), torch.zeros_like(self.age))
         self.dr_z = torch.where(degraded[:, None], prop, z_iso)
         self.dr_e0 = torch.where(degraded[:, None], self.dr_e0, r_iso)
-        tube_r = channel_tube(self.age, self.dr_e0, self.lipschitz, self.model_error)
+        tube_r = channel_tube(self.age, self.dr_e0, self.lipschitz, self.model_error, self.growth)
         z = torch.where(lost, self.dr_z, z_iso)
         r = torch.where(lost, tube_r, r_iso)
         self.prev_z, self.prev_r = z, r

@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-from bundlewarp.bundle import channel_tube, lipschitz_estimate, uncertainty_tube
+from bundlewarp.bundle import channel_tube, lipschitz_estimate, log_norm_estimate, model_jacobian, uncertainty_tube
 from bundlewarp.loop import ClosedLoop
 from bundlewarp.monitor import FaultMonitor, MonitorSettings
 from bundlewarp.scenes.process_common import ClippedGaussianSensors
@@ -72,6 +72,25 @@ def test_lipschitz_estimate_with_inputs_is_the_state_jacobians_norm():
     torch.testing.assert_close(lipschitz_estimate(fn, x, u), ref)
     model = NeuralODE(4, 2, hidden=(8,))
     assert lipschitz_estimate(model, x, u) > 0
+
+
+def test_contracting_model_tube_saturates_at_the_closed_form():
+    """ẑ' = −k ẑ against z' = −k z + δ, |δ_i| ≤ ρ_i: μ₂ = −k, so ε(t) = ‖e0‖e^{−kt} + ‖ρ‖(1 − e^{−kt})/k,
+    which is reached by the worst δ along e; a skew (rotation) part adds nothing to μ."""
+    k = 0.5
+    A = torch.tensor([[-k, 2.0], [-2.0, -k]])
+    assert abs(log_norm_estimate(model_jacobian(lambda z, u: z @ A.T, torch.randn(8, 2), torch.zeros(8, 1))) + k) < 1e-5
+    e0, rho = torch.tensor([[0.3, 0.4]]), torch.tensor([0.06, 0.08])
+    for t in (0.5, 4.0, 40.0):
+        c = channel_tube(torch.tensor([t]), e0, torch.linalg.matrix_norm(A, ord=2), rho, growth=-k)[0]
+        eps = 0.5 * math.exp(-k * t) + 0.1 * (1 - math.exp(-k * t)) / k
+        torch.testing.assert_close(c.max(), torch.tensor(eps), rtol=1e-5, atol=1e-7)
+    assert c.max() < 0.21  # saturates near ‖ρ‖/k = 0.2 instead of growing as e^{‖A‖ t}
+    # the true error with the worst constant δ = ρ along e0's direction stays inside
+    e, h = e0[0].double(), 1e-3
+    for _ in range(int(4.0 / h)):
+        e = e + h * (A.double() @ e + rho.double() * torch.sign(e))
+    assert (e.abs().float() <= channel_tube(torch.tensor([4.0]), e0, 2.1, rho, growth=-k)[0] + 1e-6).all()
 
 
 def test_channel_tube_rejects_bad_input():
