@@ -182,3 +182,11 @@ def test_baselines_run_in_the_episode_loop_and_keep_the_point_mass_safe():
             assert torch.equal(same["x"], free["x"]) and torch.equal(same["u"], free["u"])
     finally:
         torch.set_default_dtype(torch.float64)
+
+
+def test_a_run_refuses_a_method_where_it_does_not_apply():
+    from bundlewarp.experiments.runner import RunConfig
+
+    with pytest.raises(ValueError, match="does not apply to scene 'grid'"):
+        RunConfig(scene="grid", methods=("mcbf-nolie",), trials=2, scale="quick").validate()
+    RunConfig(scene="quadrotor", methods=("mcbf-nolie", "robust-cbf", "mr-cbf"), trials=2, scale="quick").validate()
