@@ -182,9 +182,10 @@ class FaultMonitor:
         not to use this step, ``[N, B]`` bool: the isolated ones, those whose reading failed
         this step's innovation test (suspended for the step before the count flags them, so that
         one inconsistent reading never enters the static fusion) and those older than their
-        nominal latency (a held sample certifies the past, not now; flagged beyond one sample). ``z_raw, r_raw``: the scene's state reading with no block
-        isolated; ``u``: the control applied since the last reading (``None`` at the first);
-        ``env_prev, env_prev_radius``: the fused environment before this reading."""
+        nominal latency (a held sample certifies the past, not now; flagged beyond one sample).
+        ``z_raw, r_raw``: the scene's state reading with no block isolated; ``u``: the control
+        applied since the last reading (``None`` at the first); ``env_prev, env_prev_radius``: the
+        fused environment before this reading."""
         s, set_ = self.scene.sensors, self.settings
         # (d) timestamp
         age = self.t * self.dt - stamp
