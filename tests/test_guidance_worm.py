@@ -66,15 +66,18 @@ def test_output_depends_on_the_estimate_not_on_the_true_obstacles(scene):
 def test_turns_away_from_an_estimate_ahead_and_is_straight_when_clear(scene, side):
     n = 4
     z = _pose(n, [0.0, 0.0], 0.0)
-    goal = torch.tensor([[0.7, 0.0, 0.0]]).expand(n, 3)
+    start = _pose(n, [-0.3, 0.0], 0.0)
+    goal = torch.tensor([[0.68, 0.0, 0.0]]).expand(n, 3)                   # the protocol's geometry, inside the walls
     policy = WormGuidance(scene)
     policy.reset(goal)
     radius = torch.full((n, 2), 0.035)
-    ahead = torch.tensor([[0.45, 0.03 * side, -0.6, 0.8]]).expand(n, 4)    # obstacle 0 ahead, a bit to one side
-    u = policy.act(_observation(z, ahead, radius, goal))
+    ahead = torch.tensor([[0.3, 0.03 * side, -0.6, 0.8]]).expand(n, 4)     # obstacle 0 0.6 m ahead, a bit to one side
+    u = policy.act(_observation(start, ahead, radius, goal))
     assert (torch.sign(u[:, 1]) == -side).all() and (u[:, 1].abs() > 0.3).all(), u  # turns away from it
     assert (u[:, 0] == 1.0).all()
     clear = torch.tensor([[-0.5, 0.6, -0.6, -0.8]]).expand(n, 4)           # both well off the path
+    goal = torch.tensor([[0.7, 0.0, 0.0]]).expand(n, 3)                    # inside the wall rows' box
+    policy.reset(goal)
     straight = StraightPolicy(scene, Episode(x0=torch.zeros(n, 1), goal=goal, obstacles=torch.zeros(n, 2, 4)))
     obs = _observation(z + torch.tensor([0.0, 0.0, 0.2, 0.0, 0.0, 0.1]), clear, radius, goal)
     torch.testing.assert_close(policy.act(obs), straight.act(obs))

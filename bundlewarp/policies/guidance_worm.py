@@ -57,11 +57,12 @@ def plan_arcs(scene: WormScene, z: torch.Tensor, goal: torch.Tensor, env: torch.
 
     ``env [N, 2K]`` obstacle centre estimates, ``margin [N, K]`` m subtracted from the scene's
     capsule barrier (certified radius + clearance); a manoeuvre is clear while every obstacle row
-    ``b`` stays ≥ 0 and approaches no faster than the filter's first HOCBF condition allows
-    (``b + ḃ/α1 ≥ 0``, α1 from ``scene.CBF_GAINS``: the filter's rows stay feasible along it), and
-    the wall rows ≥ 0. Cost: the first step within :data:`ARRIVED` of the target
+    ``b`` and the wall rows stay ≥ 0. Cost: the first step within :data:`ARRIVED` of the target
     (``horizon`` + the closest approach / 0.1 m/s / dt when it never arrives); an unclear manoeuvre costs
-    ``1e6 − its worst margin``; a clear pursuit (``k = 0``) is preferred unless another manoeuvre
+    ``1e6 − its worst margin``; plus, in steps at 0.1 m/s, how far it approaches faster than the
+    filter's first HOCBF condition allows (``max(0, −(b + ḃ/α1))``, α1 from ``scene.CBF_GAINS``: a
+    soft term, so that a plant faster than this model is not left without a clear manoeuvre); a
+    clear pursuit (``k = 0``) is preferred unless another manoeuvre
     arrives :data:`PURSUE_BONUS` steps earlier (where nothing is in the way the guidance is the
     straight nominal). Returns ``(hold [N] bool: steer now, side [N]: that steer)``."""
     n, K = z.shape[0], margin.shape[1]
@@ -77,6 +78,7 @@ def plan_arcs(scene: WormScene, z: torch.Tensor, goal: torch.Tensor, env: torch.
     side_w, k_w = side.repeat(n), k.repeat(n)
     alpha1 = scene.CBF_GAINS["alpha1"]
     worst = torch.full((n * m,), float("inf"), device=z.device)
+    rush = torch.zeros(n * m, device=z.device)
     prev = scene.barrier(zz, e)[:, :K] - mg
     arrive = torch.full((n * m,), float(horizon), device=z.device)
     closest = torch.full((n * m,), float("inf"), device=z.device)
@@ -95,9 +97,10 @@ def plan_arcs(scene: WormScene, z: torch.Tensor, goal: torch.Tensor, env: torch.
         # the filter's first HOCBF condition, ḃ + α1 b ≥ 0, in metres: b + ḃ/α1
         approach = obstacle + (obstacle - prev) / (dt * alpha1)
         prev = obstacle
-        worst = torch.minimum(worst, torch.cat([obstacle, approach, b[:, K:]], 1).min(1).values)
+        worst = torch.minimum(worst, torch.cat([obstacle, b[:, K:]], 1).min(1).values)
+        rush = torch.maximum(rush, (-approach.min(1).values).clamp_min(0.0))
     closest = torch.minimum(closest, (g - zz[:, :2]).norm(dim=1))
-    cost = torch.where(arrive < horizon, arrive, horizon + closest / (0.1 * dt))
+    cost = torch.where(arrive < horizon, arrive, horizon + closest / (0.1 * dt)) + rush / (0.1 * dt)
     cost = torch.where((worst >= 0.0) & (k_w == 0), cost - PURSUE_BONUS, cost)
     cost = torch.where(worst >= 0.0, cost, 1e6 - worst).reshape(n, m)
     best = cost.argmin(1)
