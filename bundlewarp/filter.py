@@ -613,7 +613,9 @@ class SafetyFilter:
             status=t["status"].clone(), solved=t["solved"].clone(), infeasible=t["infeasible"].clone(),
             slack=slack, iterations=t["iterations"].clone(), exact_fallback=fallback,
         )
-        if differentiable:
+        if differentiable:  # the active set from the float64 solution before any cast
+            v = t["v"][:, :n]
+            u_ref = (t["scale"] * (t["center"] + t["sigma"][:, None] * v)).clamp(t["u_min"], t["u_max"])
             u, info.exact_grad = attach_gradient(u, info.status, u_nom, A, l, u_min, u_max, scale,
-                                                 self.slack_penalty, SOLVED, SLACK)
+                                                 self.slack_penalty, SOLVED, SLACK, u_ref=u_ref)
         return u, info

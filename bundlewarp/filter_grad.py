@@ -55,7 +55,9 @@ def _independent(G: torch.Tensor, S: torch.Tensor) -> torch.Tensor:
     keep = torch.zeros_like(S)
     for j in range(c):
         g = G[:, j]
-        r = g - (Q.transpose(1, 2) @ (Q @ g[..., None]))[..., 0]
+        r = g
+        for _ in range(2):  # orthogonalised twice: once leaves ~eps/‖residual‖ of a near-parallel earlier row
+            r = r - (Q.transpose(1, 2) @ (Q @ r[..., None]))[..., 0]
         rn = r.norm(dim=-1)
         ok = S[:, j] & (rn > _INDEP_TOL * G[:, j].norm(dim=-1).clamp_min(1e-300))
         keep[:, j] = ok
@@ -65,10 +67,14 @@ def _independent(G: torch.Tensor, S: torch.Tensor) -> torch.Tensor:
 
 
 def attach_gradient(u: torch.Tensor, status: torch.Tensor, u_nom, A, l, u_min, u_max, scale, rho: float,
-                    solved: int = 0, slack: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+                    solved: int = 0, slack: int = 1, u_ref: torch.Tensor | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
     """``u [N,n]`` (the filter's solution, detached) as a tensor with the same values and the exact
     active-set gradient with respect to the inputs of :meth:`bundlewarp.filter.SafetyFilter.solve`
     (any of which may require grad). ``status [N]``: the filter's (``solved``/``slack`` codes).
+    ``u_ref [N,n]`` float64 (optional): the solver's solution before the cast to ``u``'s dtype; the
+    active set is then read from it (a float32 ``u`` cannot tell a row violated by 1e-7 of the box,
+    which a slack optimum with ρ = 1e6 weighs at O(1), from a satisfied one).
 
     Returns ``(u_out [N,n], exact [N] bool)``: ``exact`` marks worlds whose gradient is the
     closed form above (their status SOLVED or SLACK and the closed form reproduces ``u``); the
@@ -76,22 +82,25 @@ def attach_gradient(u: torch.Tensor, status: torch.Tensor, u_nom, A, l, u_min, u
     dtype = u.dtype
     f64 = torch.float64
     N, n = u.shape
+    c = A.shape[1]
     s = torch.ones(n, dtype=f64, device=u.device) if scale is None else scale.to(f64)
     wn = u_nom.to(f64) / s
     lo = (u_min.to(f64) / s).expand(N, n)
     hi = (u_max.to(f64) / s).expand(N, n)
     Bh, lh, live = _unit_rows(A.to(f64) * s[..., None, :], l.to(f64))
     with torch.no_grad():
-        w = u.to(f64) / s.detach()
+        w = (u if u_ref is None else u_ref).to(f64) / s.detach()
         sigma = (0.5 * (hi - lo)).amax(-1, keepdim=True).clamp_min(1e-300)
-        tol = _ACTIVE_TOL[dtype] * sigma
+        # a float32 u's hard rows sit on rows tightened by its rounding: the looser tolerance there
+        exact_in = _ACTIVE_TOL[f64 if u_ref is not None else dtype]
+        tol = exact_in * sigma
         gap = torch.where(live, (Bh * w[:, None]).sum(-1) - lh, torch.full_like(lh, torch.inf)) / sigma
         at_lo = w <= lo + tol
         at_hi = (w >= hi - tol) & ~at_lo
         fixed = at_lo | at_hi
         hard = status == solved
         soft = status == slack
-        rows_on = torch.where(hard[:, None], gap.abs() <= _ACTIVE_TOL[dtype], gap < -_ACTIVE_TOL[dtype]) & live
+        rows_on = torch.where(hard[:, None], gap.abs() <= _ACTIVE_TOL[dtype], gap < -exact_in) & live
         free = (~fixed).to(f64)
         S = _independent(Bh.detach() * free[:, None], rows_on & hard[:, None]) | (rows_on & soft[:, None])
     w_fix = torch.where(at_lo, lo, hi)
@@ -103,6 +112,9 @@ def attach_gradient(u: torch.Tensor, status: torch.Tensor, u_nom, A, l, u_min, u
     # worlds' independent active rows; a slack world's violated rows may be dependent, so not here)
     Gh = Gf * hard[:, None, None].to(f64)
     gram = Gh @ Gh.transpose(1, 2) + torch.diag_embed((~(S & hard[:, None])).to(f64))
+    with torch.no_grad():  # a world whose Gram is numerically singular gets the identity (and no gradient)
+        singular = torch.linalg.cholesky_ex(gram.detach())[1] != 0
+    gram = torch.where(singular[:, None, None], torch.eye(c, dtype=f64, device=u.device), gram)
     mu = torch.linalg.solve(gram, (r - (Gh * wn[:, None]).sum(-1))[..., None])[..., 0]
     w_hard = wn + (Gh * mu[..., None]).sum(1)
     # slack: (I + ρ Ĝᵀ Ĝ) w_free = w_nom + ρ Ĝᵀ r  (fixed coordinates: identity rows, overwritten)
@@ -112,7 +124,7 @@ def attach_gradient(u: torch.Tensor, status: torch.Tensor, u_nom, A, l, u_min, u
     u_expr = w_expr * s
     with torch.no_grad():
         far = wn.abs().amax(-1, keepdim=True).div(sigma).clamp_min(1.0)
-        err = ((u_expr.detach() - u.to(f64)) / s).abs().amax(-1, keepdim=True) / sigma
-        exact = (hard | soft) & (err <= _REPRO_TOL[dtype] * far)[:, 0] & torch.isfinite(u_expr).all(-1)
+        err = ((u_expr.detach() - w * s) / s).abs().amax(-1, keepdim=True) / sigma
+        exact = ((hard & ~singular) | soft) & (err <= _REPRO_TOL[dtype] * far)[:, 0] & torch.isfinite(u_expr).all(-1)
     u_expr = torch.where(exact[:, None], u_expr, u.detach().to(f64))  # others: constant, no gradient
     return u.detach() + (u_expr - u_expr.detach()).to(dtype), exact

@@ -165,3 +165,34 @@ def test_gradcheck_through_the_filter():
 
     x = tuple(t.clone().requires_grad_(True) for t in inputs[:3])
     assert torch.autograd.gradcheck(f, x, eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+def test_fuzz_classes_give_finite_gradients_and_exact_float64_worlds():
+    """The adversarial classes of tests/test_filter_fuzz.py (zero, duplicate, opposite, nearly
+    parallel, tiny, huge, overflowing and underflowing rows, far nominals, degenerate boxes,
+    infeasible shifts): values unchanged, every gradient finite, and in float64 every world that is
+    not FAILED carries the exact active-set gradient. (float32: a few degenerate worlds, e.g.
+    opposite rows pinching the box, do not reproduce after the rounding and are flagged instead.)"""
+    import numpy as np
+    import test_filter_fuzz as fz
+
+    rng = np.random.default_rng(0)
+    missed64 = 0
+    for _ in range(120):
+        N, n, c = int(rng.integers(1, 5)), int(rng.integers(1, 9)), int(rng.integers(0, 9))
+        dtype = (F64, F64, torch.float32)[int(rng.integers(0, 3))]
+        kinds = fz.kinds_for(list(rng.choice(fz.ROW_KINDS, size=c)), dtype)
+        batch = fz.fuzz_batch(rng, N, n, kinds, 10.0 ** int(rng.integers(-4, 5)),
+                              (0.0, 0.3, 3.0, 100.0, 1e12)[int(rng.integers(0, 5))],
+                              (0.0, 0.1, 1.0, 10.0)[int(rng.integers(0, 4))], bool(rng.integers(0, 2)))
+        t = [torch.tensor(x, dtype=dtype) for x in batch]
+        filt = SafetyFilter(slack_penalty=(1e6, 1.0, 1e3)[int(rng.integers(0, 3))])
+        u0, _ = filt.solve(*t)
+        x = [v.clone().requires_grad_(True) for v in t[:3]]
+        u, info = filt.solve(*x, t[3], t[4], differentiable=True)
+        assert torch.equal(u.detach(), u0)
+        for g in torch.autograd.grad(u.sum(), x, allow_unused=True):
+            assert g is None or bool(torch.isfinite(g).all())
+        if dtype == F64:
+            missed64 += int((~info.exact_grad & (info.status != FAILED)).sum())
+    assert missed64 == 0
