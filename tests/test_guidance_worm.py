@@ -119,3 +119,45 @@ def test_bad_inputs(scene):
     with pytest.raises(RuntimeError, match="reset"):
         WormGuidance(scene).act(_observation(torch.zeros(4, 6), torch.zeros(4, 4), torch.zeros(4, 2),
                                              torch.zeros(4, 3)))
+
+
+def test_reaches_protocol_targets_on_the_crawl_model():
+    """Protocol episodes (the scene's reset) on the crawl model at the body's turning speed, the
+    estimates exact up to 4.5 cm: the guidance goes round the obstacle with the capsule clear of
+    the inflated estimate and stops at the target in most trials; the generic circulation field
+    (the previous guidance) carries the body past these targets."""
+    from bundlewarp.policies.guidance import GuidanceField
+    from bundlewarp.scenes.worm import PRIOR_SPEED, PRIOR_YAW, TURN_RADIUS, GaitPrior
+
+    n = 6
+    s = make("worm", n, "cpu", seed=0, resolution="quick")
+    ep = s.reset(0)
+    plant = GaitPrior(speed=TURN_RADIUS * PRIOR_YAW)
+    env = ep.obstacles[:, :, :2].reshape(n, -1)
+    radius = torch.full((n, 1), 0.045)
+
+    def run(act):
+        z = s.learn_state(ep.x0)
+        worst = math.inf
+        for _ in range(140):
+            z = z + s.spec.dt * plant(z, act(_observation(z, env, radius, ep.goal)))
+            worst = min(worst, float((s.barrier(z, env)[:, 0] - radius[:, 0]).min()))
+        return (z[:, :2] - ep.goal[:, :2]).norm(dim=1), worst
+
+    guidance = WormGuidance(s)
+    guidance.reset(ep.goal)
+    dist, worst = run(guidance.act)
+    assert worst > 0.0
+    assert int((dist <= s.spec.goal_tolerance).sum()) >= n - 1, dist
+    field = GuidanceField(gain=2.0, v_max=PRIOR_SPEED, band=0.2, tie_break=0.0)
+    inflate = s.obstacle_radius + s.safety_margin + s.capsule_radius + 0.045 + 0.03
+
+    def circulate(obs):
+        z = obs.z_hat
+        e = torch.stack([torch.cos(z[:, 2]), torch.sin(z[:, 2])], 1)
+        v = field.velocity(z[:, :2] + 0.2 * e, ep.goal[:, :2] + 0.2 * e, env.reshape(n, -1, 2),
+                           torch.full((n, 1), inflate))
+        return s.crawl_toward(z, v, (ep.goal[:, :2] - z[:, :2]).norm(dim=1))
+
+    dist_field, _ = run(circulate)
+    assert int((dist_field <= s.spec.goal_tolerance).sum()) < int((dist <= s.spec.goal_tolerance).sum())

@@ -7,8 +7,9 @@ detour must begin at once and turn back toward the target as early as the obstac
 the protocol's target only 0.33–0.42 m behind the obstacle, a field that circulates round the
 obstacle until the target is in view (the generic :class:`~bundlewarp.policies.guidance.GuidanceField`,
 the previous guidance; or heading for the tangent of the inflated disc) carries the body past the
-target and round it (crawl model, protocol samples: 11 % and 0 % of targets reached,
-tests/test_guidance_worm.py).
+target and round it (measured on the crawl prior at 0.1 m/s over 64 protocol samples: 7 and 0 of
+64 targets reached; this search: 14 of 16 at the turning speed; ``tests/test_guidance_worm.py``
+checks that it reaches more targets than the field).
 
 So, per step and world, :func:`plan_arcs` rolls out 4 × :data:`HOLDS` manoeuvres on the crawl
 model (:class:`~bundlewarp.scenes.worm.GaitPrior`, the nominal body's fixed constants at its
@@ -19,8 +20,9 @@ obstacle's certified estimate radius plus :data:`CLEARANCE`, and the arena rows 
 takes the one that reaches the target first (none clear: the one with the largest worst margin).
 Its first action is applied (that steer at full drive now, or crawl toward the target), and the search
 is repeated the next step (receding horizon). A world that has come within :data:`ARRIVED` of the
-target, or within :data:`PASSING` once its distance grows again, stops for good (past it, a body
-with a 0.37 m turning radius would otherwise circle it).
+target, or within :data:`PASSING` once its distance grows again, stops for good, ``u = [0, 0]``
+(past it, a body with a 0.37 m turning radius would otherwise circle it; a steer at drive 0 would
+still bend the body and swing its ends).
 
 Only measurement-derived quantities enter: ``obs.z_hat``, ``obs.env``, ``obs.env_radius`` and the
 goal, never ``Episode.obstacles``.
@@ -134,4 +136,4 @@ class WormGuidance(Policy):
         # stop within ARRIVED, or within PASSING once the distance grows again (the closest approach passed)
         self.arrived = self.arrived | (dist <= ARRIVED) | ((dist <= PASSING) & (dist > self.last))
         self.last = dist
-        return torch.stack([torch.where(self.arrived, 0.0, u[:, 0]), u[:, 1]], 1)
+        return torch.where(self.arrived[:, None], torch.zeros_like(u), u)  # arrived: stop, no tonic steer either
