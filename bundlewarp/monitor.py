@@ -13,7 +13,8 @@ Per sensor block (``scene.sensors.blocks``) and per world, batched, from what a 
     its block at once.
 (c) **innovation**: both the new reading's ball (``z_meas`` with its certified ``z_radius``) and
     the one-step prediction of the previous certified state (``f̂`` over dt, radius grown by the
-    model-error tube :func:`bundlewarp.bundle.channel_tube`) contain the truth, so they must
+    model-error tube :func:`bundlewarp.bundle.channel_tube`; in a world that is dead-reckoning, the
+    prediction of its dead-reckoned ball) contain the truth, so they must
     intersect: ``|z_i − ẑ_i| ≤ r_i + r̂_i``. A channel that fails implicates the blocks it is read
     from. For a static environment the same holds for each environment sensor alone against the
     fused estimate. It is a hard bound when the model-error bound and the Lipschitz constant hold;
@@ -139,7 +140,7 @@ class FaultMonitor:
         self.degraded_steps = torch.zeros(n, dtype=torch.long, device=dev)
         self.dr_z, self.dr_e0 = z0.clone(), _finite_radius(r0).clone()
         self.age = torch.zeros(n, device=dev)
-        self.prev_z = self.prev_r = None
+        self._prop = None
         self.t = 0
 
     def _environment_blocks(self, y, radius, z0) -> list[int]:
@@ -201,10 +202,13 @@ class FaultMonitor:
         out = s.block_any((y < self.lo) | (y > self.hi))
         # (c) innovation
         bad = torch.zeros_like(same)
-        if u is not None and self.prev_z is not None:
-            zp = self.step_fn(self.model, self.prev_z, u, self.dt)
-            rp = channel_tube(torch.full_like(self.age, self.dt), self.prev_r, self.lipschitz, self.model_error,
-                              self.growth)
+        self._prop = None
+        if u is not None:
+            # one propagation serves both: the dead-reckoned state equals the last output in every
+            # world with no lost channel (and its tube over age + dt the output's one-step tube);
+            # a degraded world is predicted from its dead-reckoned ball (valid, a little looser)
+            zp = self._prop = self.step_fn(self.model, self.dr_z, u, self.dt)
+            rp = channel_tube(self.age + self.dt, self.dr_e0, self.lipschitz, self.model_error, self.growth)
             rr = _finite_radius(r_raw)
             viol = ((z_raw - zp).abs() > rr + rp) & torch.isfinite(rr)               # [N, d]
             bad = (viol.float() @ self.feeds.float().T) > 0                          # [N, B]
@@ -253,17 +257,13 @@ class FaultMonitor:
         r_iso = _finite_radius(r_iso)
         lost = ~torch.isfinite(r_iso)
         degraded = lost.any(1)
-        if u is not None:
-            prop = self.step_fn(self.model, self.dr_z, u, self.dt)
-        else:
-            prop = self.dr_z
+        prop = self.dr_z if self._prop is None else self._prop
         self.age = torch.where(degraded, self.age + (0.0 if u is None else self.dt), torch.zeros_like(self.age))
         self.dr_z = torch.where(degraded[:, None], prop, z_iso)
         self.dr_e0 = torch.where(degraded[:, None], self.dr_e0, r_iso)
         tube_r = channel_tube(self.age, self.dr_e0, self.lipschitz, self.model_error, self.growth)
         z = torch.where(lost, self.dr_z, z_iso)
         r = torch.where(lost, tube_r, r_iso)
-        self.prev_z, self.prev_r = z, r
         self.t += 1
         return z, r, lost, torch.where(lost, tube_r, torch.zeros_like(tube_r)).amax(1)
 
