@@ -144,3 +144,30 @@ def test_spatial_bias_equals_rnea_with_derivatives(kin64, with_payload):
     j_ref = jac(one(lambda qq, vv: kin64.rnea(qq, vv, torch.zeros_like(qq), p1)), (q[0], qd[0]), vectorize=True)
     for a, b in zip(j, j_ref):
         assert b.abs().max() > 0.1 and (a - b).abs().max() < 1e-8
+
+
+@pytest.mark.parametrize("with_payload", [False, True])
+def test_acceleration_first_derivatives_by_the_implicit_function_theorem(kin64, with_payload):
+    """With grad mode on, ``acceleration`` carries ∂q̈/∂(q, q̇, τ) through the inverse-dynamics
+    residual (not the Cholesky factor): equal to autograd through the explicit solve of the RNEA
+    construction (1e-8), and its value to the plain solve (1e-10); under no_grad the plain path."""
+    q, qd, tau, payload = _inputs(1, seed=6)
+    p = kin64.link_params(payload if with_payload else None)
+
+    def explicit(qq, vv, tt):
+        M = mass_matrix_rnea(kin64, qq[None], p)
+        h = kin64.rnea(qq[None], vv[None], torch.zeros_like(qq[None]), p)
+        return torch.cholesky_solve((tt[None] - h)[..., None], torch.linalg.cholesky(M))[0, :, 0]
+
+    def implicit(qq, vv, tt):
+        return kin64.acceleration(qq[None], vv[None], tt[None], p)[0]
+
+    jac = torch.autograd.functional.jacobian
+    want = jac(explicit, (q[0], qd[0], tau[0]), vectorize=True)
+    got = jac(implicit, (q[0], qd[0], tau[0]), vectorize=True)
+    for a, b in zip(got, want):
+        assert b.abs().max() > 0.05 and (a - b).abs().max() < 1e-8
+    with torch.no_grad():
+        plain = kin64.acceleration(q, qd, tau, p)
+    assert (implicit(q[0], qd[0], tau[0]) - plain[0]).abs().max() < 1e-10
+    assert (plain[0] - explicit(q[0], qd[0], tau[0])).abs().max() < 1e-10

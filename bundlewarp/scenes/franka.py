@@ -307,17 +307,22 @@ class PandaKinematics:
         return torch.where(upper, g, g.transpose(1, 2)) + torch.diag(self.armature.to(a.dtype))
 
     @staticmethod
-    def _bias_spatial(a, v, m, h, inertia_o, qd, gravity: bool = True) -> torch.Tensor:
+    def _bias_spatial(a, v, m, h, inertia_o, qd, gravity: bool = True, qdd=None) -> torch.Tensor:
         """``h(q, q̇) [N, 7]`` from :meth:`_spatial`'s terms by Newton–Euler in spatial vectors at the
         world origin, every recursion a cumulative sum over the links (no loop): link velocities
         ``V_k = Σ_{j≤k} S_j q̇_j``, accelerations at ``q̈ = 0`` ``A_k = A_0 + Σ_{j≤k} (V_j × S_j) q̇_j``
         (``A_0 = [0; −g]``: gravity as a base acceleration), net forces ``F_k = I_k A_k + V_k ×* I_k
-        V_k``, torques ``τ_i = S_iᵀ Σ_{k≥i} F_k``."""
+        V_k``, torques ``τ_i = S_iᵀ Σ_{k≥i} F_k``. With ``qdd`` the full inverse dynamics
+        ``M q̈ + h`` without the armature (``A_k`` then also carries ``Σ_{j≤k} S_j q̈_j``)."""
         cross = torch.linalg.cross
         w = (a * qd[..., None]).cumsum(1)  # angular velocity of link k
         vo = (v * qd[..., None]).cumsum(1)  # linear velocity of the link-k point at the origin
-        alpha = (cross(w, a) * qd[..., None]).cumsum(1)
-        acc = ((cross(w, v) + cross(vo, a)) * qd[..., None]).cumsum(1)
+        alpha = cross(w, a) * qd[..., None]
+        acc = (cross(w, v) + cross(vo, a)) * qd[..., None]
+        if qdd is not None:
+            alpha = alpha + a * qdd[..., None]
+            acc = acc + v * qdd[..., None]
+        alpha, acc = alpha.cumsum(1), acc.cumsum(1)
         if gravity:
             acc = acc + torch.tensor([0.0, 0.0, GRAVITY], dtype=qd.dtype, device=qd.device)
 
@@ -357,10 +362,24 @@ class PandaKinematics:
         """Forward dynamics ``q̈ = M⁻¹(τ − h) [N, 7]`` for net joint torques ``tau``, by a Cholesky
         solve (``M`` is symmetric positive definite). Not ``torch.linalg.solve``: in torch 2.13 its
         gradient under ``vmap(jacrev)`` inside an outer ``torch.no_grad`` (as in
-        ``NeuralODE.control_jacobian``) is wrong by orders of magnitude (measured: 7e9 vs M⁻¹ ~ 10)."""
-        M, h = self.dynamics_terms(q, qd, params)
-        chol = torch.linalg.cholesky(M)
-        return torch.cholesky_solve((tau - h)[..., None], chol)[..., 0]
+        ``NeuralODE.control_jacobian``) is wrong by orders of magnitude (measured: 7e9 vs M⁻¹ ~ 10).
+
+        With grad mode on, the result carries its first derivatives by the implicit function
+        theorem instead of autograd through the Cholesky factor and the mass matrix: with ``q̈₀``
+        the (detached) solution and ``r = ID(q, q̇, q̈₀) − τ`` the inverse-dynamics residual (zero up
+        to rounding), ``q̈ = q̈₀ − M₀⁻¹ r`` has the value ``q̈₀`` (one Newton refinement) and the exact
+        ``∂q̈/∂(q, q̇, τ) = −M⁻¹ ∂r/∂(q, q̇, τ)``, one backward pass through the cumulative-sum
+        inverse dynamics. Second derivatives of ``q̈`` are not exact this way (no caller takes them:
+        the barrier rows use the model to first order)."""
+        terms = self._spatial(q, params)
+        if not torch.is_grad_enabled():
+            chol = torch.linalg.cholesky(self._crba(*terms))
+            return torch.cholesky_solve((tau - self._bias_spatial(*terms, qd))[..., None], chol)[..., 0]
+        fixed = tuple(t.detach() for t in terms)
+        chol = torch.linalg.cholesky(self._crba(*fixed))
+        qdd0 = torch.cholesky_solve((tau.detach() - self._bias_spatial(*fixed, qd.detach()))[..., None], chol)[..., 0]
+        r = self._bias_spatial(*terms, qd, qdd=qdd0) + self.armature.to(q.dtype) * qdd0 - tau
+        return qdd0 - torch.cholesky_solve(r[..., None], chol)[..., 0]
 
 
 class NominalArmDynamics(torch.nn.Module):
