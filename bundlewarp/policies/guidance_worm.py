@@ -11,9 +11,9 @@ target and round it (measured on the crawl prior at 0.1 m/s over 64 protocol sam
 64 targets reached; this search: 14 of 16 at the turning speed; ``tests/test_guidance_worm.py``
 checks that it reaches more targets than the field).
 
-So, per step and world, :func:`plan_arcs` rolls out 4 × :data:`HOLDS` manoeuvres on the crawl
+So, per step and world, :func:`plan_arcs` rolls out 2 × :data:`HOLDS` manoeuvres on the crawl
 model (:class:`~bundlewarp.scenes.worm.GaitPrior`, the nominal body's fixed constants at its
-turning speed: turning radius 0.37 m): a steer of ±0.5 or ±1 held for k = 0 … HOLDS − 1 cycles, then the scene's heading
+turning speed: turning radius 0.37 m): full steer (±1) held for k = 0 … HOLDS − 1 cycles, then the scene's heading
 controller toward the target, :data:`HORIZON` steps; it keeps those whose capsule barrier
 (:meth:`bundlewarp.scenes.worm.WormScene.barrier`: capsule radius, r_obs, 3 cm) stays above each
 obstacle's certified estimate radius plus :data:`CLEARANCE`, and the arena rows above 0, and
@@ -42,14 +42,15 @@ CLEARANCE = 0.01  # m kept beyond the filter's own margins (capsule, r_obs, 3 cm
 ARRIVED = 0.03  # m from the target: stop there (the body coasts ~1-3 cm)
 PASSING = 0.04  # m: ... or stop here once the distance starts growing (the crawler passes by, it cannot turn onto it)
 HOLDS = 24  # manoeuvres per side: full steer for 0..23 cycles (0-3.7 s, up to ~0.9 rad of turn)
-STEER_LEVELS = (-1.0, -0.5, 0.5, 1.0)  # steer held in the first phase of a manoeuvre
+STEER_LEVELS = (-1.0, 1.0)  # steer held in the first phase of a manoeuvre (the MPM body turns at ±0.23-0.27
+                            # rad/s at ±1 but only ±0.04-0.09 at ±0.25-0.5: the crawl model's linear yaw holds at ±1)
 PURSUE_BONUS = 10  # control steps: a clear straight pursuit wins unless a manoeuvre arrives this much earlier
 HORIZON = 80  # control steps rolled out (12.8 s: the ~1 m path at ~0.085-0.1 m/s)
 
 
 def plan_arcs(scene: WormScene, z: torch.Tensor, goal: torch.Tensor, env: torch.Tensor, margin: torch.Tensor,
               holds: int = HOLDS, horizon: int = HORIZON) -> tuple[torch.Tensor, torch.Tensor]:
-    """Pick, per world, the quickest of ``4·holds`` manoeuvres that keeps the inflated barrier clear
+    """Pick, per world, the quickest of ``2·holds`` manoeuvres that keeps the inflated barrier clear
     on the crawl model :class:`~bundlewarp.scenes.worm.GaitPrior` of the nominal body (no per-world
     knowledge) at its measured turning speed ``TURN_RADIUS · PRIOR_YAW`` = 0.0925 m/s (its turning
     radius is then :data:`~bundlewarp.scenes.worm.TURN_RADIUS`; the straight 0.1 m/s of the prior
