@@ -149,7 +149,11 @@ def clarabel_reference(vn, a_hat, l_hat, vlo, vhi, rho, slack):
     tight = h - G @ x <= 1e-7 * (1 + np.abs(h))
     Ga = G[tight]
     kkt = np.block([[P, Ga.T], [Ga, np.zeros((len(Ga), len(Ga)))]])
-    sol_kkt = np.linalg.lstsq(kkt, np.r_[-q, h[tight]], rcond=None)[0]
+    rhs = np.r_[-q, h[tight]]
+    try:  # a direct solve: lstsq's SVD cut-off loses ~1e-5 on the rho = 1e6 systems (condition ~4e12)
+        sol_kkt = np.linalg.solve(kkt, rhs)
+    except np.linalg.LinAlgError:  # dependent tight constraints
+        sol_kkt = np.linalg.lstsq(kkt, rhs, rcond=None)[0]
     x_p, y = sol_kkt[: len(x)], sol_kkt[len(x):]
     if (G @ x_p <= h + 1e-10).all() and (y >= -1e-10 * (1 + np.abs(y).max(initial=0))).all():
         x = x_p
