@@ -410,14 +410,18 @@ class WormScene(Scene):
 
     # data: the nominal controller at half weight plus wide, fast OU noise (σ = the half range,
     # 0.5 s), so the drive covers its dead zone (< ~0.4) and the steer both signs; horizon HORIZON
-    # (22.4 s) = time to crawl the ~1 m path and its detour at ~0.085-0.1 m/s (module docstring)
+    # (22.4 s) = time to crawl the ~1 m path and its detour at ~0.085-0.1 m/s (module docstring);
+    # runs flag a world that goes unstable (frozen where it was: a failed trial) instead of aborting
+    # the batch (a quick mcbf run with the guidance lost world 13 of 20 so)
     RUN_SCALES = {
         "quick": {"data_worlds": 16, "data_steps": 40, "max_epochs": 40, "patience": 20, "window": 2,
                   "data_feedback": 0.5, "data_excitation": 1.0, "correlation_time": 0.5,
-                  "horizon": HORIZON, "scene_params": {"resolution": "quick", "muscle_layout": "lateral8"}},
+                  "horizon": HORIZON, "scene_params": {"resolution": "quick", "muscle_layout": "lateral8",
+                                                   "on_failure": "flag"}},
         "paper": {"data_worlds": 64, "data_steps": 200, "max_epochs": 60, "patience": 20, "window": 2,
                   "data_feedback": 0.5, "data_excitation": 1.0, "correlation_time": 0.5,
-                  "horizon": HORIZON, "scene_params": {"resolution": "paper", "muscle_layout": "lateral8"}},
+                  "horizon": HORIZON, "scene_params": {"resolution": "paper", "muscle_layout": "lateral8",
+                                                   "on_failure": "flag"}},
     }
     # HOCBF gains [1/s] on the worm's time scale: α2 = 1/τ of the velocity response (PRIOR_TAU
     # 0.4 s), α1 = 1/s: approach at ≤ b per second (≤ 0.1 m/s, the full crawl, at 10 cm). Measured
