@@ -384,10 +384,11 @@ class WormSensors(SensorArray):
 class WormScene(Scene):
     """N soft worms, one MPM grid window each; see the module docstring.
 
-    The default nominal stays ``straight``: with ``guidance`` more worms move, and where the
-    filter's rows are infeasible from the first step (most quick-scale trials) its slack solution
-    crawled 3 of 20 mcbf trials into the clearance (quick scale, seed 0), where the straight
-    nominal kept all 20 (README, worm section). ``--nominal guidance`` runs the guidance.
+    The default nominal stays ``straight``. At the current protocol (quick scale, 20 trials, seed 0)
+    mcbf with ``guidance`` reached no target (SR 0, CSR 90 %, 4 trials violating, all while stopped
+    by the fallback: a worm stopped after a turn keeps sliding) and the ``straight`` rows were not
+    measured; at the previous protocol ``straight`` kept the clearance in every mcbf trial (README,
+    worm section). ``--nominal guidance`` runs the guidance.
 
     Args:
         num_worlds: N >= 1. device: ``"cpu"`` or ``"cuda[:k]"``. seed: first episode's seed.
