@@ -20,11 +20,14 @@ from bundlewarp.safety.registry import LAYERS, SafetyContext, make_layer
 from bundlewarp.safety.robust import RobustCBFLayer, constant_margin
 from bundlewarp.scenes.base import SceneSpec
 
-torch.set_default_dtype(torch.float64)
-
-
-def teardown_module():
-    torch.set_default_dtype(torch.float32)
+@pytest.fixture(autouse=True)
+def float64_default():
+    """float64 by default inside this module's tests only (set at import, it leaked into the
+    module-level tensors of every test module collected after this one)."""
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(previous)
 
 
 def plane_scene(barrier):
