@@ -9,8 +9,9 @@ Per sensor block (``scene.sensors.blocks``) and per world, batched, from what a 
     gives the run length. The monitor sums ``log q_b`` over the current run and flags it at
     ``≤ log(α / T)`` (α = ``MonitorSettings.false_alarm`` per block per trial). Exact blocks
     (``q_b = 1``) are never flagged by this test.
-(b) **out of range**: a component outside ``SensorArray.valid_range`` (saturated, dead) flags
-    its block at once.
+(b) **out of range**: a component whose certified ball misses ``SensorArray.valid_range``
+    entirely (saturated, dead: no true value in the range explains the reading) flags its block
+    at once. The ball, not the bare reading: a healthy hygrometer at 100 % RH reads up to 3σ above.
 (c) **innovation**: both the new reading's ball (``z_meas`` with its certified ``z_radius``) and
     the one-step prediction of the previous certified state (``f̂`` over dt, radius grown by the
     model-error tube :func:`bundlewarp.bundle.channel_tube`; in a world that is dead-reckoning, the
@@ -42,10 +43,19 @@ import torch
 from .bundle import channel_tube, log_norm_estimate, model_jacobian
 from .dynamics import INTEGRATORS
 
-__all__ = ["MonitorSettings", "FaultMonitor", "CAUSES"]
+__all__ = ["MonitorSettings", "FaultMonitor", "CAUSES", "lateness"]
 
 #: Detector codes in :meth:`FaultMonitor.record` ``cause`` (0: never flagged).
 CAUSES = {1: "stuck", 2: "range", 3: "innovation", 4: "stale"}
+
+
+def lateness(age: torch.Tensor, latency: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(late, stale)`` ``[N, B]`` bool for readings of ``age`` seconds against the blocks' nominal
+    ``latency [B]``: late = at least one sample older than nominal (not this sample's reading),
+    stale = at least two. Stamps lie on the sampling grid, so a late reading is a whole sample
+    late: half-sample tolerances make the test immune to the stamps' float32 rounding (~1e-6 s at
+    t = 12 s, which a 1e-6·dt tolerance read as late in a third of the grid's readings)."""
+    return age > latency + 0.5 * dt, age > latency + 1.5 * dt
 
 
 @dataclass(frozen=True)
@@ -189,9 +199,7 @@ class FaultMonitor:
         fused environment before this reading."""
         s, set_ = self.scene.sensors, self.settings
         # (d) timestamp
-        age = self.t * self.dt - stamp
-        late = age > self.latency + self.dt * 1e-6                # not this sample: suspended
-        stale = age > self.latency + self.dt * (1.0 + 1e-6)       # older than one sample: flagged
+        late, stale = lateness(self.t * self.dt - stamp, self.latency, self.dt)
         # (a) stuck: repeats whose stamp advanced (a held sample keeps its old stamp: that is (d))
         same = (s.block_min((y == self.prev_y).float()) > 0.5) & (stamp > self.prev_stamp)  # [N, B]
         logq = torch.log(s.repeat_probability(torch.where(torch.isnan(self.prev_y), y, self.prev_y)).clamp_min(1e-38))
@@ -199,7 +207,7 @@ class FaultMonitor:
         stuck = self.run_logp <= self.log_threshold
         moving = ~same | (logq == 0)
         # (b) range
-        out = s.block_any((y < self.lo) | (y > self.hi))
+        out = s.block_any((y + radius < self.lo) | (y - radius > self.hi))  # no true value in range fits
         # (c) innovation
         bad = torch.zeros_like(same)
         self._prop = None

@@ -400,3 +400,28 @@ def test_grid_predictor_reads_an_isolated_pmu_as_unknown():
     assert torch.equal(z, z2) and torch.isfinite(r).all() and not torch.isnan(r2).any()
     assert torch.isinf(r2[:, 0]).all() and (torch.isinf(r2) | (r2 >= r)).all()
     torch.testing.assert_close(proc.stamp, torch.tensor([[-0.1] * 8 + [0.0] * 20] * 2))  # the built-in 100 ms
+
+
+def test_timestamps_on_time_over_a_whole_grid_episode_are_never_late():
+    """The grid's PMUs carry the built-in 100 ms for 600 samples (12 s): float32 stamps drift by
+    ~1e-6 s from the grid, which a tolerance of 1e-6 of a sample read as late; a reading one and
+    two samples late is still caught."""
+    from bundlewarp.monitor import lateness
+    from bundlewarp.scenes import make
+
+    scene = make("grid", 4, "cpu", seed=0)
+    episode = scene.reset(0)
+    dt = scene.spec.dt
+    proc = MeasurementProcess(scene.sensors, 4, dt, seed=0)
+    latency = scene.sensors.nominal_latency()
+    worst = 0.0
+    for t in range(600):
+        proc.measure(episode.x0)
+        age = t * dt - proc.stamp
+        late, stale = lateness(age, latency, dt)
+        assert not late.any() and not stale.any(), t
+        worst = max(worst, float((age - latency).abs().max()))
+    assert worst > 1e-6 * dt  # the rounding the old tolerance tripped on is really there
+    late, stale = lateness(latency + dt, latency, dt)
+    assert late.all() and not stale.any()
+    assert lateness(latency + 2 * dt, latency, dt)[1].all()
