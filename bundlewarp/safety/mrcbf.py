@@ -29,7 +29,7 @@ from ..mcbf import barrier_rows
 from ..scenes.base import Episode, Scene
 from .base import SafetyInfo
 from .cbf import CBFLayer, FilterSettings
-from .region import OperatingRegion, by_worlds, region_samples
+from .region import OperatingRegion, by_worlds, check_region, region_samples
 
 __all__ = ["MRCBFLayer", "lipschitz_constants", "solve_socp"]
 
@@ -173,10 +173,7 @@ class MRCBFLayer(CBFLayer):
 
     def __init__(self, scene: Scene, model, region: OperatingRegion, settings: FilterSettings = FilterSettings()):
         super().__init__(scene, model, settings, measurement_aware=False)
-        if not isinstance(region, OperatingRegion):
-            raise ValueError(f"region: got {type(region).__name__}; accepted: an OperatingRegion (the training data)")
-        if region.z.shape[1] != scene.spec.learn_dim:
-            raise ValueError(f"region: state dim {region.z.shape[1]}; accepted: the scene's {scene.spec.learn_dim}")
+        check_region(region, scene)
         self.region = region
         self.constants = None
 

@@ -16,7 +16,7 @@ import torch
 
 from ..loop import Observation
 
-__all__ = ["OperatingRegion", "region_samples", "by_worlds"]
+__all__ = ["OperatingRegion", "check_region", "region_samples", "by_worlds"]
 
 
 @dataclass(frozen=True)
@@ -53,6 +53,14 @@ class OperatingRegion:
 
     def to(self, device) -> "OperatingRegion":
         return OperatingRegion(self.z.to(device), self.z_radius.to(device))
+
+
+def check_region(region, scene) -> None:
+    """Raise unless ``region`` is an :class:`OperatingRegion` over ``scene``'s learned state."""
+    if not isinstance(region, OperatingRegion):
+        raise ValueError(f"region: got {type(region).__name__}; accepted: an OperatingRegion (the training data)")
+    if region.z.shape[1] != scene.spec.learn_dim:
+        raise ValueError(f"region: state dim {region.z.shape[1]}; accepted: the scene's {scene.spec.learn_dim}")
 
 
 def region_samples(region: OperatingRegion, obs: Observation) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
