@@ -91,7 +91,13 @@ class FaultMonitor:
     Args:
         scene: the scene (its sensors, ``state_measurement``, ``environment_estimate``).
         model: the learned ``f̂(z, u) -> ż`` (the prediction and the dead reckoning).
-        model_error: ``[d]`` bound on ``|f̂ − f|`` per learned-state channel (units/s).
+        model_error: ``[d]`` bound on ``|f̂ − f|`` per learned-state channel (units/s), for the
+            dead-reckoning tube (the bound the filter also uses).
+        innovation_error: ``[d]`` pointwise bound for the innovation test's one-step prediction
+            (default ``model_error``; at least it). A per-world *mean* bound (the runner's
+            ``model_error``) is exceeded sample by sample by a model that misses a fast
+            fluctuation (the worm's gait): the runner passes a high quantile of the pointwise
+            residual here.
         lipschitz: ``L`` of ``f̂`` in z (1/s), used as every row's constant and the growth rate;
             ``None``: estimated at :meth:`reset` from the model's Jacobians at the first readings
             with random inputs in the control box (local estimates): each output's largest gradient
@@ -104,14 +110,17 @@ class FaultMonitor:
     """
 
     def __init__(self, scene, model, model_error: torch.Tensor, lipschitz: float | None = None,
-                 settings: MonitorSettings = MonitorSettings()):
+                 settings: MonitorSettings = MonitorSettings(), innovation_error: torch.Tensor | None = None):
         d = scene.spec.learn_dim
-        rho = torch.as_tensor(model_error, dtype=torch.float32, device=scene.device)
-        if rho.shape != (d,) or not torch.isfinite(rho).all() or (rho < 0).any():
-            raise ValueError(f"model_error: need [{d}] finite values >= 0; got shape {tuple(rho.shape)}")
+        rho, rho_step = (torch.as_tensor(v, dtype=torch.float32, device=scene.device)
+                         for v in (model_error, model_error if innovation_error is None else innovation_error))
+        for name, v in (("model_error", rho), ("innovation_error", rho_step)):
+            if v.shape != (d,) or not torch.isfinite(v).all() or (v < 0).any():
+                raise ValueError(f"{name}: need [{d}] finite values >= 0; got shape {tuple(v.shape)}")
         if lipschitz is not None and not (math.isfinite(lipschitz) and lipschitz >= 0.0):
             raise ValueError(f"lipschitz: got {lipschitz}; accepted: finite, >= 0, or None")
         self.scene, self.model, self.model_error, self.settings = scene, model, rho, settings
+        self.innovation_error = torch.maximum(rho, rho_step)
         self.lipschitz = None if lipschitz is None else float(lipschitz)   # row constants L_i (or L)
         self.growth = self.lipschitz                                          # μ (1/s)
         self._given_lipschitz = lipschitz is not None
@@ -216,7 +225,7 @@ class FaultMonitor:
             # world with no lost channel (and its tube over age + dt the output's one-step tube);
             # a degraded world is predicted from its dead-reckoned ball (valid, a little looser)
             zp = self._prop = self.step_fn(self.model, self.dr_z, u, self.dt)
-            rp = channel_tube(self.age + self.dt, self.dr_e0, self.lipschitz, self.model_error, self.growth)
+            rp = channel_tube(self.age + self.dt, self.dr_e0, self.lipschitz, self.innovation_error, self.growth)
             rr = _finite_radius(r_raw)
             viol = ((z_raw - zp).abs() > rr + rp) & torch.isfinite(rr)               # [N, d]
             bad = (viol.float() @ self.feeds.float().T) > 0                          # [N, B]

@@ -304,6 +304,31 @@ def test_monitor_settings_reject_bad_values():
     scene = PointScene(2)
     with pytest.raises(ValueError, match="model_error"):
         FaultMonitor(scene, scene.true_model, torch.zeros(5))
+    with pytest.raises(ValueError, match="innovation_error"):
+        FaultMonitor(scene, scene.true_model, RHO, innovation_error=torch.full((6,), math.nan))
+
+
+def test_innovation_allowance_is_the_pointwise_bound():
+    """A model off by 2 m/s² in its acceleration, sample by sample, against a bound of 0.05: the
+    innovation test calls healthy sensors inconsistent; given the pointwise bound it does not
+    (the runner passes a high quantile of the per-sample residual there)."""
+    scene = PointScene(16)
+    episode = scene.reset(0)
+    off = torch.tensor([0.0] * 3 + [2.0] * 3)
+
+    def biased(z, u):
+        return scene.true_model(z, u) + off
+
+    def causes(**kw):
+        monitor = FaultMonitor(scene, biased, RHO, **kw)
+        loop = ClosedLoop(scene, biased, torch.full((6,), 1e-3), seed=0, steps=100, monitor=monitor)
+        obs = loop.reset(episode)
+        for _ in range(100):
+            obs = loop.step(scene.nominal_controller(obs.z_hat, episode))
+        return monitor.record()["cause"]
+
+    assert (causes() == 3).any()
+    assert not (causes(innovation_error=RHO + off) == 3).any()
 
 
 # -- on scenes with known noise -------------------------------------------------------------------

@@ -54,7 +54,8 @@ def run_episode(scene: Scene, episode: Episode, method: Method, model, process_v
                 seed: int, faults: Sequence[Fault] = (), settings: FilterSettings = FilterSettings(),
                 steps: int | None = None, progress: bool = True,
                 model_error: torch.Tensor | None = None, policy: Policy | None = None,
-                region: OperatingRegion | None = None) -> dict[str, torch.Tensor]:
+                region: OperatingRegion | None = None,
+                innovation_error: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """Run ``method`` on every world of ``episode`` for ``steps`` (default the protocol horizon).
 
     Args:
@@ -66,6 +67,8 @@ def run_episode(scene: Scene, episode: Episode, method: Method, model, process_v
             measurement-aware filter (see :func:`bundlewarp.mcbf.barrier_rows`).
         policy: the nominal policy (default the scene's straight-line nominal controller).
         region: the operating region (training data) for layers with fixed bounds (robust-cbf, mr-cbf).
+        innovation_error: ``[d]`` pointwise error bound for the monitor's innovation test
+            (default ``model_error``; see :class:`~bundlewarp.monitor.FaultMonitor`).
 
     With ``method.monitor`` the loop runs a :class:`~bundlewarp.monitor.FaultMonitor` (on
     ``model`` and ``model_error``, zero if ``None``) and the layer is wrapped in
@@ -82,7 +85,7 @@ def run_episode(scene: Scene, episode: Episode, method: Method, model, process_v
     monitor = None
     if method.monitor:  # no bound given: the model is taken as exact, as the filter then takes it
         monitor = FaultMonitor(scene, model, torch.zeros(scene.spec.learn_dim, device=scene.device)
-                               if model_error is None else model_error)
+                               if model_error is None else model_error, innovation_error=innovation_error)
     loop = ClosedLoop(scene, model, process_var, seed=seed, faults=faults, steps=steps, monitor=monitor)
     policy = StraightPolicy(scene, episode) if policy is None else policy
     layer = safety_layer(scene, method, model, settings, model_error, region)

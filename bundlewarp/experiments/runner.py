@@ -40,6 +40,10 @@ from .methods import ModelVariant, get_method
 #: Data and training sizes per scale. The protocol (trials, horizon, noise) is the paper's at both
 #: unless a scene's ``RUN_SCALES`` overrides these keys, its ``horizon`` (steps per trial) or its
 #: ``scene_params`` (constructor arguments, e.g. a coarser particle spacing) for that scale.
+#: Share of samples whose residual may exceed the fault monitor's innovation allowance (the
+#: pointwise bound's quantile is 1 minus this).
+INNOVATION_FALSE_ALARM = 1e-3
+
 SCALES = {
     "quick": {"data_worlds": 16, "data_steps": 300, "max_epochs": 4, "patience": 20, "window": 10,
               "data_feedback": 1.0, "correlation_time": 1.0,
@@ -199,10 +203,11 @@ def _model_error_bound(model: NeuralODE, ds, num_worlds: int, quantile: float | 
 
 
 def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str | ModelVariant, scene
-                 ) -> tuple[NeuralODE, torch.Tensor, torch.Tensor]:
+                 ) -> tuple[NeuralODE, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Train (or load) the Neural ODE of the model variant ``loss`` (a ``ModelVariant``, or a loss
-    name: that loss with the scene's symmetry); returns it, the estimator's process_var and
-    the model error bound."""
+    name: that loss with the scene's symmetry); returns it, the estimator's process_var, the
+    model error bound and the pointwise bound for the fault monitor's innovation test (at least
+    the ``1 − INNOVATION_FALSE_ALARM`` quantile of the per-sample residual)."""
     variant = loss if isinstance(loss, ModelVariant) else ModelVariant(loss=loss)
     loss, key = variant.loss, variant.key
     path = os.path.join(out, f"model-{key}.pt")
@@ -218,7 +223,8 @@ def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str | ModelVariant,
         _log(f"[train:{key}] reusing {path}")
         saved = torch.load(path)
         model.load_state_dict(saved["state_dict"])
-        return model.to(cfg.device).eval(), saved["process_var"].to(cfg.device), saved["model_error"].to(cfg.device)
+        return (model.to(cfg.device).eval(), saved["process_var"].to(cfg.device), saved["model_error"].to(cfg.device),
+                saved["innovation_error"].to(cfg.device))
     s = cfg.sizes()
     ds = finite_difference_dataset(data["z_meas"], data["z_radius"], data["u"], float(data["dt"]), window=s["window"])
     model.fit_normalisation(ds.z, ds.u, ds.zdot)
@@ -237,21 +243,22 @@ def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str | ModelVariant,
     process_var = resid.var(0) * spec.dt
     model_error = _model_error_bound(model, ds, data["u"].shape[1], s["model_error_quantile"])
     _log(f"[train:{key}] model error bound per channel: {[round(v, 4) for v in model_error.tolist()]}")
+    innovation_error = _model_error_bound(model, ds, data["u"].shape[1], 1.0 - INNOVATION_FALSE_ALARM)
     report.write_torch_atomic(path, {"state_dict": model.state_dict(), "process_var": process_var,
-                                     "model_error": model_error,
+                                     "model_error": model_error, "innovation_error": innovation_error,
                                      "best_val": result.best_val, "epochs": result.epochs,
                                      "train_seconds": time.time() - t0})
-    return model.to(cfg.device), process_var.to(cfg.device), model_error.to(cfg.device)
+    return model.to(cfg.device), process_var.to(cfg.device), model_error.to(cfg.device), innovation_error.to(cfg.device)
 
 
 def learned_model(cfg: RunConfig, out: str, scene, loss: str = "bundle") -> tuple[NeuralODE, torch.Tensor, torch.Tensor]:
     """The run's learned model for ``scene`` with ``loss``: ``(model, process_var [d], model_error [d])``,
     collecting the data and training in ``out`` unless they are already there (the run's stages)."""
-    return _stage_model(cfg, out, _stage_data(cfg, out), loss, scene)
+    return _stage_model(cfg, out, _stage_data(cfg, out), loss, scene)[:3]
 
 
 def _stage_eval(cfg: RunConfig, out: str, method_name: str, model, process_var, model_error, scene, episode, faults,
-                region: OperatingRegion | None = None):
+                region: OperatingRegion | None = None, innovation_error: torch.Tensor | None = None):
     nominal = get_method(method_name).policy or cfg.nominal_policy()
     rec_path = os.path.join(out, f"eval-{nominal}-{method_name}.pt")
     if os.path.exists(rec_path):
@@ -264,7 +271,7 @@ def _stage_eval(cfg: RunConfig, out: str, method_name: str, model, process_var, 
     rec = run_episode(scene, episode, method, model, process_var, seed=cfg.seed + 2000,
                       faults=[parse_fault(f) for f in faults],
                       settings=FilterSettings(*cfg.gains()), steps=cfg.sizes()["horizon"],
-                      model_error=model_error, policy=policy, region=region)
+                      model_error=model_error, policy=policy, region=region, innovation_error=innovation_error)
     rec["success"] = scene.success(rec)
     # keep what the metrics and plots read, not the full true state (a soft body's particles)
     x = rec.pop("x")
@@ -357,9 +364,9 @@ def run(cfg: RunConfig, root: str = "runs") -> dict:
         method = get_method(name)
         if method.model not in models:
             models[method.model] = _stage_model(cfg, model_out, data, method.model, scene)
-        model, process_var, model_error = models[method.model]
+        model, process_var, model_error, innovation_error = models[method.model]
         rec = _stage_eval(cfg, out, name, model, process_var, model_error, scene, episode, cfg.faults,
-                          region=OperatingRegion.from_data(data, seed=cfg.seed))
+                          region=OperatingRegion.from_data(data, seed=cfg.seed), innovation_error=innovation_error)
         mrec = metric_record(scene, episode, rec)
         per_trial[name] = metrics_mod.compute(mrec)
         summaries[name] = metrics_mod.summarize(per_trial[name])
