@@ -358,6 +358,7 @@ def run(cfg: RunConfig, root: str = "runs") -> dict:
     data = _stage_data(cfg, model_out)
     scene = make(cfg.scene, cfg.trials, cfg.device, seed=cfg.seed, **cfg.sizes()["scene_params"])
     episode = scene.reset(cfg.seed)
+    region = OperatingRegion.from_data(data, seed=cfg.seed)  # the fixed-bound layers' operating region
     models = {}
     summaries, per_trial, pos, margins, events = {}, {}, {}, {}, {}
     for name in cfg.methods:
@@ -366,7 +367,7 @@ def run(cfg: RunConfig, root: str = "runs") -> dict:
             models[method.model] = _stage_model(cfg, model_out, data, method.model, scene)
         model, process_var, model_error, innovation_error = models[method.model]
         rec = _stage_eval(cfg, out, name, model, process_var, model_error, scene, episode, cfg.faults,
-                          region=OperatingRegion.from_data(data, seed=cfg.seed), innovation_error=innovation_error)
+                          region=region, innovation_error=innovation_error)
         mrec = metric_record(scene, episode, rec)
         per_trial[name] = metrics_mod.compute(mrec)
         summaries[name] = metrics_mod.summarize(per_trial[name])
