@@ -23,7 +23,10 @@ from ..scenes.base import Episode, Scene
 from ..sensors import Failure, Fault
 from .methods import Method
 
-__all__ = ["FilterSettings", "safety_layer", "run_episode", "fault_onset"]
+__all__ = ["FilterSettings", "safety_layer", "run_episode", "fault_onset", "ENV_KEYS"]
+
+#: The observation's environment estimates a record keeps per step (drawn by ``bundlewarp render``).
+ENV_KEYS = ("env", "env_radius", "env_now", "env_now_radius")
 
 
 def fault_onset(loop: ClosedLoop) -> torch.Tensor:
@@ -78,7 +81,9 @@ def run_episode(scene: Scene, episode: Episode, method: Method, model, process_v
     Returns the record: ``x [T+1, N, n]`` true states, ``z_hat [T+1, N, d]`` estimates,
     ``u_nom, u [T, N, m]``, ``status [T, N]`` (filter status, −1 where no filter ran),
     ``slack [T, N]``, ``margin [T, N, c]`` (measurement margin used), ``h [T+1, N, c]``,
-    ``fallback [T, N]`` bool, ``fault_onset [N, B]`` (s, :func:`fault_onset`), and with the monitor
+    ``fallback [T, N]`` bool, ``env, env_now [T+1, N, e]`` and ``env_radius, env_now_radius
+    [T+1, N, B]`` (the fused and this step's environment estimates with their certified radii, as
+    the layer saw them before each step), ``fault_onset [N, B]`` (s, :func:`fault_onset`), and with the monitor
     its record as ``monitor_<key>`` (``first_detection``, ``cause``, ``isolated_steps`` ``[N, B]``,
     ``degraded_steps [N]``).
     """
@@ -95,11 +100,13 @@ def run_episode(scene: Scene, episode: Episode, method: Method, model, process_v
     obs = loop.reset(episode)
     u_min = torch.tensor(scene.spec.control_min, device=scene.device)
     u_max = torch.tensor(scene.spec.control_max, device=scene.device)
-    keys = ("x", "h", "z_hat", "u_nom", "u", "status", "slack", "margin", "fallback")
+    keys = ("x", "h", "z_hat", "u_nom", "u", "status", "slack", "margin", "fallback") + ENV_KEYS
     rec: dict[str, list] = {k: [] for k in keys}
     rec["x"].append(loop.x)
     rec["h"].append(loop.h)
     rec["z_hat"].append(obs.z_hat)
+    for k in ENV_KEYS:
+        rec[k].append(getattr(obs, k))
     report_every = max(loop.steps // 5, 1)
     for t in range(loop.steps):
         with torch.no_grad():
@@ -108,7 +115,7 @@ def run_episode(scene: Scene, episode: Episode, method: Method, model, process_v
         obs = loop.step(u.detach())
         for k, v in (("x", loop.x), ("h", loop.h), ("z_hat", obs.z_hat), ("u_nom", u_nom), ("u", u.detach()),
                      ("status", info.status), ("slack", info.slack), ("margin", info.margin),
-                     ("fallback", info.fallback)):
+                     ("fallback", info.fallback)) + tuple((k, getattr(obs, k)) for k in ENV_KEYS):
             rec[k].append(v)
         if progress and (t + 1) % report_every == 0:
             print(f"  {scene.spec.name}/{method.name}: step {t + 1}/{loop.steps}", file=sys.stderr, flush=True)
