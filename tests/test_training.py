@@ -1,3 +1,5 @@
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -239,16 +241,26 @@ def test_interrupted_run_resumes_to_the_same_result(tmp_path, monkeypatch, capsy
         train_dynamics(_small_model(), ds, cfg, checkpoint_dir=tmp_path / "run", seed=8, progress=False)
 
 
-def test_training_is_deterministic_and_prints_progress(capsys):
+def test_training_is_deterministic_with_a_bar_on_a_terminal_and_a_log_that_changes_nothing(capsys, monkeypatch,
+                                                                                          tmp_path):
     ds = _oscillator_dataset(N=8, T=30)
     cfg = TrainConfig(max_epochs=4, batch_size=32)
-    r1 = train_dynamics(_small_model(), ds, cfg, seed=1, progress=2)
+    r1 = train_dynamics(_small_model(), ds, cfg, seed=1)
+    assert capsys.readouterr().err == ""          # stderr is not a terminal here: no bar
+    monkeypatch.setattr(type(sys.stderr), "isatty", lambda self: True, raising=False)
+    r2 = train_dynamics(_small_model(), ds, cfg, seed=1, tensorboard=tmp_path / "tb")
     err = capsys.readouterr().err
-    assert err.count("[dynamics] epoch") == 2 and "epoch    4/4" in err
-    r2 = train_dynamics(_small_model(), ds, cfg, seed=1, progress=False)
+    assert "train dynamics" in err and "4/4" in err and f"val={r2.history[-1]['val']:.3e}" in err
     r3 = train_dynamics(_small_model(), ds, cfg, seed=2, progress=False)
-    assert r1.history == r2.history and r1.history != r3.history
     assert capsys.readouterr().err == ""
+    assert r1.history == r2.history and r1.history != r3.history
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(tmp_path / "tb")).Reload()
+    val = events.Scalars("dynamics/val_loss")
+    assert [e.step for e in val] == [1, 2, 3, 4]
+    assert [e.value for e in val] == pytest.approx([h["val"] for h in r2.history], rel=1e-6)
+    assert len(events.Scalars("dynamics/train_loss")) == 4 and len(events.Scalars("dynamics/lr")) == 4
 
 
 def test_bad_config_and_inputs_raise():

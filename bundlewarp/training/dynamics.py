@@ -14,17 +14,18 @@ from __future__ import annotations
 
 import math
 import os
-import sys
-import time
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
 from torch import nn
 
-from ..atomic import write_torch_atomic
+from ..atomic import read_or_discard, write_torch_atomic
 from ..losses import LOSSES
+from ..progress import Bar, progress as progress_bar, say
 from .data import DynamicsDataset
+from .tensorboard import dynamics_writer
 
 __all__ = ["TrainConfig", "TrainResult", "train_dynamics", "CHECKPOINT_NAME"]
 
@@ -105,13 +106,16 @@ def _epoch_generator(seed: int, epoch: int) -> torch.Generator:
 
 def train_dynamics(model: nn.Module, dataset: DynamicsDataset, config: TrainConfig | None = None,
                    checkpoint_dir: str | os.PathLike | None = None, seed: int = 0,
-                   progress: bool | int = True) -> TrainResult:
+                   progress: bool = True, tensorboard: str | os.PathLike | None = None) -> TrainResult:
     """Fit ``model`` (any ``nn.Module`` with ``forward(z [B, d], u [B, m]) -> [B, d]``) to
     ``dataset``; on return the model holds the weights with the best validation loss.
 
-    ``progress``: True prints one line per epoch to stderr, an int ``k`` every ``k`` epochs,
-    False nothing. ``checkpoint_dir``: where ``dynamics.pt`` is written each epoch and resumed
-    from if present (it must come from a run with the same config, seed and dataset size).
+    ``progress``: a bar over the epochs with the last train and validation losses
+    (:mod:`bundlewarp.progress`). ``checkpoint_dir``: where ``dynamics.pt`` is written each epoch
+    and resumed from if present (it must come from a run with the same config, seed and dataset
+    size; an unreadable one is moved aside and training starts over). ``tensorboard``: a folder for
+    a TensorBoard log of every epoch (:func:`bundlewarp.training.tensorboard.dynamics_writer`);
+    ``None``: no log. Neither changes the result.
     """
     config = TrainConfig() if config is None else config
     if not isinstance(config, TrainConfig):
@@ -125,7 +129,6 @@ def train_dynamics(model: nn.Module, dataset: DynamicsDataset, config: TrainConf
     params = [p for p in model.parameters() if p.requires_grad]
     if not params:
         raise ValueError("model: has no trainable parameters")
-    every = int(progress)
     device = params[0].device
     train, val = dataset.to(device).split(config.val_fraction, seed)
     loss_fn = LOSSES[config.loss]
@@ -142,8 +145,8 @@ def train_dynamics(model: nn.Module, dataset: DynamicsDataset, config: TrainConf
     if checkpoint_dir is not None:
         path = Path(checkpoint_dir) / CHECKPOINT_NAME
         path.parent.mkdir(parents=True, exist_ok=True)
-        if path.exists():
-            ck = torch.load(path, map_location=device, weights_only=True)
+        ck = read_or_discard(path, lambda f: torch.load(f, map_location=device, weights_only=True))
+        if ck is not None:
             if ck["meta"] != meta:
                 raise ValueError(
                     f"checkpoint_dir: {path} was written by a run with {ck['meta']}; this run has "
@@ -154,48 +157,51 @@ def train_dynamics(model: nn.Module, dataset: DynamicsDataset, config: TrainConf
             sched.load_state_dict(ck["scheduler"])
             epoch, history, best_val = ck["epoch"], ck["history"], ck["best_val"]
             bad, done, best_state = ck["bad_epochs"], ck["done"], ck["best_state"]
-            if every:
-                print(f"[dynamics] resumed {path} at epoch {epoch}", file=sys.stderr, flush=True)
+            if progress:
+                say(f"[dynamics] resumed {path} at epoch {epoch}")
 
     n, bs = len(train), int(config.batch_size)
-    while epoch < config.max_epochs and not done:
-        t0 = time.perf_counter()
-        lr = opt.param_groups[0]["lr"]
-        perm = torch.randperm(n, generator=_epoch_generator(seed, epoch)).to(device)
-        total = torch.zeros((), device=device)
-        for s in range(0, n, bs):
-            idx = perm[s:s + bs]
-            loss = loss_fn(model(train.z[idx], train.u[idx]), train.zdot[idx], train.sigma[idx])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
-            opt.step()
-            total += loss.detach() * idx.numel()
-        train_loss = float(total) / n
-        if not math.isfinite(train_loss):
-            raise FloatingPointError(
-                f"train_dynamics: training loss became {train_loss} at epoch {epoch + 1}; "
-                "lower lr or check the data (the last checkpoint holds the previous epoch)"
-            )
-        val_loss = _evaluate(model, val, loss_fn)
-        sched.step()
-        epoch += 1
-        history.append({"epoch": epoch, "train": train_loss, "val": val_loss, "lr": lr})
-        if val_loss < best_val:
-            best_val, bad, best_state = val_loss, 0, _state_copy(model)
-        else:
-            bad += 1
-        done = bad >= config.patience
-        if path is not None:
-            write_torch_atomic(path, {"meta": meta, "model": model.state_dict(), "optimizer": opt.state_dict(),
-                                      "scheduler": sched.state_dict(), "epoch": epoch, "history": history,
-                                      "best_val": best_val, "bad_epochs": bad, "done": done,
-                                      "best_state": best_state})
-        if every and (epoch % every == 0 or done or epoch == config.max_epochs):
-            print(f"[dynamics] epoch {epoch:4d}/{config.max_epochs} train {train_loss:.4e} "
-                  f"val {val_loss:.4e} best {best_val:.4e} lr {lr:.2e} "
-                  f"{time.perf_counter() - t0:.2f}s" + ("  early stop" if done else ""),
-                  file=sys.stderr, flush=True)
-
+    log = dynamics_writer(tensorboard, config.loss) if tensorboard is not None else nullcontext()
+    bar_scope = progress_bar(config.max_epochs, "train dynamics", unit="epoch", initial=epoch) if progress \
+        else nullcontext(Bar())
+    with bar_scope as bar, log as writer:
+        while epoch < config.max_epochs and not done:
+            lr = opt.param_groups[0]["lr"]
+            perm = torch.randperm(n, generator=_epoch_generator(seed, epoch)).to(device)
+            total = torch.zeros((), device=device)
+            for s in range(0, n, bs):
+                idx = perm[s:s + bs]
+                loss = loss_fn(model(train.z[idx], train.u[idx]), train.zdot[idx], train.sigma[idx])
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
+                opt.step()
+                total += loss.detach() * idx.numel()
+            train_loss = float(total) / n
+            if not math.isfinite(train_loss):
+                raise FloatingPointError(
+                    f"train_dynamics: training loss became {train_loss} at epoch {epoch + 1}; "
+                    "lower lr or check the data (the last checkpoint holds the previous epoch)"
+                )
+            val_loss = _evaluate(model, val, loss_fn)
+            sched.step()
+            epoch += 1
+            history.append({"epoch": epoch, "train": train_loss, "val": val_loss, "lr": lr})
+            if val_loss < best_val:
+                best_val, bad, best_state = val_loss, 0, _state_copy(model)
+            else:
+                bad += 1
+            done = bad >= config.patience
+            if path is not None:
+                write_torch_atomic(path, {"meta": meta, "model": model.state_dict(), "optimizer": opt.state_dict(),
+                                          "scheduler": sched.state_dict(), "epoch": epoch, "history": history,
+                                          "best_val": best_val, "bad_epochs": bad, "done": done,
+                                          "best_state": best_state})
+            bar.update()
+            bar.set_postfix(train=f"{train_loss:.3e}", val=f"{val_loss:.3e}", best=f"{best_val:.3e}")
+            if writer is not None:
+                writer.epoch(epoch, train_loss, val_loss, lr)
+            if done and progress:
+                say(f"[dynamics] early stop after epoch {epoch}: no better validation loss in {config.patience} epochs")
     model.load_state_dict(best_state)
     return TrainResult(best_val=best_val, epochs=epoch, history=history, path=path, stopped_early=done)
