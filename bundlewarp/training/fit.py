@@ -66,11 +66,12 @@ class FitResult:
     stopped_early: bool = False
 
 
+@torch.no_grad()
 def _evaluate(model, objective: Objective, idx: torch.Tensor, batch: int) -> float:
     total = 0.0
     for s in range(0, idx.numel(), batch):
         part = idx[s:s + batch]
-        total += float(objective(model, part, None).detach()) * part.numel()
+        total += float(objective(model, part, None)) * part.numel()
     return total / idx.numel()
 
 
