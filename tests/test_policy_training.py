@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import os
+import sys
 
 import pytest
 import torch
@@ -107,6 +108,38 @@ def test_trainer_writes_its_files_and_a_resumed_run_equals_an_uninterrupted_one(
     b = torch.load(tmp_path / "b" / "policy.pt", weights_only=False)["agent"]
     for k in a["actor"]:
         assert torch.equal(a["actor"][k], b["actor"][k]), k
+
+
+def test_a_damaged_checkpoint_falls_back_to_the_older_one_with_the_same_result(tmp_path, capsys, monkeypatch):
+    scene = PointScene(8)
+    cfg = dict(horizon=20, checkpoint_every=10, sac=SACConfig(learning_starts=50, batch_size=32))
+    straight = train_policy(scene, scene.true_model, PROCESS_VAR, str(tmp_path / "a"), small_config(updates=30, **cfg),
+                            model_error=torch.zeros(6), progress=False)
+    train_policy(scene, scene.true_model, PROCESS_VAR, str(tmp_path / "b"), small_config(updates=24, **cfg),
+                 model_error=torch.zeros(6), progress=False)
+    newest = sorted((tmp_path / "b" / "checkpoints").iterdir())[-1]
+    assert newest.name == "step-000000024.pt"
+    newest.write_bytes(newest.read_bytes()[:100])          # truncated, as by a full disk
+    monkeypatch.setattr(type(sys.stderr), "isatty", lambda self: True, raising=False)
+    resumed = train_policy(scene, scene.true_model, PROCESS_VAR, str(tmp_path / "b"), small_config(updates=30, **cfg),
+                           model_error=torch.zeros(6))
+    err = capsys.readouterr().err
+    assert f"{newest} is unreadable" in err and os.path.exists(f"{newest}.corrupt")
+    assert "train-policy" in err and "30/30" in err        # the bar, drawn on a terminal
+    skip = {"seconds"}
+    assert {k: v for k, v in straight.items() if k not in skip} == {k: v for k, v in resumed.items() if k not in skip}
+    # the TensorBoard log holds every episode's row at its update count
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(tmp_path / "a" / "tensorboard")).Reload()
+    assert [e.step for e in events.Scalars("policy/return")] == [4, 14, 24, 30]
+    assert events.Scalars("policy/return")[-1].value == pytest.approx(straight["return"], rel=1e-6)
+    assert events.Scalars("policy/cost")[-1].value == pytest.approx(straight["violation_rate"], rel=1e-6, abs=1e-9)
+    assert not os.path.exists(tmp_path / "c")
+    train_policy(PointScene(4), scene.true_model, PROCESS_VAR, str(tmp_path / "c"),
+                 small_config(num_worlds=4, updates=1, sac=SACConfig(learning_starts=40, batch_size=16)),
+                 safety=PassThrough(PointScene(4)), progress=False, tensorboard=False)
+    assert "tensorboard" not in os.listdir(tmp_path / "c")
 
 
 def test_loaded_policy_acts_on_observations_and_holds_its_action(tmp_path):

@@ -53,22 +53,23 @@ from __future__ import annotations
 import csv
 import glob
 import json
-import math
 import os
-import sys
 import time
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field
 
 import torch
 
 from .. import metrics as metrics_mod
-from ..atomic import write_atomic, write_torch_atomic
+from ..atomic import read_or_discard, write_atomic, write_torch_atomic
 from ..loop import ClosedLoop
+from ..progress import Bar, progress as progress_bar
 from ..policies.base import policy_observation
 from ..policies.replay import ReplayBuffer
 from ..policies.sac import SAC, SACConfig
 from ..safety import CBFLayer, FilterSettings, SafetyLayer
 from ..scenes.base import Scene
+from .tensorboard import policy_writer
 
 __all__ = ["RewardWeights", "PolicyTrainConfig", "POLICY_SCALES", "train_policy", "decision_reward",
            "default_action_repeat", "plot_curve", "CURVE_COLUMNS"]
@@ -208,42 +209,10 @@ def _policy_file(agent: SAC, scene: Scene, action_repeat: int) -> dict:
             "control_max": list(scene.spec.control_max)}
 
 
-class _Progress:
-    """tqdm over the updates when installed, else one stderr line per episode."""
-
-    def __init__(self, total: int, initial: int, enabled: bool):
-        self.bar = None
-        self.enabled = enabled
-        if enabled:
-            try:
-                from tqdm import tqdm
-
-                self.bar = tqdm(total=total, initial=initial, unit="upd", desc="train-policy", file=sys.stderr)
-            except ImportError:
-                pass
-        self.last = initial
-
-    def update(self, updates: int, row: dict | None = None) -> None:
-        if self.bar is not None:
-            self.bar.update(updates - self.last)
-            if row is not None:
-                self.bar.set_postfix(ret=f"{row['return']:.2f}", SR=f"{row['SR']:.2f}", CSR=f"{row['CSR']:.3f}",
-                                     intv=f"{row['intervention_rate']:.2f}")
-        elif self.enabled and row is not None:
-            print(f"[train-policy] episode {row['episode']} updates {updates} return {row['return']:.3f} "
-                  f"SR {row['SR']:.2f} CSR {row['CSR']:.3f} intervention {row['intervention_rate']:.2f}",
-                  file=sys.stderr, flush=True)
-        self.last = updates
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-
-
 # --- the trainer ------------------------------------------------------------------------------------
 def train_policy(scene: Scene, model, process_var: torch.Tensor, out: str,
                  config: PolicyTrainConfig = PolicyTrainConfig(), model_error: torch.Tensor | None = None,
-                 safety: SafetyLayer | None = None, progress: bool = True) -> dict:
+                 safety: SafetyLayer | None = None, progress: bool = True, tensorboard: bool = True) -> dict:
     """Train (or resume) a SAC policy on ``scene`` (its ``num_worlds`` must equal
     ``config.num_worlds``) inside the closed loop; returns the last learning-curve row.
 
@@ -253,6 +222,10 @@ def train_policy(scene: Scene, model, process_var: torch.Tensor, out: str,
         model_error: ``[d]`` model error bound for the default ``mcbf`` layer.
         safety: the safety layer (default: the measurement-aware HOCBF filter on ``model`` with the
             scene's ``CBF_GAINS``); ``PassThrough(scene)`` trains without a filter.
+        progress: a bar over the updates with the last episode's return, SR, CSR and intervention
+            rate (:mod:`bundlewarp.progress`).
+        tensorboard: log every episode's learning-curve row under ``out/tensorboard/``
+            (:func:`bundlewarp.training.tensorboard.policy_writer`); changes no result.
     """
     config.validate()
     if scene.num_worlds != config.num_worlds:
@@ -277,11 +250,14 @@ def train_policy(scene: Scene, model, process_var: torch.Tensor, out: str,
     agent: SAC | None = None
     rows: list[dict] = []
     episode_index, seconds = 0, 0.0
-    found = _checkpoints(out)
-    if found:
-        state = torch.load(found[-1], weights_only=False)
+    state = None
+    for found in reversed(_checkpoints(out)):  # the newest readable one (a damaged one is moved aside)
+        state = read_or_discard(found, lambda f: torch.load(f, weights_only=False))
+        if state is not None:
+            break
+    if state is not None:
         if state["settings"]["resolved_action_repeat"] != repeat or state["settings"]["num_worlds"] != n:
-            raise ValueError(f"resume: {found[-1]} was made with other settings ({state['settings']}); "
+            raise ValueError(f"resume: {found} was made with other settings ({state['settings']}); "
                              "use another --out folder")
         buffer.load_state_dict(state["replay"])
         sampler.set_state(state["sampler"])
@@ -289,7 +265,11 @@ def train_policy(scene: Scene, model, process_var: torch.Tensor, out: str,
         agent = None if state["agent"] is None else SAC.from_state_dict(state["agent"], device=dev)
         rows, episode_index, seconds = state["curve"], state["episodes"], state["seconds"]
     next_checkpoint = ((agent.updates if agent else 0) // config.checkpoint_every + 1) * config.checkpoint_every
-    bar = _Progress(config.updates, agent.updates if agent else 0, progress)
+    stages = ExitStack()
+    bar = stages.enter_context(progress_bar(config.updates, "train-policy", unit="upd",
+                                            initial=agent.updates if agent else 0)) if progress else Bar()
+    log = stages.enter_context(policy_writer(os.path.join(out, "tensorboard"))) if tensorboard else None
+    shown = agent.updates if agent else 0
 
     def save_checkpoint() -> None:
         updates = agent.updates if agent else 0
@@ -302,76 +282,80 @@ def train_policy(scene: Scene, model, process_var: torch.Tensor, out: str,
             if old != path:
                 os.remove(old)
 
-    while agent is None or agent.updates < config.updates:
-        t0 = time.time()
-        ep_seed = 10**6 + 1000 * config.seed + episode_index
-        episode = scene.reset(ep_seed)
-        loop = ClosedLoop(scene, model, process_var, seed=ep_seed, steps=horizon)
-        safety.reset(episode)
-        obs = loop.reset(episode)
-        o = policy_observation(obs)
-        ps = [scene.position(loop.x)]
-        goal_p = episode.goal[:, :ps[0].shape[1]]
-        dist = (ps[0] - goal_p).norm(dim=1)
-        xs, hs, us = [loop.x], [loop.h], []
-        ret, intervened, losses = torch.zeros(n, device=dev), torch.zeros((), device=dev), []
-        for start in range(0, horizon, repeat):
-            if agent is None:
-                u_nom = u_min + (u_max - u_min) * torch.rand(n, u_min.numel(), generator=warmup, device=dev)
-            else:
-                u_nom = agent.act(o)
-            reward = torch.zeros(n, device=dev)
-            for _ in range(min(repeat, horizon - start)):
-                u, _info = safety.act(obs, u_nom)
-                u = u.detach()
-                obs = loop.step(u)
-                ps.append(scene.position(loop.x))
-                new_dist = (ps[-1] - goal_p).norm(dim=1)
-                reward += decision_reward(dist, new_dist, new_dist <= spec.goal_tolerance, loop.h.amin(-1) < 0,
-                                          u, u_nom, u_min, u_max, spec.dt, weights)
-                intervened += ((u - u_nom).abs() > 1e-4 * (u_max - u_min)).any(-1).float().mean()
-                dist = new_dist
-                xs.append(loop.x)
-                hs.append(loop.h)
-                us.append(u)
-            o_next = policy_observation(obs)
-            buffer.add(o, u_nom, reward, o_next, torch.zeros(n, device=dev))
-            ret += reward
-            o = o_next
-            if agent is None and len(buffer) >= cfg.learning_starts:
-                agent = _make_agent(buffer, spec, config, dev)
-            if agent is not None:
-                for _ in range(config.updates_per_step):
-                    if agent.updates >= config.updates:
-                        break
-                    losses.append(agent.update(buffer.sample(cfg.batch_size, sampler)))
-                bar.update(agent.updates)
-        # --- end of an episode: metrics on the true state, the curve, maybe a checkpoint ---
-        x = torch.stack(xs)
-        rec = {"x": x, "h": torch.stack(hs), "u": torch.stack(us), "goal": episode.goal}
-        success = scene.success(rec)
-        m = metrics_mod.compute({"pos": torch.stack(ps), "goal": goal_p,
-                                 "h": rec["h"], "u": rec["u"], "u_min": u_min, "u_max": u_max,
-                                 "success": success.bool(), "goal_tolerance": spec.goal_tolerance,
-                                 "dt": spec.dt})
-        seconds += time.time() - t0
-        mean = (lambda k: sum(d[k] for d in losses) / len(losses)) if losses else (lambda k: float("nan"))
-        row = {"episode": episode_index, "updates": agent.updates if agent else 0, "transitions": buffer.added,
-               "seconds": round(seconds, 2), "return": ret.mean().item(), "SR": m["SR"].mean().item(),
-               "CSR": m["CSR"].mean().item(), "intervention_rate": intervened.item() / len(us),
-               "violation_rate": 1.0 - m["CSR"].mean().item(), "final_distance": m["FSE"].mean().item(),
-               "alpha": agent.alpha if agent else float("nan"), "critic_loss": mean("critic_loss"),
-               "actor_loss": mean("actor_loss"), "entropy": mean("entropy")}
-        rows.append(row)
-        episode_index += 1
-        bar.update(agent.updates if agent else 0, row)
-        _write_curve(out, rows)
-        plot_curve(os.path.join(out, "learning_curve.png"), rows, title=f"SAC on {spec.name}, {n} worlds")
-        if agent is not None and (agent.updates >= next_checkpoint or agent.updates >= config.updates):
-            save_checkpoint()
-            write_torch_atomic(os.path.join(out, "policy.pt"), _policy_file(agent, scene, repeat))
-            next_checkpoint = (agent.updates // config.checkpoint_every + 1) * config.checkpoint_every
-    bar.close()
+    with stages:
+        while agent is None or agent.updates < config.updates:
+            t0 = time.time()
+            ep_seed = 10**6 + 1000 * config.seed + episode_index
+            episode = scene.reset(ep_seed)
+            loop = ClosedLoop(scene, model, process_var, seed=ep_seed, steps=horizon)
+            safety.reset(episode)
+            obs = loop.reset(episode)
+            o = policy_observation(obs)
+            ps = [scene.position(loop.x)]
+            goal_p = episode.goal[:, :ps[0].shape[1]]
+            dist = (ps[0] - goal_p).norm(dim=1)
+            xs, hs, us = [loop.x], [loop.h], []
+            ret, intervened, losses = torch.zeros(n, device=dev), torch.zeros((), device=dev), []
+            for start in range(0, horizon, repeat):
+                if agent is None:
+                    u_nom = u_min + (u_max - u_min) * torch.rand(n, u_min.numel(), generator=warmup, device=dev)
+                else:
+                    u_nom = agent.act(o)
+                reward = torch.zeros(n, device=dev)
+                for _ in range(min(repeat, horizon - start)):
+                    u, _info = safety.act(obs, u_nom)
+                    u = u.detach()
+                    obs = loop.step(u)
+                    ps.append(scene.position(loop.x))
+                    new_dist = (ps[-1] - goal_p).norm(dim=1)
+                    reward += decision_reward(dist, new_dist, new_dist <= spec.goal_tolerance, loop.h.amin(-1) < 0,
+                                              u, u_nom, u_min, u_max, spec.dt, weights)
+                    intervened += ((u - u_nom).abs() > 1e-4 * (u_max - u_min)).any(-1).float().mean()
+                    dist = new_dist
+                    xs.append(loop.x)
+                    hs.append(loop.h)
+                    us.append(u)
+                o_next = policy_observation(obs)
+                buffer.add(o, u_nom, reward, o_next, torch.zeros(n, device=dev))
+                ret += reward
+                o = o_next
+                if agent is None and len(buffer) >= cfg.learning_starts:
+                    agent = _make_agent(buffer, spec, config, dev)
+                if agent is not None:
+                    for _ in range(config.updates_per_step):
+                        if agent.updates >= config.updates:
+                            break
+                        losses.append(agent.update(buffer.sample(cfg.batch_size, sampler)))
+                    bar.update(agent.updates - shown)
+                    shown = agent.updates
+            # --- end of an episode: metrics on the true state, the curve, maybe a checkpoint ---
+            x = torch.stack(xs)
+            rec = {"x": x, "h": torch.stack(hs), "u": torch.stack(us), "goal": episode.goal}
+            success = scene.success(rec)
+            m = metrics_mod.compute({"pos": torch.stack(ps), "goal": goal_p,
+                                     "h": rec["h"], "u": rec["u"], "u_min": u_min, "u_max": u_max,
+                                     "success": success.bool(), "goal_tolerance": spec.goal_tolerance,
+                                     "dt": spec.dt})
+            seconds += time.time() - t0
+            mean = (lambda k: sum(d[k] for d in losses) / len(losses)) if losses else (lambda k: float("nan"))
+            row = {"episode": episode_index, "updates": agent.updates if agent else 0, "transitions": buffer.added,
+                   "seconds": round(seconds, 2), "return": ret.mean().item(), "SR": m["SR"].mean().item(),
+                   "CSR": m["CSR"].mean().item(), "intervention_rate": intervened.item() / len(us),
+                   "violation_rate": 1.0 - m["CSR"].mean().item(), "final_distance": m["FSE"].mean().item(),
+                   "alpha": agent.alpha if agent else float("nan"), "critic_loss": mean("critic_loss"),
+                   "actor_loss": mean("actor_loss"), "entropy": mean("entropy")}
+            rows.append(row)
+            episode_index += 1
+            bar.set_postfix(ret=f"{row['return']:.2f}", SR=f"{row['SR']:.2f}", CSR=f"{row['CSR']:.3f}",
+                            intv=f"{row['intervention_rate']:.2f}")
+            if log is not None:
+                log.episode(row)
+            _write_curve(out, rows)
+            plot_curve(os.path.join(out, "learning_curve.png"), rows, title=f"SAC on {spec.name}, {n} worlds")
+            if agent is not None and (agent.updates >= next_checkpoint or agent.updates >= config.updates):
+                save_checkpoint()
+                write_torch_atomic(os.path.join(out, "policy.pt"), _policy_file(agent, scene, repeat))
+                next_checkpoint = (agent.updates // config.checkpoint_every + 1) * config.checkpoint_every
     return rows[-1] if rows else {}
 
 
