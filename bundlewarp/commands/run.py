@@ -30,6 +30,8 @@ def add_arguments(r) -> None:
     r.add_argument("--policy", default=None, help="SAC checkpoint file for --nominal sac (bundlewarp train-policy)")
     r.add_argument("--obstacles", type=int, default=None,
                    help="obstacles per trial (quadrotor, franka, worm; default: the protocol's 1)")
+    r.add_argument("--noise-scale", type=float, default=1.0,
+                   help="multiply the sensors' nominal noise sigma (grid, reactor, building; default 1)")
     r.add_argument("--out", default="runs", help="folder for run results")
 
 
@@ -40,6 +42,7 @@ def main(args) -> int:
     cfg = RunConfig(scene=args.scene, methods=methods, trials=args.trials, seed=args.seed, scale=args.scale,
                     device=args.device, faults=tuple(args.fault), horizon=args.horizon,
                     control_affine=args.model == "affine", nominal=args.nominal, policy_checkpoint=args.policy,
-                    scene_params={} if args.obstacles is None else {"obstacles": args.obstacles})
+                    scene_params={} if args.obstacles is None else {"obstacles": args.obstacles},
+                    noise_scale=args.noise_scale)
     run(cfg, root=args.out)
     return 0

@@ -24,6 +24,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Callable
 
+from .variants import fixed_fiber_layer
+
 __all__ = ["ModelVariant", "Method", "METHODS", "get_method"]
 
 LOSSES = ("bundle", "mse")
@@ -92,6 +94,8 @@ METHODS: dict[str, Method] = {
         dataclasses.replace(_mcbf, name="mcbf-nolie", model=ModelVariant(symmetry=False),
                             scenes=("worm", "franka", "quadrotor"),  # the scenes with a symmetry group
                             description="ablation w/o Lie group: mcbf on a model without invariant inputs"),
+        dataclasses.replace(_mcbf, name="mcbf-fixedfiber", safety=fixed_fiber_layer,
+                            description="variant: mcbf on a constant fiber radius (the operating region's largest)"),
     )
 }
 

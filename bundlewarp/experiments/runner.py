@@ -17,6 +17,7 @@ import dataclasses
 import hashlib
 import inspect
 import json
+import math
 import os
 import sys
 import time
@@ -36,6 +37,7 @@ from ..policies import NOMINALS, make_policy
 from .episode import FilterSettings, run_episode
 from ..safety.region import OperatingRegion
 from .methods import ModelVariant, get_method
+from .variants import scale_noise
 
 #: Data and training sizes per scale. The protocol (trials, horizon, noise) is the paper's at both
 #: unless a scene's ``RUN_SCALES`` overrides these keys, its ``horizon`` (steps per trial) or its
@@ -72,6 +74,7 @@ class RunConfig:
     scene_params: dict = field(default_factory=dict)
     nominal: str | None = None
     policy_checkpoint: str | None = None
+    noise_scale: float = 1.0  # the sensors' nominal noise σ times this (data and trials; variants.scale_noise)
 
     def validate(self) -> None:
         if self.scale not in SCALES:
@@ -98,6 +101,8 @@ class RunConfig:
             parse_fault(f)
         if self.horizon is not None and self.horizon < 1:
             raise ValueError(f"horizon: got {self.horizon}; accepted: >= 1 steps")
+        if not (math.isfinite(self.noise_scale) and self.noise_scale > 0):
+            raise ValueError(f"noise_scale: got {self.noise_scale}; accepted: a finite factor > 0")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise ValueError(f"device: {self.device!r} asked but CUDA is not available; accepted: cpu")
 
@@ -142,6 +147,8 @@ class RunConfig:
         them (scene, scale, seed, device, model form, scene parameters, the package's source), so
         runs that differ in trials, faults, horizon, gains, methods or nominal policy share them."""
         d = {k: getattr(self, k) for k in ("scene", "scale", "seed", "device", "control_affine", "scene_params")}
+        if self.noise_scale != 1.0:
+            d["noise_scale"] = self.noise_scale
         d["code"] = code_digest()
         digest = hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:8]
         return f"{self.scene}-{self.scale}-seed{self.seed}-{digest}"
@@ -172,7 +179,8 @@ def _stage_data(cfg: RunConfig, out: str) -> dict:
         return torch.load(path)
     s = cfg.sizes()
     _log(f"[data] collecting {s['data_worlds']} worlds x {s['data_steps']} steps")
-    scene = make(cfg.scene, s["data_worlds"], cfg.device, seed=cfg.seed + 1000, **s["scene_params"])
+    scene = scale_noise(make(cfg.scene, s["data_worlds"], cfg.device, seed=cfg.seed + 1000, **s["scene_params"]),
+                        cfg.noise_scale)
     data = {k: v.cpu() for k, v in collect_transitions(scene, s["data_steps"], seed=cfg.seed + 1000,
                                                          feedback=s["data_feedback"], excitation=s["data_excitation"],
                                                          correlation_time=s["correlation_time"]).items()}
@@ -356,7 +364,8 @@ def run(cfg: RunConfig, root: str = "runs") -> dict:
                                                                "model_folder": model_out})
     _log(f"run folder: {out}  (data and models: {model_out})")
     data = _stage_data(cfg, model_out)
-    scene = make(cfg.scene, cfg.trials, cfg.device, seed=cfg.seed, **cfg.sizes()["scene_params"])
+    scene = scale_noise(make(cfg.scene, cfg.trials, cfg.device, seed=cfg.seed, **cfg.sizes()["scene_params"]),
+                        cfg.noise_scale)
     episode = scene.reset(cfg.seed)
     region = OperatingRegion.from_data(data, seed=cfg.seed)  # the fixed-bound layers' operating region
     models = {}

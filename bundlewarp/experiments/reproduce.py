@@ -1,0 +1,601 @@
+"""The paper's experiments as data: which runs each needs and how its tables and figures are built
+from their folders; a backend that executes the runs (``local``: one after another in this
+process; ``ray``: as Ray tasks); ``REPORT.md`` with every table (also CSV) and figure (PNG).
+
+Every run is an ordinary :func:`bundlewarp.experiments.runner.run` in ``root``: a finished run
+folder (its ``metrics.json`` holding every method asked) is reused, an interrupted one resumes, and
+runs sharing data and models (same ``model_id``) train them once: the first run of each model
+goes first, the others wait for it.
+
+An :class:`Experiment` names its runs for a :class:`Plan` (scale, scenes, seeds, trials) and
+builds a :class:`Section` (markdown, tables, figures) from ``{run: metrics}``. Intervals are 95 %
+Student-t over seeds (:func:`bundlewarp.experiments.compare.seed_interval`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+from . import report
+from .compare import seed_interval
+from .methods import METHODS
+from .runner import RunConfig, run
+
+__all__ = ["Plan", "Section", "Experiment", "EXPERIMENTS", "TRIALS", "plan_runs", "execute", "run_command",
+           "write_report", "reproduce"]
+
+#: Trials per run (one run per seed) by scale: ``paper`` is the paper's protocol (500 worm, 400 Franka,
+#: 300 quadrotor, 1000 per process scene); ``quick`` fewer, sized for a 2-core machine.
+TRIALS = {
+    "quick": {"grid": 50, "reactor": 50, "building": 50, "quadrotor": 8, "franka": 8, "worm": 4},
+    "paper": {"grid": 1000, "reactor": 1000, "building": 1000, "quadrotor": 300, "franka": 400, "worm": 500},
+}
+#: Seeds by scale when ``--seeds`` is not given (the paper: 10).
+SEEDS = {"quick": 2, "paper": 10}
+#: Horizon (steps) by scale where the protocol's is not used (``None``: the protocol's).
+HORIZON = {"quick": {"quadrotor": 1500}, "paper": {}}
+#: Methods that are structure variants (their own experiments), not part of the main comparison.
+VARIANT_METHODS = ("mcbf-fixedfiber",)
+#: The ablation table's columns: the paper's names for our registry's recipes.
+ABLATIONS = {"Full model": "mcbf", "w/o bundle": "mcbf-mse", "w/o mCBF": "mcbf-nofilter",
+             "w/o Lie group": "mcbf-nolie", "w/o monitor": "mcbf-nomon"}
+NOISE_LEVELS = (0.1, 0.2, 0.3)
+#: The paper's uncertainty patterns (its appendix table) as fault specs (``bundlewarp.sensors``).
+PATTERNS = {"Gaussian (σ=0.1)": "gaussian:0.1", "Gaussian (σ=0.3)": "gaussian:0.3", "Fixed bias (0.2)": "bias:0.2",
+            "Time-varying bias (0.2)": "drift:0.2", "50 ms delay": "delay:0.05", "100 ms delay": "delay:0.1",
+            "Sensor failure": "failure:random"}
+METRIC_COLUMNS = ("SR", "CSR", "MMC", "ACM", "CS")
+UNITS = {"SR": "%", "CSR": "%", "MMC": "constraint unit", "ACM": "normalised", "CS": "normalised"}
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What to reproduce: ``scale`` (``quick``/``paper``), ``scenes``, ``seeds`` (runs per cell,
+    seeds 0..seeds-1), ``trials`` (per run; ``None``: :data:`TRIALS`), ``horizon`` (steps;
+    ``None``: :data:`HORIZON`, else the protocol's), ``methods`` (``None``: every registry
+    method that applies)."""
+
+    scale: str = "quick"
+    scenes: tuple[str, ...] = ("grid", "reactor", "building")
+    seeds: int = 2
+    trials: int | None = None
+    horizon: int | None = None
+    methods: tuple[str, ...] | None = None
+
+    def __post_init__(self):
+        if self.scale not in TRIALS:
+            raise ValueError(f"scale: got {self.scale!r}; accepted: {sorted(TRIALS)}")
+        unknown = [s for s in self.scenes if s not in TRIALS[self.scale]]
+        if unknown or not self.scenes:
+            raise ValueError(f"scenes: got {list(self.scenes)}; accepted: one or more of {sorted(TRIALS[self.scale])}")
+        if self.seeds < 1:
+            raise ValueError(f"seeds: got {self.seeds}; accepted: >= 1")
+        if self.trials is not None and self.trials < 1:
+            raise ValueError(f"trials: got {self.trials}; accepted: >= 1 or None")
+        if self.methods is not None:
+            bad = [m for m in self.methods if m not in METHODS]
+            if bad or not self.methods:
+                raise ValueError(f"methods: got {list(self.methods)}; accepted: one or more of {sorted(METHODS)}")
+
+    def config(self, scene: str, seed: int, methods: Sequence[str], **kw) -> RunConfig:
+        """The run of ``methods`` on ``scene`` at ``seed`` (``kw``: more :class:`RunConfig` fields)."""
+        horizon = self.horizon if self.horizon is not None else HORIZON[self.scale].get(scene)
+        trials = self.trials if self.trials is not None else TRIALS[self.scale][scene]
+        return RunConfig(scene=scene, methods=tuple(methods), trials=trials, seed=seed, scale=self.scale,
+                         horizon=horizon, **kw)
+
+    def methods_for(self, scene: str, names: Sequence[str] | None = None) -> tuple[str, ...]:
+        """``names`` (default every registry method but the variants), restricted to the plan's
+        ``methods`` and to those that apply to ``scene``."""
+        names = [m for m in METHODS if m not in VARIANT_METHODS] if names is None else list(names)
+        keep = [m for m in names if (self.methods is None or m in self.methods) and METHODS[m].applies_to(scene)]
+        return tuple(keep)
+
+
+@dataclass
+class Section:
+    """One experiment's part of the report: ``text`` (markdown), ``tables`` (name -> (header,
+    rows)), ``figures`` ((file name, caption)), written under the report folder."""
+
+    title: str
+    text: str = ""
+    tables: dict[str, tuple[list[str], list[list]]] = field(default_factory=dict)
+    figures: list[tuple[str, str]] = field(default_factory=list)
+
+
+Metrics = dict  # {method: {metric: {"mean", "std", "n"}}} as in a run's metrics.json
+Results = dict  # {run_key(cfg): (run folder, Metrics)}: what execute() returns
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """A name, the runs it needs for a plan, and how its section is built from the finished runs
+    (:data:`Results`) into the report folder ``out``."""
+
+    name: str
+    title: str
+    runs: Callable[[Plan], list[RunConfig]]
+    build: Callable[[Plan, "Results", str], Section]
+
+
+def run_key(cfg: RunConfig) -> str:
+    """A run's identity apart from its method list (runs with equal keys share one folder)."""
+    d = dataclasses.asdict(cfg)
+    d.pop("methods")
+    return json.dumps(d, sort_keys=True)
+
+
+def plan_runs(experiments: Sequence[Experiment], plan: Plan) -> list[RunConfig]:
+    """Every run the experiments need, one per folder: runs differing only in methods merged
+    (methods in first-seen order)."""
+    merged: dict[str, RunConfig] = {}
+    for exp in experiments:
+        for cfg in exp.runs(plan):
+            key = run_key(cfg)
+            if key in merged:
+                old = merged[key]
+                cfg = dataclasses.replace(old, methods=tuple(dict.fromkeys(old.methods + cfg.methods)))
+            merged[key] = cfg
+    return list(merged.values())
+
+
+def run_command(cfg: RunConfig, root: str) -> str:
+    """The ``bundlewarp run`` command line that makes the run ``cfg`` in ``root``."""
+    parts = ["bundlewarp run", cfg.scene, f"--scale {cfg.scale}", f"--trials {cfg.trials}", f"--seed {cfg.seed}",
+             f"--method {','.join(cfg.methods)}"]
+    parts += [f"--fault {f}" for f in cfg.faults]
+    if cfg.horizon is not None:
+        parts.append(f"--horizon {cfg.horizon}")
+    if cfg.noise_scale != 1.0:
+        parts.append(f"--noise-scale {cfg.noise_scale:g}")
+    unsupported = {k: v for k, v in (("alpha1", cfg.alpha1), ("alpha2", cfg.alpha2), ("nominal", cfg.nominal),
+                                     ("policy_checkpoint", cfg.policy_checkpoint)) if v is not None}
+    if unsupported or cfg.scene_params or not cfg.control_affine or cfg.device != "cpu":
+        raise ValueError(f"cfg: fields with no place in this command line: {unsupported or cfg.scene_params}")
+    return " ".join(parts + [f"--out {root}"])
+
+
+def _finished(folder: str, methods: Sequence[str]) -> Metrics | None:
+    path = os.path.join(folder, "metrics.json")
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        metrics = json.load(f)
+    return metrics if all(m in metrics for m in methods) else None
+
+
+def run_task(cfg: RunConfig, root: str) -> tuple[str, Metrics]:
+    """Run (or reuse) ``cfg`` in ``root`` with its output in ``<folder>/reproduce.log``; returns
+    ``(folder, metrics)``. The unit of work of every backend."""
+    folder = os.path.join(root, cfg.run_id())
+    done = _finished(folder, cfg.methods)
+    if done is not None:
+        return folder, done
+    os.makedirs(folder, exist_ok=True)
+    with open(os.path.join(folder, "reproduce.log"), "a") as log, \
+            contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+        run(cfg, root)
+    done = _finished(folder, cfg.methods)
+    if done is None:  # the package's source changed while it ran: its digest names another folder
+        raise RuntimeError(f"run {folder}: no metrics.json after the run (was the code edited meanwhile? rerun resumes)")
+    return folder, done
+
+
+def _schedule(configs: Sequence[RunConfig]) -> tuple[list[RunConfig], dict[str, list[RunConfig]]]:
+    """``(first run of each model, {model_id: the runs that wait for it})``."""
+    first, waiting = [], {}
+    for cfg in configs:
+        mid = cfg.model_id()
+        if mid in waiting:
+            waiting[mid].append(cfg)
+        else:
+            waiting[mid] = []
+            first.append(cfg)
+    return first, waiting
+
+
+class _Progress:
+    """Runs done/total, the runs in progress and the time left: a tqdm bar on a terminal, one line
+    per finished run otherwise (a log file gets no carriage returns); nothing with ``show=False``."""
+
+    def __init__(self, total: int, show: bool):
+        from tqdm import tqdm
+
+        self.show, self.tty = show, sys.stderr.isatty()
+        self.bar = tqdm(total=total, desc="reproduce", unit="run", disable=not (show and self.tty), dynamic_ncols=True)
+        self.t0, self.running = time.time(), ""
+
+    def running_now(self, text: str) -> None:
+        self.running = text
+        self.bar.set_postfix_str(text)
+
+    def done(self) -> None:
+        self.bar.update()
+        if self.show and not self.tty:
+            print("[reproduce] " + self.bar.format_meter(self.bar.n, self.bar.total, time.time() - self.t0, unit="run")
+                  + f" ({self.running})", file=sys.stderr, flush=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.bar.close()
+
+
+def _label(cfg: RunConfig) -> str:
+    extra = [*cfg.faults] + ([f"noise x{cfg.noise_scale:g}"] if cfg.noise_scale != 1.0 else [])
+    return f"{cfg.scene} seed {cfg.seed} {','.join(extra) or 'nominal'}"
+
+
+def execute(configs: Sequence[RunConfig], root: str, backend: str = "local", address: str | None = None,
+            num_cpus: int | None = None, progress: bool = True) -> Results:
+    """Run every config in ``root``; ``{run_key: (folder, metrics)}``. ``backend``: ``local``
+    (sequential, in process) or ``ray`` (one task per run, ``num_cpus`` CPUs for a cluster it
+    starts; ``address`` joins a running cluster). A tqdm bar shows runs done/total, the runs in
+    progress and the time left."""
+    if backend not in ("local", "ray"):
+        raise ValueError(f"backend: got {backend!r}; accepted: 'local', 'ray'")
+    if address is not None and backend != "ray":
+        raise ValueError(f"address: given {address!r} with backend {backend!r}; accepted only with backend 'ray'")
+    os.makedirs(root, exist_ok=True)
+    first, waiting = _schedule(configs)
+    results: Results = {}
+    with _Progress(len(configs), progress) as bar:
+        if backend == "local":
+            for cfg in [c for f in first for c in (f, *waiting[f.model_id()])]:
+                bar.running_now(_label(cfg))
+                results[run_key(cfg)] = run_task(cfg, root)
+                bar.done()
+            return results
+        import ray
+
+        started = not ray.is_initialized()
+        if started:
+            ray.init(address=address, num_cpus=num_cpus if address is None else None, include_dashboard=False,
+                     log_to_driver=False)
+        try:
+            task = ray.remote(num_cpus=1)(run_task)
+            pending = {task.remote(c, os.path.abspath(root)): c for c in first}
+            while pending:
+                bar.running_now("; ".join(_label(c) for c in pending.values()))
+                (done,), _ = ray.wait(list(pending), num_returns=1)
+                cfg = pending.pop(done)
+                results[run_key(cfg)] = ray.get(done)
+                bar.done()
+                for nxt in waiting.pop(cfg.model_id(), []):
+                    pending[task.remote(nxt, os.path.abspath(root))] = nxt
+        finally:
+            if started:
+                ray.shutdown()
+    return results
+
+
+# -- table helpers -----------------------------------------------------------------------------
+
+def _cell(values: Sequence[float], digits: int) -> tuple[str, float, float, int]:
+    mean, hw, k = seed_interval(values)
+    text = "–" if k == 0 else (f"{mean:.{digits}f} ± {hw:.{digits}f}" if math.isfinite(hw) else f"{mean:.{digits}f}")
+    return text, mean, hw, k
+
+
+def _digits(metric: str) -> int:
+    return 1 if metric in ("SR", "CSR") else 3
+
+
+def _values(runs: Sequence[Metrics], method: str, metric: str) -> list[float]:
+    return [r[method][metric]["mean"] for r in runs if method in r and metric in r[method]]
+
+
+def metric_table(rows: Sequence[tuple[str, Sequence[Metrics], str]], metrics: Sequence[str] = METRIC_COLUMNS,
+                 label: str = "method") -> tuple[list[str], list[list]]:
+    """``(header, rows)``: one row per ``(label, runs of its seeds, method)``, each metric as
+    ``mean ± 95 % half-width`` over the runs; ``k``: seeds."""
+    header = [label, *metrics, "seeds"]
+    out = []
+    for name, runs, method in rows:
+        cells = [_cell(_values(runs, method, m), _digits(m)) for m in metrics]
+        out.append([name, *(c[0] for c in cells), max(c[3] for c in cells)])
+    return header, out
+
+
+def seed_results(results: Results, plan: Plan, scene: str, methods: Sequence[str] = (), **kw) -> list[tuple[str, Metrics]]:
+    """The finished ``(folder, metrics)`` of ``scene``'s run at each seed of the plan (``kw``: the
+    runs' other :class:`RunConfig` fields, e.g. ``faults``)."""
+    keys = [run_key(plan.config(scene, s, methods, **kw)) for s in range(plan.seeds)]
+    return [results[k] for k in keys if k in results]
+
+
+def _seed_runs(results: Results, plan: Plan, scene: str, methods: Sequence[str] = (), **kw) -> list[Metrics]:
+    return [m for _, m in seed_results(results, plan, scene, methods, **kw)]
+
+
+def _markdown(header: list[str], rows: list[list]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return "\n".join(lines + ["| " + " | ".join(str(c) for c in r) + " |" for r in rows])
+
+
+def _figure():
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+    except ImportError as err:
+        raise ImportError("reproduce's figures need matplotlib: pip install 'bundlewarp[plot]'") from err
+    return Figure, FigureCanvasAgg
+
+
+def save_figure(fig, path: str) -> None:
+    """Write a matplotlib figure to ``path`` (PNG) atomically."""
+    _, canvas = _figure()
+    canvas(fig)
+    report.write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=110), binary=True)
+
+
+# -- experiments -------------------------------------------------------------------------------
+
+def _main_runs(plan: Plan) -> list[RunConfig]:
+    return [plan.config(sc, s, plan.methods_for(sc)) for sc in plan.scenes for s in range(plan.seeds)]
+
+
+def _bar_panel(ax, groups: Sequence[str], series: dict[str, list[tuple[float, float]]], ylabel: str) -> None:
+    """Grouped bars: ``series`` name -> one (mean, half-width) per group."""
+    import numpy as np
+
+    width = 0.8 / max(len(series), 1)
+    x = np.arange(len(groups))
+    for i, (name, vals) in enumerate(series.items()):
+        means = [v[0] for v in vals]
+        errs = [v[1] if math.isfinite(v[1]) else 0.0 for v in vals]
+        ax.bar(x + (i - (len(series) - 1) / 2) * width, means, width, yerr=errs, capsize=2, label=name)
+    ax.set_xticks(x)
+    ax.set_xticklabels(groups)
+    ax.set_ylabel(ylabel)
+
+
+def _build_main(plan: Plan, results: Results, out: str) -> Section:
+    sec = Section("Main comparison and ablations",
+                  "Every registry method on every scene, the same starts, goals, parameters and noise "
+                  "draws per seed. SR, CSR in %; MMC in the constraint's unit (m, rad, °C, %RH, Hz); "
+                  "ACM and CS on controls normalised to [0, 1]. Mean ± 95 % Student-t interval over seeds.\n")
+    Figure, _ = _figure()
+    fig = Figure(figsize=(4 + 2.5 * len(plan.scenes), 6.5))
+    axes = fig.subplots(2, 1)
+    all_methods = list(dict.fromkeys(m for sc in plan.scenes for m in plan.methods_for(sc)))
+    for metric, ax in zip(("SR", "CSR"), axes):
+        series = {m: [] for m in all_methods}
+        for sc in plan.scenes:
+            runs = _seed_runs(results, plan, sc, plan.methods_for(sc))
+            for m in all_methods:
+                mean, hw, _ = seed_interval(_values(runs, m, metric))
+                series[m].append((mean, hw))
+        _bar_panel(ax, list(plan.scenes), series, f"{metric} (%)")
+        ax.set_ylim(0, 105)
+    axes[0].legend(fontsize=7, ncol=4, loc="lower left")
+    axes[0].set_title(f"success (SR) and constraint satisfaction (CSR), 95 % CI over {plan.seeds} seeds")
+    save_figure(fig, os.path.join(out, "main.png"))
+    sec.figures.append(("main.png", "SR and CSR per method and scene (bars: mean, whiskers: 95 % CI over seeds)"))
+    for sc in plan.scenes:
+        methods = plan.methods_for(sc)
+        runs = _seed_runs(results, plan, sc, methods)
+        sec.tables[f"main-{sc}"] = metric_table([(m, runs, m) for m in methods])
+        abl = [(label, runs, m) for label, m in ABLATIONS.items() if m in methods]
+        if abl:
+            sec.tables[f"ablation-{sc}"] = metric_table(abl, label="variant")
+    return sec
+
+
+def _noise_runs(plan: Plan) -> list[RunConfig]:
+    return [plan.config(sc, s, plan.methods_for(sc), faults=(f"gaussian:{a:g}",))
+            for sc in plan.scenes for s in range(plan.seeds) for a in NOISE_LEVELS]
+
+
+def _build_noise(plan: Plan, results: Results, out: str) -> Section:
+    sec = Section("Noise robustness",
+                  "SR and CSR against extra Gaussian measurement noise of σ = 0.1, 0.2, 0.3 of each channel's "
+                  "fiber scale (`--fault gaussian:σ`: σ times the channel's nominal radius bound, e.g. 3σ₀ on "
+                  "a process sensor), every method; the noise is outside the certified fiber (the filter "
+                  "is not told of it). Mean ± 95 % CI over seeds.\n")
+    Figure, _ = _figure()
+    fig = Figure(figsize=(3.6 * len(plan.scenes), 6.2))
+    axes = fig.subplots(2, len(plan.scenes), squeeze=False)
+    for j, sc in enumerate(plan.scenes):
+        methods = plan.methods_for(sc)
+        rows = []
+        for m in methods:
+            for r, metric in enumerate(("SR", "CSR")):
+                pts = [seed_interval(_values(_seed_runs(results, plan, sc, methods, faults=(f"gaussian:{a:g}",)),
+                                             m, metric)) for a in NOISE_LEVELS]
+                axes[r][j].errorbar(NOISE_LEVELS, [p[0] for p in pts],
+                                    yerr=[p[1] if math.isfinite(p[1]) else 0.0 for p in pts], marker="o",
+                                    capsize=2, label=m)
+                axes[r][j].set_xlabel("extra noise σ (fiber scales)")
+                axes[r][j].set_ylabel(f"{metric} (%)")
+            for a in NOISE_LEVELS:
+                rows.append((f"{m} σ={a:g}", _seed_runs(results, plan, sc, methods, faults=(f"gaussian:{a:g}",)), m))
+        axes[0][j].set_title(sc)
+        sec.tables[f"noise-{sc}"] = metric_table(rows, ("SR", "CSR"), label="method, σ")
+    axes[0][0].legend(fontsize=6)
+    save_figure(fig, os.path.join(out, "noise.png"))
+    sec.figures.append(("noise.png", "SR and CSR against the extra noise level (95 % CI over seeds)"))
+    return sec
+
+
+def _pattern_methods(plan: Plan, scene: str) -> tuple[str, ...]:
+    return plan.methods_for(scene, ("mcbf", "cbf"))
+
+
+def _pattern_runs(plan: Plan) -> list[RunConfig]:
+    return [plan.config(sc, s, _pattern_methods(plan, sc), faults=(f,))
+            for sc in plan.scenes for s in range(plan.seeds) for f in PATTERNS.values()]
+
+
+def _build_patterns(plan: Plan, results: Results, out: str) -> Section:
+    sec = Section("Uncertainty patterns",
+                  "`mcbf` (ours) and `cbf` (blind) under each fault of the paper's uncertainty table, "
+                  "sizes in fiber scales (`bundlewarp.sensors`: bias 0.2 = a constant 0.2 s_k offset, "
+                  "time-varying = drifting from 0 to 0.2 s_k over the horizon; delays in seconds, rounded up "
+                  "to whole sampling periods; failure: every channel stuck from a random time). "
+                  "Mean ± 95 % CI over seeds.\n")
+    for sc in plan.scenes:
+        methods = _pattern_methods(plan, sc)
+        rows = [(f"{label} {m}", _seed_runs(results, plan, sc, methods, faults=(spec,)), m)
+                for label, spec in PATTERNS.items() for m in methods]
+        sec.tables[f"patterns-{sc}"] = metric_table(rows, ("SR", "CSR", "ACM", "CS"), label="pattern, method")
+    return sec
+
+
+def _variant_methods(plan: Plan, scene: str) -> tuple[str, ...]:
+    return plan.methods_for(scene, ("mcbf", "mcbf-fixedfiber", "mcbf-nolie"))
+
+
+def _variant_runs(plan: Plan) -> list[RunConfig]:
+    return [plan.config(sc, s, _variant_methods(plan, sc)) for sc in plan.scenes for s in range(plan.seeds)]
+
+
+def _build_variants(plan: Plan, results: Results, out: str) -> Section:
+    sec = Section("Bundle structure and geometric representations",
+                  "Definitions in `bundlewarp/experiments/variants.py`. Fiber size: *adaptive* = the state's "
+                  "certified radius δ(x) each step (`mcbf`); *fixed* = one constant radius per channel, the "
+                  "operating region's largest (`mcbf-fixedfiber`). Geometric representation: *product "
+                  "manifold* M × B(δ̄) = the fixed fiber (same recipe); *vector bundle* = δ(x) on a model "
+                  "with no group action (`mcbf-nolie`); *principal bundle* = δ(x) with the fibers transported "
+                  "by the scene's symmetry group (the invariant model, `mcbf`). Where a scene has no "
+                  "symmetry (process scenes) the principal bundle is the vector bundle (same model, same "
+                  "rows); where δ(x) = δ̄ fixed equals adaptive, elsewhere it is the adaptive fiber's worst case. The connection "
+                  "variants (constant vs state-dependent estimator gain) are not implemented yet.\n")
+    for sc in plan.scenes:
+        methods = _variant_methods(plan, sc)
+        runs = _seed_runs(results, plan, sc, methods)
+        vector = "mcbf-nolie" if "mcbf-nolie" in methods else "mcbf"
+        rows = [("adaptive fiber", runs, "mcbf"), ("fixed fiber", runs, "mcbf-fixedfiber"),
+                ("product manifold (= fixed fiber)", runs, "mcbf-fixedfiber"),
+                (f"vector bundle ({vector})", runs, vector), ("principal bundle (mcbf)", runs, "mcbf")]
+        sec.tables[f"variants-{sc}"] = metric_table([r for r in rows if r[2] in methods], label="structure")
+    return sec
+
+
+def _training_curves(folder: str) -> dict[str, list[dict]]:
+    """``{model key: history}`` of every trained model in a run's shared model folder."""
+    import torch
+
+    with open(os.path.join(folder, "config.json")) as f:
+        model_folder = json.load(f)["model_folder"]
+    out = {}
+    for name in sorted(os.listdir(model_folder)):
+        ckpt = os.path.join(model_folder, name, "dynamics.pt")
+        if name.startswith("train-") and os.path.isfile(ckpt):
+            out[name[len("train-"):]] = torch.load(ckpt, weights_only=False)["history"]
+    return out
+
+
+def _build_convergence(plan: Plan, results: Results, out: str) -> Section:
+    import numpy as np
+
+    sec = Section("Training convergence",
+                  "The Neural ODE's validation loss per epoch (the trainer's checkpointed history) for each "
+                  "model the main comparison trained, mean and 95 % CI band over seeds. No policy is "
+                  "trained by these runs (each scene's default nominal), so there is no return curve.\n")
+    Figure, _ = _figure()
+    fig = Figure(figsize=(3.8 * len(plan.scenes), 3.4))
+    axes = fig.subplots(1, len(plan.scenes), squeeze=False)[0]
+    rows = []
+    for ax, sc in zip(axes, plan.scenes):
+        curves: dict[str, list[list[float]]] = {}
+        for folder, _ in seed_results(results, plan, sc):
+            for model, hist in _training_curves(folder).items():
+                curves.setdefault(model, []).append([h["val"] for h in hist])
+        for model, cs in curves.items():
+            n = min(len(c) for c in cs)
+            per_epoch = [seed_interval([c[e] for c in cs]) for e in range(n)]
+            mean = np.array([p[0] for p in per_epoch])
+            hw = np.nan_to_num(np.array([p[1] for p in per_epoch]))
+            ax.plot(range(1, n + 1), mean, label=model)
+            ax.fill_between(range(1, n + 1), mean - hw, mean + hw, alpha=0.25)
+            rows.append([sc, model, n, f"{per_epoch[0][0]:.4g}", f"{per_epoch[-1][0]:.4g} ± {per_epoch[-1][1]:.2g}",
+                         len(cs)])
+        ax.set_yscale("log")
+        ax.set_xlabel("epoch")
+        ax.set_ylabel("validation loss (bundle-weighted / MSE)")
+        ax.set_title(sc)
+        ax.legend(fontsize=7)
+    save_figure(fig, os.path.join(out, "convergence.png"))
+    sec.figures.append(("convergence.png", "dynamics validation loss per epoch (band: 95 % CI over seeds)"))
+    sec.tables["convergence"] = (["scene", "model", "epochs", "first val loss", "last val loss", "seeds"], rows)
+    return sec
+
+
+def _theorem_experiment() -> Experiment:
+    from . import theorems
+
+    return Experiment("theorems", "Theorem evidence", theorems.runs, theorems.build)
+
+
+EXPERIMENTS: list[Experiment] = [
+    Experiment("main", "Main comparison and ablations", _main_runs, _build_main),
+    Experiment("noise", "Noise robustness", _noise_runs, _build_noise),
+    Experiment("patterns", "Uncertainty patterns", _pattern_runs, _build_patterns),
+    Experiment("variants", "Bundle structure and geometric representations", _variant_runs, _build_variants),
+    Experiment("convergence", "Training convergence", _main_runs, _build_convergence),
+]
+
+
+def experiments(names: Sequence[str] | None = None) -> list[Experiment]:
+    """The experiments called ``names`` (default all, the theorem evidence included)."""
+    every = EXPERIMENTS + [_theorem_experiment()]
+    if names is None:
+        return every
+    known = {e.name: e for e in every}
+    bad = [n for n in names if n not in known]
+    if bad or not names:
+        raise ValueError(f"experiments: got {list(names)}; accepted: one or more of {list(known)}")
+    return [known[n] for n in names]
+
+
+# -- the report --------------------------------------------------------------------------------
+
+def write_report(out: str, plan: Plan, sections: Sequence[tuple[Experiment, Section]], commands: dict[str, list[str]],
+                 wall_seconds: float, invocation: str) -> str:
+    """``out/REPORT.md`` and one CSV per table; returns the report's path."""
+    lines = ["# Reproducing the paper: our numbers", "",
+             f"Produced by `{invocation}` in {wall_seconds / 60:.1f} min (scale {plan.scale}, seeds 0..{plan.seeds - 1}, "
+             f"trials per run: {', '.join(f'{sc} {plan.trials or TRIALS[plan.scale][sc]}' for sc in plan.scenes)}). "
+             "Every interval is a 95 % Student-t interval over seeds unless a section says otherwise.", ""]
+    for exp, sec in sections:
+        lines += [f"## {sec.title}", "", sec.text]
+        for name, (header, rows) in sec.tables.items():
+            report.write_atomic(os.path.join(out, f"{name}.csv"),
+                                lambda f, h=header, r=rows: f.write("\n".join(",".join(f'"{c}"' for c in row)
+                                                                              for row in [h, *r]) + "\n"))
+            lines += [f"**{name}** ([csv]({name}.csv))", "", _markdown(header, rows), ""]
+        for file, caption in sec.figures:
+            lines += [f"![{caption}]({file})", "", f"*{caption}*", ""]
+        lines += ["<details><summary>commands</summary>", "", "```", *commands[exp.name], "```", "", "</details>", ""]
+    path = os.path.join(out, "REPORT.md")
+    report.write_atomic(path, lambda f: f.write("\n".join(lines)))
+    return path
+
+
+def reproduce(plan: Plan, out: str, root: str | None = None, backend: str = "local", address: str | None = None,
+              names: Sequence[str] | None = None, num_cpus: int | None = None, progress: bool = True,
+              invocation: str = "bundlewarp reproduce") -> str:
+    """Run (or reuse) every run of the experiments ``names`` in ``root`` (default ``out/runs``) and
+    write ``out/REPORT.md``; returns its path."""
+    t0 = time.time()
+    root = os.path.join(out, "runs") if root is None else root
+    chosen = experiments(names)
+    configs = plan_runs(chosen, plan)
+    done = execute(configs, root, backend=backend, address=address, num_cpus=num_cpus, progress=progress)
+    merged = {run_key(c): c for c in configs}
+    sections, commands = [], {}
+    for exp in chosen:
+        keys = list(dict.fromkeys(run_key(c) for c in exp.runs(plan)))
+        commands[exp.name] = [run_command(merged[k], root) for k in keys]
+        sections.append((exp, exp.build(plan, done, out)))
+    return write_report(out, plan, sections, commands, time.time() - t0, invocation)
