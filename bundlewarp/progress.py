@@ -100,14 +100,15 @@ class Bar:
 
 
 @contextmanager
-def progress(total: int | None, desc: str, unit: str = "it", initial: int = 0) -> Iterator[Bar]:
+def progress(total: int | None, desc: str, unit: str = "it", initial: int = 0, enabled: bool = True) -> Iterator[Bar]:
     """A progress bar on stderr for ``total`` units of work (``None``: unknown), starting at
-    ``initial`` (a resumed stage), labelled ``desc``. Drawn only when stderr is a terminal and
-    :func:`set_quiet` has not been called; closed when the block ends (also on an exception)."""
+    ``initial`` (a resumed stage), labelled ``desc``. Drawn only when ``enabled`` (a caller's own
+    switch), stderr is a terminal and :func:`set_quiet` has not been called; closed when the block
+    ends (also on an exception)."""
     if total is not None and (not isinstance(total, int) or total < 0):
         raise ValueError(f"total: got {total!r}; accepted: None or an int >= 0")
     stream = sys.stderr
-    if _quiet or not getattr(stream, "isatty", lambda: False)():
+    if _quiet or not enabled or not getattr(stream, "isatty", lambda: False)():
         yield Bar()
         return
     from tqdm import tqdm

@@ -8,7 +8,6 @@ Controllers see only observations; the record keeps the true states for the metr
 
 from __future__ import annotations
 
-import sys
 from typing import Sequence
 
 import torch
@@ -16,6 +15,7 @@ import torch
 from ..loop import ClosedLoop
 from ..monitor import FaultMonitor
 from ..policies import Policy, StraightPolicy
+from ..progress import progress as progress_bar
 from ..safety import FallbackLayer, FilterSettings, SafetyLayer
 from ..safety.region import OperatingRegion
 from ..safety.registry import SafetyContext, make_layer
@@ -107,18 +107,17 @@ def run_episode(scene: Scene, episode: Episode, method: Method, model, process_v
     rec["z_hat"].append(obs.z_hat)
     for k in ENV_KEYS:
         rec[k].append(getattr(obs, k))
-    report_every = max(loop.steps // 5, 1)
-    for t in range(loop.steps):
-        with torch.no_grad():
-            u_nom = torch.minimum(torch.maximum(policy.act(obs), u_min), u_max)
-        u, info = layer.act(obs, u_nom)
-        obs = loop.step(u.detach())
-        for k, v in (("x", loop.x), ("h", loop.h), ("z_hat", obs.z_hat), ("u_nom", u_nom), ("u", u.detach()),
-                     ("status", info.status), ("slack", info.slack), ("margin", info.margin),
-                     ("fallback", info.fallback)) + tuple((k, getattr(obs, k)) for k in ENV_KEYS):
-            rec[k].append(v)
-        if progress and (t + 1) % report_every == 0:
-            print(f"  {scene.spec.name}/{method.name}: step {t + 1}/{loop.steps}", file=sys.stderr, flush=True)
+    with progress_bar(loop.steps, f"eval {scene.spec.name}/{method.name}", unit="step", enabled=progress) as bar:
+        for t in range(loop.steps):
+            with torch.no_grad():
+                u_nom = torch.minimum(torch.maximum(policy.act(obs), u_min), u_max)
+            u, info = layer.act(obs, u_nom)
+            obs = loop.step(u.detach())
+            for k, v in (("x", loop.x), ("h", loop.h), ("z_hat", obs.z_hat), ("u_nom", u_nom), ("u", u.detach()),
+                         ("status", info.status), ("slack", info.slack), ("margin", info.margin),
+                         ("fallback", info.fallback)) + tuple((k, getattr(obs, k)) for k in ENV_KEYS):
+                rec[k].append(v)
+            bar.update()
     out = {k: torch.stack(v) for k, v in rec.items()}
     out["fault_onset"] = fault_onset(loop)
     if monitor is not None:

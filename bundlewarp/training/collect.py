@@ -8,12 +8,11 @@ controls. No physical constant of the scene is read.
 from __future__ import annotations
 
 import os
-from contextlib import nullcontext
 
 import torch
 
 from ..atomic import read_or_discard, write_torch_atomic
-from ..progress import Bar, progress as progress_bar
+from ..progress import progress as progress_bar
 from ..scenes.base import Scene
 from ..sensors import MeasurementProcess
 
@@ -86,8 +85,8 @@ def collect_transitions(scene: Scene, steps: int, seed: int, excitation: float =
         y, radius = process.measure(x)
         z, zr = scene.state_measurement(y, radius)
         zs, zrs, us = [z], [zr], []
-    bar_scope = progress_bar(steps, f"collect {spec.name}", unit="step", initial=start) if progress else nullcontext(Bar())
-    with torch.no_grad(), bar_scope as bar:
+    with torch.no_grad(), progress_bar(steps, f"collect {spec.name}", unit="step", initial=start,
+                                       enabled=progress) as bar:
         for t in range(start, steps):
             u = torch.clamp(feedback * scene.nominal_controller(z, episode) + noise, u_min, u_max)
             x = scene.step(x, u)

@@ -23,7 +23,7 @@ from torch import nn
 
 from ..atomic import read_or_discard, write_torch_atomic
 from ..losses import LOSSES
-from ..progress import Bar, progress as progress_bar, say
+from ..progress import progress as progress_bar, say
 from .data import DynamicsDataset
 from .tensorboard import dynamics_writer
 
@@ -162,8 +162,7 @@ def train_dynamics(model: nn.Module, dataset: DynamicsDataset, config: TrainConf
 
     n, bs = len(train), int(config.batch_size)
     log = dynamics_writer(tensorboard, config.loss) if tensorboard is not None else nullcontext()
-    bar_scope = progress_bar(config.max_epochs, "train dynamics", unit="epoch", initial=epoch) if progress \
-        else nullcontext(Bar())
+    bar_scope = progress_bar(config.max_epochs, "train dynamics", unit="epoch", initial=epoch, enabled=progress)
     with bar_scope as bar, log as writer:
         while epoch < config.max_epochs and not done:
             lr = opt.param_groups[0]["lr"]

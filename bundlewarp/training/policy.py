@@ -63,7 +63,7 @@ import torch
 from .. import metrics as metrics_mod
 from ..atomic import read_or_discard, write_atomic, write_torch_atomic
 from ..loop import ClosedLoop
-from ..progress import Bar, progress as progress_bar
+from ..progress import progress as progress_bar
 from ..policies.base import policy_observation
 from ..policies.replay import ReplayBuffer
 from ..policies.sac import SAC, SACConfig
@@ -267,7 +267,7 @@ def train_policy(scene: Scene, model, process_var: torch.Tensor, out: str,
     next_checkpoint = ((agent.updates if agent else 0) // config.checkpoint_every + 1) * config.checkpoint_every
     stages = ExitStack()
     bar = stages.enter_context(progress_bar(config.updates, "train-policy", unit="upd",
-                                            initial=agent.updates if agent else 0)) if progress else Bar()
+                                            initial=agent.updates if agent else 0, enabled=progress))
     log = stages.enter_context(policy_writer(os.path.join(out, "tensorboard"))) if tensorboard else None
     shown = agent.updates if agent else 0
 
