@@ -13,6 +13,12 @@ block carries that block's radius, and the bound is on the block's Euclidean nor
 with per-world state and seeded randomness. Faults may push a measurement outside its fiber: that
 is what they are for.
 
+Names: :class:`SensorBlock`, :class:`SensorArray` (subclass it: ``h``, ``block_radius``,
+``block_radius_bound``), :class:`MeasurementProcess`, the faults :class:`Gaussian`, :class:`Bias`,
+:class:`DriftingBias`, :class:`Delay`, :class:`Failure`, :class:`Dropout` (their lifecycle and the
+accepted ``which`` forms: :class:`Fault`), :func:`apply_faults` (faults on your own readings
+``[T, N, k]``), :func:`parse_fault` (the CLI's specs), :func:`ball_noise`, :func:`tightest_estimate`.
+
 A sensor array may override :meth:`SensorArray.nominal_noise` (e.g. clipped Gaussian noise plus a
 drift, the process scenes) and :meth:`SensorArray.nominal_scale`.
 
@@ -70,6 +76,7 @@ __all__ = [
     "Failure",
     "Dropout",
     "MeasurementProcess",
+    "apply_faults",
     "parse_fault",
 ]
 
@@ -82,8 +89,14 @@ class SensorBlock:
     dim: int
 
 
+def _to_implement(obj, what: str) -> str:
+    """The message of a base-class method a subclass must override."""
+    return f"{type(obj).__name__} must implement {what} (a {type(obj).__mro__[-2].__name__} subclass)"
+
+
 class SensorArray:
-    """Base class of a scene's sensors. Subclasses implement :meth:`h` and :meth:`block_radius`.
+    """Base class of a scene's sensors. Subclasses implement :meth:`h`, :meth:`block_radius` and
+    :meth:`block_radius_bound` (the rest have defaults).
 
     ``blocks`` fixes the layout of ``y``. ``block_radius(x) -> [N, B]`` gives one radius per block
     (in the block's units); :meth:`radius` expands it to ``[N, k]``.
@@ -108,18 +121,20 @@ class SensorArray:
     # -- to implement -------------------------------------------------------------------------
     def h(self, x: torch.Tensor) -> torch.Tensor:
         """Clean measurement ``h(x) -> [N, k]``."""
-        raise NotImplementedError
+        raise NotImplementedError(_to_implement(self, "h(x [N, n]) -> y [N, k], the clean measurement"))
 
     def block_radius(self, x: torch.Tensor) -> torch.Tensor:
         """True fiber radius per block ``[N, B]`` at the true state (bound on each block's noise
         norm). Drives the simulated noise; controllers never see it."""
-        raise NotImplementedError
+        raise NotImplementedError(_to_implement(self, "block_radius(x [N, n]) -> [N, B], the true fiber "
+                                                      "radius of each block at the true state"))
 
     def block_radius_bound(self, y: torch.Tensor) -> torch.Tensor:
         """Radius bound per block ``[N, B]`` computable from the measurement alone, with the
         sensor's datasheet bound (e.g. the largest noise ratio), ``≥ block_radius(x)`` whenever
         ``y`` lies in the fiber of ``x``. This is what a controller may use."""
-        raise NotImplementedError
+        raise NotImplementedError(_to_implement(self, "block_radius_bound(y [N, k]) -> [N, B], a radius "
+                                                      "bound per block from the measurement alone"))
 
     #: Seconds of the protocol horizon, the time unit of the relative ``drift`` fault (a scene
     #: sets it; ``None``: the :class:`MeasurementProcess` must be given ``duration``).
@@ -237,27 +252,75 @@ def float_cell(y: torch.Tensor) -> torch.Tensor:
 
 
 class Fault:
-    """A measurement fault: ``apply(y, t) -> y`` at step time ``t`` seconds, per-world state.
+    """A measurement fault: ``apply(y [N, k], t) -> y [N, k]`` at step time ``t`` seconds, with
+    per-world state.
+
+    Lifecycle (a :class:`MeasurementProcess` runs it; :func:`apply_faults` runs it on a tensor of
+    readings; by hand, in this order):
+
+    1. ``set_layout(block_of, num_blocks, names)`` (optional): the sensor blocks, needed for
+       ``which`` given as block names and by :class:`Dropout` (default: one block per channel);
+    2. ``reset(num_worlds, dim, dt, device, generator)``: sizes the per-world state (every episode);
+    3. ``calibrate(scale [N, k], duration)``: required before the first ``apply`` for a relative
+       fault and for ``Failure(when="random")``, a no-op otherwise;
+    4. ``apply(y, t)`` once per step, in time order.
+
+    Calling ``apply`` out of order raises a RuntimeError naming the missing step.
 
     ``relative=True`` (the CLI suite): amplitudes are in units of each channel's nominal scale,
-    fixed by :meth:`calibrate` on the first measurement (see the module docstring)."""
+    fixed by :meth:`calibrate` on the first measurement (see the module docstring).
+
+    ``which`` (the faults that take it): ``None`` (every channel), channel indices (ints), a
+    boolean mask of length k, or block names (strings, resolved with the layout).
+    """
 
     relative: bool = False
+    block_of: torch.Tensor | None = None  # [k] each channel's block (set_layout)
+    num_blocks: int = 0
+    block_names: tuple[str, ...] = ()
+    _stage: int = 0  # 0: new, 1: reset, 2: calibrated
+
+    def set_layout(self, block_of: torch.Tensor, num_blocks: int, names: Sequence[str] = ()) -> None:
+        """The sensor array's layout (``block_of [k]``: each component's block; ``names``: the
+        blocks' names, optional), before :meth:`reset`. Faults acting per block use it."""
+        self.block_of, self.num_blocks, self.block_names = block_of, int(num_blocks), tuple(names)
 
     def reset(self, num_worlds: int, dim: int, dt: float, device, generator: torch.Generator) -> None:
+        """Size the per-world state: N worlds of ``dim`` channels, steps of ``dt`` s."""
+        if self.block_of is None or self.block_of.numel() != dim:
+            self.set_layout(torch.arange(dim, device=device), dim)
         self.num_worlds, self.dim, self.dt, self.device, self.generator = num_worlds, dim, dt, device, generator
+        self._stage = 1
 
     def calibrate(self, scale: torch.Tensor, duration: float | None) -> None:
         """Called once per episode before the first :meth:`apply` with the nominal scale
         ``[N, k]`` and the horizon ``duration`` (s, or ``None``). Absolute faults ignore it."""
+        self._require(1, "calibrate")
+        if tuple(scale.shape) != (self.num_worlds, self.dim):
+            raise ValueError(f"scale: shape {tuple(scale.shape)}; accepted: [{self.num_worlds}, {self.dim}] "
+                             "(num_worlds, channels)")
+        self._stage = 2
+
+    @property
+    def needs_calibration(self) -> bool:
+        """Whether :meth:`calibrate` must run before :meth:`apply`."""
+        return self.relative
+
+    def _require(self, stage: int, method: str) -> None:
+        if self._stage < 1:
+            raise RuntimeError(f"{type(self).__name__}.{method}: call reset(num_worlds, dim, dt, device, generator) "
+                               "first (lifecycle: set_layout -> reset -> calibrate -> apply; see Fault)")
+        if stage > 1 and self._stage < 2 and self.needs_calibration:
+            raise RuntimeError(f"{type(self).__name__}.{method}: call calibrate(scale [N, k], duration) after reset "
+                               "and before the first apply (this fault is relative or has a random time)")
+
+    def channels(self) -> torch.Tensor:
+        """Boolean mask ``[k]`` of the channels ``self.which`` selects, on the fault's device."""
+        return _channels(self.which, self.dim, self.block_of, self.block_names).to(self.device)
 
     def apply(self, y: torch.Tensor, t: float) -> torch.Tensor:
-        raise NotImplementedError
-
-    def set_layout(self, block_of: torch.Tensor, num_blocks: int) -> None:
-        """The sensor array's layout (``block_of [k]``: each component's block), given by the
-        :class:`MeasurementProcess` after :meth:`reset`. Faults acting per block use it."""
-        self.block_of, self.num_blocks = block_of, int(num_blocks)
+        """``y [N, k]`` at step time ``t`` s -> the faulted ``y [N, k]``."""
+        raise NotImplementedError(_to_implement(self, "apply(y [N, k], t seconds) -> y [N, k]"))
 
     def apply_stamped(self, y: torch.Tensor, stamp: torch.Tensor, t: float) -> tuple[torch.Tensor, torch.Tensor]:
         """``(y [N, k], stamp [N, B]) -> (y, stamp)``: the reading and its sample times (s). A
@@ -265,95 +328,128 @@ class Fault:
         return self.apply(y, t), stamp
 
 
-def _channels(which, dim: int, param: str) -> torch.Tensor:
-    """Boolean mask ``[k]`` of the channels a fault touches (``None`` = all)."""
-    mask = torch.zeros(dim, dtype=torch.bool)
+def _channels(which, dim: int, block_of: torch.Tensor, names: Sequence[str]) -> torch.Tensor:
+    """Boolean mask ``[k]`` of the channels ``which`` selects (``Fault``'s accepted forms)."""
+    accepted = (f"accepted: None, channel indices in 0..{dim - 1}, a bool mask of length {dim}, "
+                f"or block names {list(names) if names else '(none: no named layout)'}")
     if which is None:
-        mask[:] = True
-        return mask
-    idx = torch.as_tensor(which, dtype=torch.long).reshape(-1)
+        return torch.ones(dim, dtype=torch.bool)
+    which = [which] if isinstance(which, str) else which
+    if isinstance(which, (list, tuple)) and which and all(isinstance(w, str) for w in which):
+        unknown = [w for w in which if w not in names]
+        if unknown:
+            raise ValueError(f"which: unknown block names {unknown}; {accepted}")
+        return torch.isin(block_of.cpu(), torch.tensor([list(names).index(w) for w in which]))
+    try:
+        w = torch.as_tensor(which)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"which: got {which!r}; {accepted}") from None
+    if w.dtype == torch.bool:
+        if w.shape != (dim,):
+            raise ValueError(f"which: bool mask of shape {tuple(w.shape)}; {accepted}")
+        return w.clone()
+    if w.is_floating_point() or w.is_complex():
+        raise ValueError(f"which: got {which!r}; {accepted}")
+    idx = w.reshape(-1).long()
     if idx.numel() and (idx.min() < 0 or idx.max() >= dim):
-        raise ValueError(f"{param}: channel indices {idx.tolist()} out of range; accepted: 0..{dim - 1}")
+        raise ValueError(f"which: channel indices {idx.tolist()} out of range; {accepted}")
+    mask = torch.zeros(dim, dtype=torch.bool)
     mask[idx] = True
     return mask
 
 
-class Gaussian(Fault):
+class _ChannelFault(Fault):
+    """A fault of one per-channel amplitude ``value`` (scalar or ``[k]``; with ``relative=True`` in
+    nominal scales) on the channels ``which``: :attr:`gain` ``[k]`` (or ``[N, k]`` once a relative
+    fault is calibrated) is ``value`` on those channels and 0 elsewhere."""
+
+    name = "value"
+
+    def __init__(self, value, which, relative: bool):
+        self.value = torch.as_tensor(value, dtype=torch.float32)
+        if not torch.isfinite(self.value).all():
+            raise ValueError(f"{self.name}: got {value}; accepted: finite values")
+        self.which, self.relative = which, bool(relative)
+
+    def reset(self, num_worlds, dim, dt, device, generator):
+        super().reset(num_worlds, dim, dt, device, generator)
+        if self.value.ndim > 1 or self.value.numel() not in (1, dim):
+            raise ValueError(f"{self.name}: shape {tuple(self.value.shape)}; accepted: a scalar or [{dim}] "
+                             "(one per channel)")
+        self.mask = self.channels()
+        self.gain = self.value.to(device) * self.mask
+
+    def calibrate(self, scale, duration):
+        super().calibrate(scale, duration)
+        if self.relative:
+            self.gain = self.value.to(scale.device) * scale * self.mask
+
+
+class Gaussian(_ChannelFault):
     """Additive white Gaussian noise with standard deviation ``sigma`` (measurement units, scalar
-    or ``[k]``; with ``relative=True`` in nominal scales), on the channels ``which`` (default all)."""
+    or ``[k]``; with ``relative=True`` in nominal scales), on the channels ``which`` (default all;
+    the forms :class:`Fault` lists)."""
+
+    name = "sigma"
 
     def __init__(self, sigma, which=None, relative: bool = False):
-        self.sigma = torch.as_tensor(sigma, dtype=torch.float32)
-        if not torch.isfinite(self.sigma).all() or (self.sigma < 0).any():
+        super().__init__(sigma, which, relative)
+        if (self.value < 0).any():
             raise ValueError(f"sigma: got {sigma}; accepted: finite values >= 0")
-        self.which, self.relative = which, bool(relative)
-
-    def reset(self, num_worlds, dim, dt, device, generator):
-        super().reset(num_worlds, dim, dt, device, generator)
-        self.mask = _channels(self.which, dim, "which").to(device)
-        self.amplitude = self.sigma.to(device) * self.mask
-
-    def calibrate(self, scale, duration):
-        if self.relative:
-            self.amplitude = self.sigma.to(scale.device) * scale * self.mask
 
     def apply(self, y, t):
+        self._require(2, "apply")
         noise = torch.randn(y.shape, generator=self.generator, device=y.device, dtype=y.dtype)
-        return y + noise * self.amplitude.to(y.dtype)
+        return y + noise * self.gain.to(y.dtype)
 
 
-class Bias(Fault):
+class Bias(_ChannelFault):
     """Constant offset ``bias`` (scalar or ``[k]``; with ``relative=True`` in nominal scales) on
-    the channels ``which`` (default all)."""
+    the channels ``which`` (default all; the forms :class:`Fault` lists: ``which=[True, False,
+    False]`` biases channel 0 only)."""
+
+    name = "bias"
 
     def __init__(self, bias, which=None, relative: bool = False):
-        self.bias = torch.as_tensor(bias, dtype=torch.float32)
-        if not torch.isfinite(self.bias).all():
-            raise ValueError(f"bias: got {bias}; accepted: finite values")
-        self.which, self.relative = which, bool(relative)
+        super().__init__(bias, which, relative)
 
-    def reset(self, num_worlds, dim, dt, device, generator):
-        super().reset(num_worlds, dim, dt, device, generator)
-        self.mask = _channels(self.which, dim, "which").to(device)
-        self.offset = self.bias.to(device) * self.mask
-
-    def calibrate(self, scale, duration):
-        if self.relative:
-            self.offset = self.bias.to(scale.device) * scale * self.mask
+    @property
+    def offset(self) -> torch.Tensor:
+        """The offset ``[k]`` or ``[N, k]`` added to y (measurement units)."""
+        return self.gain
 
     def apply(self, y, t):
-        return y + self.offset.to(y.dtype)
+        self._require(2, "apply")
+        return y + self.gain.to(y.dtype)
 
 
-class DriftingBias(Fault):
-    """Offset growing linearly in time, ``d(t) = rate · t`` (units per second), from ``start`` s.
+class DriftingBias(_ChannelFault):
+    """Offset growing linearly in time, ``d(t) = rate · (t − start)`` (units per second) from
+    ``start`` s, on the channels ``which`` (default all; the forms :class:`Fault` lists).
 
     ``relative=True``: ``rate`` is the offset reached at the end of the horizon, in nominal
     scales, so the rate is ``rate · s_k / duration`` (``duration`` in seconds, from
     :meth:`calibrate`)."""
 
+    name = "rate"
+
     def __init__(self, rate, which=None, start: float = 0.0, relative: bool = False):
-        self.rate = torch.as_tensor(rate, dtype=torch.float32)
-        if not torch.isfinite(self.rate).all():
-            raise ValueError(f"rate: got {rate}; accepted: finite values")
+        super().__init__(rate, which, relative)
         if not (start >= 0.0):
             raise ValueError(f"start: got {start}; accepted: >= 0 seconds")
-        self.which, self.start, self.relative = which, float(start), bool(relative)
-
-    def reset(self, num_worlds, dim, dt, device, generator):
-        super().reset(num_worlds, dim, dt, device, generator)
-        self.mask = _channels(self.which, dim, "which").to(device)
-        self.slope = self.rate.to(device) * self.mask
+        self.start = float(start)
 
     def calibrate(self, scale, duration):
+        if self.relative and (duration is None or not (duration > 0.0 and math.isfinite(duration))):
+            raise ValueError(f"duration: got {duration!r}; accepted: the horizon in seconds (> 0), given to "
+                             "MeasurementProcess(duration=...) or set as the sensor array's `duration`")
+        super().calibrate(scale, duration)
         if self.relative:
-            if duration is None or not (duration > 0.0 and math.isfinite(duration)):
-                raise ValueError(f"duration: got {duration!r}; accepted: the horizon in seconds (> 0), given to "
-                                 "MeasurementProcess(duration=...) or set as the sensor array's `duration`")
-            self.slope = self.rate.to(scale.device) * scale * self.mask / float(duration)
+            self.gain = self.gain / float(duration)
 
     def apply(self, y, t):
-        return y + self.slope.to(y.dtype) * max(t - self.start, 0.0)
+        self._require(2, "apply")
+        return y + self.gain.to(y.dtype) * max(t - self.start, 0.0)
 
 
 class Delay(Fault):
@@ -376,6 +472,7 @@ class Delay(Fault):
 
     def apply_stamped(self, y, stamp, t):
         """The delayed frame with its own (older) sample times."""
+        self._require(2, "apply_stamped")
         if self.steps == 0:
             return y, stamp
         if self.stamps is None:
@@ -385,6 +482,7 @@ class Delay(Fault):
         return self.apply(y, t), old
 
     def apply(self, y, t):
+        self._require(2, "apply")
         if self.steps == 0:
             return y
         if self.buffer is None:
@@ -401,9 +499,9 @@ class Failure(Fault):
     the channels ``which`` fail. ``mode``: ``"stuck"`` holds the last good value, ``"zero"`` reads 0,
     ``"max"`` reads ``value`` (a saturated sensor).
 
-    ``relative=True`` (the CLI suite): ``which`` is ignored and the sensed channels fail (nominal
-    scale > 0; exact channels keep working), and ``"max"`` reads the last good value plus
-    ``value`` nominal scales."""
+    ``which``: the forms :class:`Fault` lists (default all). ``relative=True`` (the CLI suite):
+    the sensed channels fail (nominal scale > 0; exact channels keep working; ``which`` must then
+    be ``None``), and ``"max"`` reads the last good value plus ``value`` nominal scales."""
 
     MODES = ("stuck", "zero", "max")
 
@@ -418,11 +516,14 @@ class Failure(Fault):
             raise ValueError(f"when: got {when}; accepted: finite seconds >= 0")
         if not math.isfinite(value):
             raise ValueError(f"value: got {value}; accepted: finite")
+        if relative and which is not None:
+            raise ValueError(f"which: got {which!r} with relative=True; accepted: None (a relative failure "
+                             "takes every sensed channel)")
         self.which, self.when, self.mode, self.value, self.relative = which, w, mode, float(value), bool(relative)
 
     def reset(self, num_worlds, dim, dt, device, generator):
         super().reset(num_worlds, dim, dt, device, generator)
-        self.mask = _channels(self.which, dim, "which").to(device)
+        self.mask = self.channels()
         when = self.when.to(device)
         if when.ndim == 1 and when.numel() != num_worlds:
             raise ValueError(f"when: per-world length {when.numel()}; accepted: {num_worlds} (num_worlds)")
@@ -430,7 +531,12 @@ class Failure(Fault):
         self.held = None
         self.saturation = None
 
+    @property
+    def needs_calibration(self) -> bool:
+        return self.relative or self.random_time
+
     def calibrate(self, scale, duration):
+        super().calibrate(scale, duration)
         if self.random_time:
             if duration is None or not (duration > 0.0 and math.isfinite(duration)):
                 raise ValueError(f"duration: got {duration!r}; accepted: the horizon in seconds (> 0) for when='random'")
@@ -441,6 +547,7 @@ class Failure(Fault):
             self.saturation = self.value * scale
 
     def apply(self, y, t):
+        self._require(2, "apply")
         failed = (t >= self.when_w).unsqueeze(1) & self.mask  # [N, k]
         if self.held is None:
             self.held = y.detach().clone()
@@ -473,6 +580,7 @@ class Dropout(Fault):
         self.sensed = None
 
     def calibrate(self, scale, duration):
+        super().calibrate(scale, duration)
         counts = torch.zeros(scale.shape[0], self.num_blocks, device=scale.device)
         self.sensed = counts.index_add_(1, self.block_of.to(scale.device), (scale > 0).float()) > 0  # [N, B]
 
@@ -480,6 +588,7 @@ class Dropout(Fault):
         return self.apply_stamped(y, torch.zeros(y.shape[0], self.num_blocks, device=y.device), t)[0]
 
     def apply_stamped(self, y, stamp, t):
+        self._require(2, "apply_stamped")
         if self.held is None:
             self.held, self.held_stamp = y.detach().clone(), stamp.clone()
             return y, stamp
@@ -564,9 +673,10 @@ class MeasurementProcess:
         self.generator = torch.Generator(device=self.device).manual_seed(self.seed)
         self.step_count = 0
         self.calibrated = False
+        names = [b.name for b in self.sensors.blocks]
         for f in self.faults:
+            f.set_layout(self.sensors._block_of.to(self.device), len(names), names)
             f.reset(self.num_worlds, self.sensors.dim, self.dt, self.device, self.generator)
-            f.set_layout(self.sensors._block_of.to(self.device), len(self.sensors.blocks))
         self.latency = self.sensors.nominal_latency(self.device).float()
         self.stamp = None
 
@@ -593,3 +703,53 @@ class MeasurementProcess:
             self.stamp = stamp
             self.step_count += 1
             return y, self.sensors.expand(self.sensors.block_radius_bound(y))
+
+
+class _Readings(SensorArray):
+    """Readings given as they are (``h(y) = y``), for :func:`apply_faults`: ``scale [N, k]`` is the
+    nominal scale of the relative faults; no radius is known (0)."""
+
+    def __init__(self, blocks: Sequence[SensorBlock], scale: torch.Tensor | None):
+        super().__init__(blocks)
+        self.scale = scale
+
+    def h(self, x):
+        return x
+
+    def block_radius(self, x):
+        return torch.zeros(x.shape[0], len(self.blocks), dtype=x.dtype, device=x.device)
+
+    block_radius_bound = block_radius
+
+    def nominal_scale(self, y):
+        return torch.zeros_like(y) if self.scale is None else self.scale.to(y).expand_as(y)
+
+
+def apply_faults(y: torch.Tensor, faults: Sequence[Fault], dt: float, seed: int = 0,
+                 blocks: Sequence[SensorBlock] | None = None, scale=None,
+                 duration: float | None = None) -> torch.Tensor:
+    """Run ``faults`` (in order) over your own readings ``y [T, N, k]`` sampled every ``dt`` s;
+    returns the faulted readings ``[T, N, k]``, deterministic under ``seed``.
+
+    ``blocks``: the layout of the k channels (:class:`SensorBlock` s; default one block per
+    channel, named ``"0"``, ``"1"``, …), so that ``which`` may name blocks. ``scale``: the unit of
+    relative faults (``relative=True``), a scalar, ``[k]`` or ``[N, k]``, required when one is
+    given. ``duration``: the horizon of relative drift and random failure times (default
+    ``T·dt``). This is the fault lifecycle of :class:`Fault` run by a :class:`MeasurementProcess`
+    with no nominal noise."""
+    if not (torch.is_tensor(y) and y.is_floating_point() and y.ndim == 3 and y.shape[0] >= 1 and y.shape[1] >= 1):
+        raise ValueError(f"y: got {tuple(getattr(y, 'shape', ()))}; accepted: a float tensor [T, N, k] "
+                         "(time, worlds, channels)")
+    T, n, k = y.shape
+    blocks = [SensorBlock(str(i), 1) for i in range(k)] if blocks is None else list(blocks)
+    if sum(b.dim for b in blocks) != k:
+        raise ValueError(f"blocks: dims add up to {sum(b.dim for b in blocks)}; accepted: {k} (y's channels)")
+    if scale is None and any(f.relative for f in faults):
+        raise ValueError("scale: a relative fault needs each channel's unit; accepted: a scalar, [k] or [N, k]")
+    if scale is not None:
+        scale = torch.as_tensor(scale, dtype=y.dtype, device=y.device)
+        if scale.shape not in ((), (k,), (n, k)):
+            raise ValueError(f"scale: shape {tuple(scale.shape)}; accepted: (), ({k},) or ({n}, {k})")
+    process = MeasurementProcess(_Readings(blocks, scale), n, dt, seed, device=y.device, faults=faults,
+                                 nominal_noise=False, duration=T * float(dt) if duration is None else duration)
+    return torch.stack([process.measure(y[t])[0] for t in range(T)])
