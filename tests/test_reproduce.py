@@ -110,3 +110,52 @@ def test_ray_sweep_matches_the_local_one_and_resumes(tmp_path):
     assert len(stamps) == 2
     rp.reproduce(plan, str(tmp_path / "local"), names=["main"], progress=False)
     assert stamps == {d: os.path.getmtime(runs / d / "metrics.json") for d in stamps}
+
+
+def test_simple_connection_is_the_kalman_gain_frozen_at_one_radius():
+    """Where δ = the constant radius the simple and the complex connection make the same estimate;
+    a wider reading gets the constant (larger) gain instead of a smaller one; a lost channel none."""
+    from bundlewarp.bundle import ConnectionEstimator
+    from bundlewarp.experiments.variants import constant_connection
+
+    torch.manual_seed(0)
+    model = NeuralODE(3, 2)
+    x, u, y = torch.randn(4, 3), torch.rand(4, 2), torch.randn(4, 3)
+    pv, dt, r0 = torch.full((3,), 0.05), 0.1, torch.tensor([0.2, 0.1, 0.3])
+    radius = r0.expand(4, -1).clone()
+    radius[1] *= 4.0
+    radius[2, 0] = float("inf")
+    kalman = ConnectionEstimator(model, dt, process_var=pv).update(x, u, y, radius)
+    simple = constant_connection(model, dt, pv, r0).update(x, u, y, radius)
+    prior = ConnectionEstimator(model, dt, process_var=pv).step(model, x, u, dt)
+    assert torch.allclose(simple[[0, 3]], kalman[[0, 3]]) and torch.allclose(simple[2, 0], kalman[2, 0])
+    assert torch.allclose(simple[2, 0], prior[2, 0])  # the lost channel: no correction
+    assert ((simple[1] - prior[1]).abs() > (kalman[1] - prior[1]).abs()).all()
+
+
+def test_report_tables_hold_each_methods_seed_interval(tmp_path):
+    """Report sections built from given per-seed metrics: every method of every run appears with
+    the mean ± 95 % Student-t half-width of its seeds' values; CSVs and figures are written."""
+    from bundlewarp.experiments.compare import seed_interval
+
+    plan = rp.Plan(scenes=("grid", "reactor"), seeds=3, methods=("none", "mcbf", "cbf", "mcbf-fixedfiber",
+                                                                 "mcbf-simpleconn"))
+    chosen = rp.experiments(["main", "noise", "patterns", "variants"])
+    results, value = {}, {}
+    for i, cfg in enumerate(rp.plan_runs(chosen, plan)):
+        metrics = {}
+        for j, m in enumerate(cfg.methods):
+            v = {name: {"mean": float((i * 7 + j * 3 + k) % 11), "std": 0.0, "n": 5}
+                 for k, name in enumerate(rp.METRIC_COLUMNS)}
+            metrics[m] = v
+            value[(rp.run_key(cfg), m)] = v
+        results[rp.run_key(cfg)] = (str(tmp_path), metrics)
+    path = rp.reproduce_report(plan, chosen, results, str(tmp_path), wall_seconds=1.0, invocation="test")
+    text = open(path).read()
+    for sc in plan.scenes:
+        keys = [rp.run_key(plan.config(sc, s, ())) for s in range(3)]
+        mean, hw, _ = seed_interval([value[(k, "mcbf")]["SR"]["mean"] for k in keys])
+        assert f"| mcbf | {mean:.1f} ± {hw:.1f} |" in text
+        assert os.path.isfile(tmp_path / f"main-{sc}.csv") and os.path.isfile(tmp_path / f"noise-{sc}.csv")
+    assert os.path.isfile(tmp_path / "main.png") and os.path.isfile(tmp_path / "noise.png")
+    assert "bundlewarp run grid --scale quick" in text and "simple connection" in text

@@ -22,6 +22,7 @@ from ..safety.registry import SafetyContext, make_layer
 from ..scenes.base import Episode, Scene
 from ..sensors import Failure, Fault
 from .methods import Method
+from .variants import constant_connection
 
 __all__ = ["FilterSettings", "safety_layer", "run_episode", "fault_onset", "ENV_KEYS"]
 
@@ -92,6 +93,9 @@ def run_episode(scene: Scene, episode: Episode, method: Method, model, process_v
         monitor = FaultMonitor(scene, model, torch.zeros(scene.spec.learn_dim, device=scene.device)
                                if model_error is None else model_error, innovation_error=innovation_error)
     loop = ClosedLoop(scene, model, process_var, seed=seed, faults=faults, steps=steps, monitor=monitor)
+    if method.connection == "constant":  # the simple connection (variants); needs the region's radii
+        radius = scene.estimator_radius(SafetyContext(region=region).need_region(method.name).max_radius()[None])[0]
+        loop.estimator = constant_connection(model, scene.spec.dt, process_var, radius)
     policy = StraightPolicy(scene, episode) if policy is None else policy
     layer = safety_layer(scene, method, model, settings, model_error, region)
     if method.monitor:

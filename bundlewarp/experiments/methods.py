@@ -11,6 +11,8 @@ estimator always predicts with the method's learned model. A recipe names:
 - ``policy``: ``None`` (the run's nominal policy) or a nominal policy's name
   (``bundlewarp.policies.NOMINALS``);
 - ``monitor``: run the sensor fault monitor in the measurement path (``bundlewarp.monitor``);
+- ``connection``: the state estimator's gain, ``kalman`` (state-dependent, the default) or
+  ``constant`` (``bundlewarp.experiments.variants``);
 - ``scenes``: ``None`` (applies to every scene) or the scenes it applies to.
 
 Adding a method is one layer module under ``bundlewarp/safety/`` (with its ``LAYERS`` line) and one
@@ -24,7 +26,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Callable
 
-from .variants import fixed_fiber_layer
+from .variants import CONNECTIONS, fixed_fiber_layer
 
 __all__ = ["ModelVariant", "Method", "METHODS", "get_method"]
 
@@ -63,6 +65,11 @@ class Method:
     monitor: bool = False
     scenes: tuple[str, ...] | None = None
     description: str = ""
+    connection: str = "kalman"
+
+    def __post_init__(self):
+        if self.connection not in CONNECTIONS:
+            raise ValueError(f"connection: got {self.connection!r}; accepted: {list(CONNECTIONS)}")
 
     @property
     def loss(self) -> str:
@@ -96,6 +103,8 @@ METHODS: dict[str, Method] = {
                             description="ablation w/o Lie group: mcbf on a model without invariant inputs"),
         dataclasses.replace(_mcbf, name="mcbf-fixedfiber", safety=fixed_fiber_layer,
                             description="variant: mcbf on a constant fiber radius (the operating region's largest)"),
+        dataclasses.replace(_mcbf, name="mcbf-simpleconn", connection="constant",
+                            description="variant: mcbf with a constant estimator gain (simple connection)"),
     )
 }
 

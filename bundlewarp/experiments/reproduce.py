@@ -30,7 +30,7 @@ from .methods import METHODS
 from .runner import RunConfig, run
 
 __all__ = ["Plan", "Section", "Experiment", "EXPERIMENTS", "TRIALS", "plan_runs", "execute", "run_command",
-           "write_report", "reproduce"]
+           "write_report", "reproduce", "reproduce_report"]
 
 #: Trials per run (one run per seed) by scale: ``paper`` is the paper's protocol (500 worm, 400 Franka,
 #: 300 quadrotor, 1000 per process scene); ``quick`` fewer, sized for a 2-core machine.
@@ -43,7 +43,7 @@ SEEDS = {"quick": 2, "paper": 10}
 #: Horizon (steps) by scale where the protocol's is not used (``None``: the protocol's).
 HORIZON = {"quick": {"quadrotor": 1500}, "paper": {}}
 #: Methods that are structure variants (their own experiments), not part of the main comparison.
-VARIANT_METHODS = ("mcbf-fixedfiber",)
+VARIANT_METHODS = ("mcbf-fixedfiber", "mcbf-simpleconn")
 #: The ablation table's columns: the paper's names for our registry's recipes.
 ABLATIONS = {"Full model": "mcbf", "w/o bundle": "mcbf-mse", "w/o mCBF": "mcbf-nofilter",
              "w/o Lie group": "mcbf-nolie", "w/o monitor": "mcbf-nomon"}
@@ -85,10 +85,11 @@ class Plan:
             if bad or not self.methods:
                 raise ValueError(f"methods: got {list(self.methods)}; accepted: one or more of {sorted(METHODS)}")
 
-    def config(self, scene: str, seed: int, methods: Sequence[str], **kw) -> RunConfig:
-        """The run of ``methods`` on ``scene`` at ``seed`` (``kw``: more :class:`RunConfig` fields)."""
+    def config(self, scene: str, seed: int, methods: Sequence[str], min_trials: int = 1, **kw) -> RunConfig:
+        """The run of ``methods`` on ``scene`` at ``seed`` with at least ``min_trials`` trials
+        (``kw``: more :class:`RunConfig` fields)."""
         horizon = self.horizon if self.horizon is not None else HORIZON[self.scale].get(scene)
-        trials = self.trials if self.trials is not None else TRIALS[self.scale][scene]
+        trials = max(self.trials if self.trials is not None else TRIALS[self.scale][scene], min_trials)
         return RunConfig(scene=scene, methods=tuple(methods), trials=trials, seed=seed, scale=self.scale,
                          horizon=horizon, **kw)
 
@@ -211,7 +212,7 @@ class _Progress:
 
         self.show, self.tty = show, sys.stderr.isatty()
         self.bar = tqdm(total=total, desc="reproduce", unit="run", disable=not (show and self.tty), dynamic_ncols=True)
-        self.t0, self.running = time.time(), ""
+        self.t0, self.running, self.count, self.total = time.time(), "", 0, total
 
     def running_now(self, text: str) -> None:
         self.running = text
@@ -219,8 +220,9 @@ class _Progress:
 
     def done(self) -> None:
         self.bar.update()
+        self.count += 1
         if self.show and not self.tty:
-            print("[reproduce] " + self.bar.format_meter(self.bar.n, self.bar.total, time.time() - self.t0, unit="run")
+            print("[reproduce] " + self.bar.format_meter(self.count, self.total, time.time() - self.t0, unit="run")
                   + f" ({self.running})", file=sys.stderr, flush=True)
 
     def __enter__(self):
@@ -322,19 +324,21 @@ def _markdown(header: list[str], rows: list[list]) -> str:
     return "\n".join(lines + ["| " + " | ".join(str(c) for c in r) + " |" for r in rows])
 
 
-def _figure():
+def panels(rows: int, cols: int, size: tuple[float, float]):
+    """``(figure, axes [rows][cols])``: a matplotlib figure (Agg) of ``size`` inches."""
     try:
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
     except ImportError as err:
         raise ImportError("reproduce's figures need matplotlib: pip install 'bundlewarp[plot]'") from err
-    return Figure, FigureCanvasAgg
+    fig = Figure(figsize=size)
+    return fig, fig.subplots(rows, cols, squeeze=False)
 
 
 def save_figure(fig, path: str) -> None:
     """Write a matplotlib figure to ``path`` (PNG) atomically."""
-    _, canvas = _figure()
-    canvas(fig)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    FigureCanvasAgg(fig)
     report.write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=110), binary=True)
 
 
@@ -364,9 +368,8 @@ def _build_main(plan: Plan, results: Results, out: str) -> Section:
                   "Every registry method on every scene, the same starts, goals, parameters and noise "
                   "draws per seed. SR, CSR in %; MMC in the constraint's unit (m, rad, °C, %RH, Hz); "
                   "ACM and CS on controls normalised to [0, 1]. Mean ± 95 % Student-t interval over seeds.\n")
-    Figure, _ = _figure()
-    fig = Figure(figsize=(4 + 2.5 * len(plan.scenes), 6.5))
-    axes = fig.subplots(2, 1)
+    fig, grid = panels(2, 1, (4 + 2.5 * len(plan.scenes), 6.5))
+    axes = grid[:, 0]
     all_methods = list(dict.fromkeys(m for sc in plan.scenes for m in plan.methods_for(sc)))
     for metric, ax in zip(("SR", "CSR"), axes):
         series = {m: [] for m in all_methods}
@@ -402,9 +405,7 @@ def _build_noise(plan: Plan, results: Results, out: str) -> Section:
                   "fiber scale (`--fault gaussian:σ`: σ times the channel's nominal radius bound, e.g. 3σ₀ on "
                   "a process sensor), every method; the noise is outside the certified fiber (the filter "
                   "is not told of it). Mean ± 95 % CI over seeds.\n")
-    Figure, _ = _figure()
-    fig = Figure(figsize=(3.6 * len(plan.scenes), 6.2))
-    axes = fig.subplots(2, len(plan.scenes), squeeze=False)
+    fig, axes = panels(2, len(plan.scenes), (3.6 * len(plan.scenes), 6.2))
     for j, sc in enumerate(plan.scenes):
         methods = plan.methods_for(sc)
         rows = []
@@ -452,7 +453,7 @@ def _build_patterns(plan: Plan, results: Results, out: str) -> Section:
 
 
 def _variant_methods(plan: Plan, scene: str) -> tuple[str, ...]:
-    return plan.methods_for(scene, ("mcbf", "mcbf-fixedfiber", "mcbf-nolie"))
+    return plan.methods_for(scene, ("mcbf", "mcbf-fixedfiber", "mcbf-simpleconn", "mcbf-nolie"))
 
 
 def _variant_runs(plan: Plan) -> list[RunConfig]:
@@ -463,18 +464,21 @@ def _build_variants(plan: Plan, results: Results, out: str) -> Section:
     sec = Section("Bundle structure and geometric representations",
                   "Definitions in `bundlewarp/experiments/variants.py`. Fiber size: *adaptive* = the state's "
                   "certified radius δ(x) each step (`mcbf`); *fixed* = one constant radius per channel, the "
-                  "operating region's largest (`mcbf-fixedfiber`). Geometric representation: *product "
+                  "operating region's largest (`mcbf-fixedfiber`). Connection: *complex* = the estimator's "
+                  "state-dependent Kalman gain K(δ(x̂)) (`mcbf`); *simple* = one constant gain per channel, the "
+                  "Kalman gain at δ̄ (`mcbf-simpleconn`). Geometric representation: *product "
                   "manifold* M × B(δ̄) = the fixed fiber (same recipe); *vector bundle* = δ(x) on a model "
                   "with no group action (`mcbf-nolie`); *principal bundle* = δ(x) with the fibers transported "
                   "by the scene's symmetry group (the invariant model, `mcbf`). Where a scene has no "
                   "symmetry (process scenes) the principal bundle is the vector bundle (same model, same "
-                  "rows); where δ(x) = δ̄ fixed equals adaptive, elsewhere it is the adaptive fiber's worst case. The connection "
-                  "variants (constant vs state-dependent estimator gain) are not implemented yet.\n")
+                  "rows); where δ(x) = δ̄ fixed equals adaptive (and simple equals complex), elsewhere the fixed fiber is "
+                  "the adaptive one's worst case (tests: `tests/test_reproduce.py`).\n")
     for sc in plan.scenes:
         methods = _variant_methods(plan, sc)
         runs = _seed_runs(results, plan, sc, methods)
         vector = "mcbf-nolie" if "mcbf-nolie" in methods else "mcbf"
         rows = [("adaptive fiber", runs, "mcbf"), ("fixed fiber", runs, "mcbf-fixedfiber"),
+                ("complex connection (mcbf)", runs, "mcbf"), ("simple connection", runs, "mcbf-simpleconn"),
                 ("product manifold (= fixed fiber)", runs, "mcbf-fixedfiber"),
                 (f"vector bundle ({vector})", runs, vector), ("principal bundle (mcbf)", runs, "mcbf")]
         sec.tables[f"variants-{sc}"] = metric_table([r for r in rows if r[2] in methods], label="structure")
@@ -502,9 +506,8 @@ def _build_convergence(plan: Plan, results: Results, out: str) -> Section:
                   "The Neural ODE's validation loss per epoch (the trainer's checkpointed history) for each "
                   "model the main comparison trained, mean and 95 % CI band over seeds. No policy is "
                   "trained by these runs (each scene's default nominal), so there is no return curve.\n")
-    Figure, _ = _figure()
-    fig = Figure(figsize=(3.8 * len(plan.scenes), 3.4))
-    axes = fig.subplots(1, len(plan.scenes), squeeze=False)[0]
+    fig, grid = panels(1, len(plan.scenes), (3.8 * len(plan.scenes), 3.4))
+    axes = grid[0]
     rows = []
     for ax, sc in zip(axes, plan.scenes):
         curves: dict[str, list[list[float]]] = {}
@@ -586,16 +589,31 @@ def reproduce(plan: Plan, out: str, root: str | None = None, backend: str = "loc
               names: Sequence[str] | None = None, num_cpus: int | None = None, progress: bool = True,
               invocation: str = "bundlewarp reproduce") -> str:
     """Run (or reuse) every run of the experiments ``names`` in ``root`` (default ``out/runs``) and
-    write ``out/REPORT.md``; returns its path."""
+    write ``out/REPORT.md`` (and ``out/results.json``: every run's folder and metrics by
+    :func:`run_key`); returns the report's path."""
     t0 = time.time()
     root = os.path.join(out, "runs") if root is None else root
     chosen = experiments(names)
     configs = plan_runs(chosen, plan)
     done = execute(configs, root, backend=backend, address=address, num_cpus=num_cpus, progress=progress)
-    merged = {run_key(c): c for c in configs}
+    report.write_json_atomic(os.path.join(out, "results.json"), {k: {"folder": f, "metrics": m} for k, (f, m) in done.items()})
+    return reproduce_report(plan, chosen, done, out, time.time() - t0, invocation, root)
+
+
+def reproduce_report(plan: Plan, chosen: Sequence[Experiment], results: Results, out: str, wall_seconds: float,
+                     invocation: str, root: str = "runs") -> str:
+    """Build every section of ``chosen`` from ``results`` and write ``out/REPORT.md`` (each
+    section's commands name the runs in ``root``); returns its path."""
+    merged = {run_key(c): c for c in plan_runs(chosen, plan)}
     sections, commands = [], {}
     for exp in chosen:
         keys = list(dict.fromkeys(run_key(c) for c in exp.runs(plan)))
         commands[exp.name] = [run_command(merged[k], root) for k in keys]
-        sections.append((exp, exp.build(plan, done, out)))
-    return write_report(out, plan, sections, commands, time.time() - t0, invocation)
+        try:
+            sec = exp.build(plan, results, out)
+        except Exception as err:  # one section's failure must not lose the others (the runs are done)
+            print(f"[reproduce] section {exp.name!r} failed: {type(err).__name__}: {err}", file=sys.stderr, flush=True)
+            sec = Section(exp.title, f"**Building this section failed**: `{type(err).__name__}: {err}` "
+                                     f"(the runs are in `{root}`; `results.json` indexes them).\n")
+        sections.append((exp, sec))
+    return write_report(out, plan, sections, commands, wall_seconds, invocation)

@@ -36,6 +36,8 @@ SCENES = ("grid", "reactor")
 NOISE_SCALES = (0.5, 1.0, 2.0, 4.0)
 #: The filter the theorem is about, and the blind one for contrast.
 METHODS = ("mcbf", "cbf")
+#: Trials per run at least (a probability needs many trials; trials batch into one launch, so cheap).
+MIN_TRIALS = 100
 
 
 def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
@@ -89,7 +91,7 @@ def _scenes(plan) -> tuple[str, ...]:
 
 def runs(plan) -> list[RunConfig]:
     """Every (scene, seed, δ_v) run of the plan's theorem scenes, with :data:`METHODS`."""
-    return [plan.config(sc, s, plan.methods_for(sc, METHODS), noise_scale=v)
+    return [plan.config(sc, s, plan.methods_for(sc, METHODS), min_trials=MIN_TRIALS, noise_scale=v)
             for sc in _scenes(plan) for s in range(plan.seeds) for v in NOISE_SCALES]
 
 
@@ -129,25 +131,25 @@ def _reference(cfg: RunConfig):
 
 def build(plan, results, out: str):
     """The theorem section (tables, ``theorem-violation.png``, ``theorem-model-error.png``)."""
-    from .reproduce import Section, save_figure, seed_results, _figure
+    from .reproduce import Section, panels, save_figure, seed_results
 
     sec = Section("Theorem evidence", __doc__.split("\n\n", 1)[1].strip() + "\n")
     scenes = _scenes(plan)
     if not scenes:
         sec.text += "\nNo theorem scene (grid, reactor) in this plan: nothing measured.\n"
         return sec
-    Figure, _ = _figure()
-    fig = Figure(figsize=(4.2 * len(scenes), 3.6))
-    axes = fig.subplots(1, len(scenes), squeeze=False)[0]
-    fig2 = Figure(figsize=(4.2, 3.4))
-    ax2 = fig2.subplots()
+    fig, grid = panels(1, len(scenes), (4.2 * len(scenes), 3.6))
+    axes = grid[0]
+    fig2, grid2 = panels(1, 1, (4.2, 3.4))
+    ax2 = grid2[0, 0]
     rows, fits, err_rows, verdicts = [], [], [], []
     for ax, sc in zip(axes, scenes):
         methods = plan.methods_for(sc, METHODS)
         for m in methods:
             ks, ns = [], []
             for v in NOISE_SCALES:
-                got = [met[m] for _, met in seed_results(results, plan, sc, methods, noise_scale=v) if m in met]
+                got = [met[m] for _, met in seed_results(results, plan, sc, methods, min_trials=MIN_TRIALS,
+                                                                 noise_scale=v) if m in met]
                 ks.append(int(round(sum(g["violating_trials"]["mean"] for g in got))))
                 ns.append(int(sum(g["violating_trials"]["n"] for g in got)))
             if min(ns) == 0:
@@ -172,7 +174,7 @@ def build(plan, results, out: str):
         ax.legend(fontsize=7)
         errs, ref = [], _reference(plan.config(sc, 0, methods))
         for v in NOISE_SCALES:
-            got = seed_results(results, plan, sc, methods, noise_scale=v)
+            got = seed_results(results, plan, sc, methods, min_trials=MIN_TRIALS, noise_scale=v)
             if not got:
                 continue
             e = [_model_error(plan.config(sc, s, methods, noise_scale=v), folder, ref)

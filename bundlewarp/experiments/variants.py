@@ -10,6 +10,13 @@ concentrations, has δ(x) = δ̄ everywhere); elsewhere (the reactor's lag-corre
 the building's drifting hygrometers, depth-proportional noise) the fixed fiber is the adaptive
 one's worst case: a margin at least as large.
 
+**Connection** (the paper's "simple vs complex connection"): the estimator's gain K in
+``x̂' = f̂(x̂, u) + K(y − h(x̂))``. *Complex*: the state-dependent steady-state Kalman gain
+``K(δ(x̂))`` of each channel (``ConnectionEstimator``'s default, ``Method.connection = "kalman"``).
+*Simple*: one constant gain per channel, the Kalman gain at the operating region's largest radius
+δ̄ (``"constant"``, :func:`constant_connection`; zero on a channel the monitor has lost, as the
+Kalman gain is at δ = ∞). Where δ(x̂) = δ̄ the two gains are equal.
+
 **Geometric representation of the measurement uncertainty**:
 
 - *product manifold* ``M × B(δ̄)``: a fiber that does not depend on the base point, i.e. the fixed
@@ -30,12 +37,16 @@ import dataclasses
 
 import torch
 
+from ..bundle import ConnectionEstimator, kalman_gain
 from ..loop import Observation
 from ..safety.base import SafetyLayer
 from ..safety.cbf import CBFLayer
 from ..safety.registry import SafetyContext
 
-__all__ = ["scale_noise", "FixedFiberLayer", "fixed_fiber_layer"]
+__all__ = ["scale_noise", "FixedFiberLayer", "fixed_fiber_layer", "constant_connection", "CONNECTIONS"]
+
+#: ``Method.connection`` values: the estimator's gain (module docstring).
+CONNECTIONS = ("kalman", "constant")
 
 
 def scale_noise(scene, factor: float):
@@ -79,3 +90,14 @@ def fixed_fiber_layer(scene, model, ctx: SafetyContext) -> FixedFiberLayer:
     """Factory (``Method.safety``): ``mcbf``'s filter on the operating region's largest radii."""
     inner = CBFLayer(scene, model, ctx.settings, measurement_aware=True, model_error=ctx.model_error)
     return FixedFiberLayer(inner, ctx.need_region("mcbf-fixedfiber").max_radius())
+
+
+def constant_connection(model, dt: float, process_var: torch.Tensor, radius: torch.Tensor) -> ConnectionEstimator:
+    """The simple connection: an estimator whose gain is the Kalman gain at the constant radius
+    ``radius [d]`` per channel (1/s), zero where a reading's radius is infinite (a lost sensor)."""
+    k = kalman_gain(radius ** 2 / 3.0, process_var, dt)
+
+    def gain(x_hat: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+        return torch.diag_embed(k.to(x_hat.device).expand_as(x_hat) * torch.isfinite(r))
+
+    return ConnectionEstimator(model, dt, process_var=process_var, gain=gain)
