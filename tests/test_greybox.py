@@ -1,0 +1,59 @@
+"""Grey-box identification: physical parameters fitted to noisy measured trajectories, per world,
+against the true values the learner never reads."""
+
+import pytest
+import torch
+
+from bundlewarp.scenes import make
+from bundlewarp.training.collect import collect_transitions
+from bundlewarp.training.data import DynamicsDataset, finite_difference_dataset
+from bundlewarp.training.greybox import PhysicalPrior, greybox_prior, identify, quadrotor_prior, true_parameters
+
+
+def test_reactor_rate_constant_jacket_and_feed_recovered_per_world_from_noisy_readings():
+    """8 reactors, one 3-h campaign each (30-s samples, thermometer σ 0.3 °C, analysers
+    σ 0.02 mol/L, 5-s sensor lag): k0 and UA (±10 % spread) within 5 %, C_A0 within 4 %."""
+    n, seed = 8, 5
+    scene = make("reactor", n, "cpu", seed=seed)
+    d = collect_transitions(scene, 360, seed=seed, correlation_time=180.0, progress=False)
+    ds = finite_difference_dataset(d["z_meas"], d["z_radius"], d["u"], float(d["dt"]), window=3)
+    prior = greybox_prior("reactor", n)
+    identify(prior, ds)
+    fitted, true = prior.values(), true_parameters("reactor", scene.reset(seed).params)
+    rel = {k: (fitted[k] / true[k] - 1).abs() for k in ("k0", "UA", "C_A0")}
+    assert float(rel["k0"].max()) < 0.05 and float(rel["UA"].max()) < 0.05 and float(rel["C_A0"].max()) < 0.04
+    # the nominal values are further off than the fit: the fit learned something
+    nominal = {k: (torch.full_like(true[k], float(v)) / true[k] - 1).abs().mean()
+               for k, v in zip(prior.names, prior.nominal) if k in rel}
+    assert all(float(rel[k].mean()) < 0.5 * float(nominal[k]) for k in rel)
+
+
+def test_quadrotor_thrust_gain_and_drag_identified_on_data_from_the_prior():
+    """Data from the prior itself (known per-world values) plus derivative noise: the per-world
+    fit returns them (thrust gain within 1 %, gravity within 0.1 m/s²)."""
+    n, T = 4, 2000
+    g = torch.Generator().manual_seed(0)
+    truth = quadrotor_prior(n)
+    with torch.no_grad():
+        truth.log_scale.copy_(0.05 * torch.randn(truth.log_scale.shape, generator=g))
+    z = torch.randn(T * n, 6, generator=g)
+    u = 2.0 * torch.randn(T * n, 3, generator=g)
+    sigma = torch.full((T * n, 6), 0.3 ** 2)
+    with torch.no_grad():
+        zdot = truth(z, u) + 0.3 * torch.randn(T * n, 6, generator=g)
+    fit = quadrotor_prior(n)
+    identify(fit, DynamicsDataset(z, u, zdot, sigma))
+    want, got = truth.values(), fit.values()
+    assert torch.allclose(got["thrust_gain"], want["thrust_gain"], rtol=0.01)
+    assert torch.allclose(got["gravity"], want["gravity"], atol=0.1)
+    assert float((got["thrust_gain"] - want["thrust_gain"]).abs().max()) < 0.5 * float(
+        (want["thrust_gain"] - 1.0).abs().max())
+
+
+def test_prior_rejects_bad_input():
+    with pytest.raises(ValueError, match="nominal"):
+        PhysicalPrior(lambda z, u, p: z, {"a": 0.0})
+    with pytest.raises(ValueError, match="worlds"):
+        quadrotor_prior(4)(torch.zeros(6, 6), torch.zeros(6, 3))
+    with pytest.raises(ValueError, match="scene"):
+        greybox_prior("worm")
