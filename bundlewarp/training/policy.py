@@ -134,6 +134,8 @@ class PolicyTrainConfig:
             v = getattr(self, name)
             if v is not None and int(v) < 1:
                 raise ValueError(f"{name}: got {v}; accepted: None or an int >= 1")
+        if not (isinstance(self.seed, int) and 0 <= self.seed < 2**32):
+            raise ValueError(f"seed: got {self.seed!r}; accepted: an int with 0 <= seed < 2**32")
 
     def to_json(self) -> dict:
         d = asdict(self)
