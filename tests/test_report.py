@@ -254,3 +254,42 @@ def test_margin_plot_marks_detections_and_fallback(tmp_path):
         px = np.asarray(img).astype(int)
         return int(((px[..., 0] > 180) & (px[..., 1] < 120) & (px[..., 2] < 120)).sum())
     assert reddish(b) > reddish(a)
+
+
+def test_trajectory_plot_says_how_many_trials_it_draws_and_draws_boxes_as_boxes(tmp_path):
+    from matplotlib.patches import Circle, FancyBboxPatch, Rectangle
+
+    pos, goal, centre, radius, start = scene_batch()  # 4 trials
+    fig = report.plot_trajectories(tmp_path / "s.png", pos, goal, centre, radius, start, max_trials=3, title="run",
+                                   floor=None)
+    assert "run" in fig._suptitle.get_text() and "first 3 of 4 trials" in fig._suptitle.get_text()
+    assert all(isinstance(p, Circle) for ax in fig.axes for p in ax.patches)
+    half = torch.tensor([0.05, 0.08, 0.03]).expand(4, 3)
+    fig = report.plot_trajectories(tmp_path / "b.png", pos, goal, centre, radius, start, max_trials=4, margin=0.05,
+                                   obstacle_half_extents=half, floor=None)
+    assert "all 4 trials" in fig._suptitle.get_text()
+    top, side = fig.axes[0], fig.axes[1]  # the first method's top (x-y) and side (x-z) views
+    boxes = [p for p in top.patches if type(p) is Rectangle]
+    assert len(boxes) == 4 and not any(isinstance(p, Circle) for ax in fig.axes for p in ax.patches)
+    assert boxes[0].get_width() == pytest.approx(0.10) and boxes[0].get_height() == pytest.approx(0.16)
+    assert [p for p in side.patches if type(p) is Rectangle][0].get_height() == pytest.approx(0.06)
+    assert boxes[0].get_x() == pytest.approx(float(centre[0, 0]) - 0.05)
+    assert len([p for p in top.patches if isinstance(p, FancyBboxPatch)]) == 4  # the margin outlines
+    with pytest.raises(ValueError, match="obstacle_half_extents"):
+        report.plot_trajectories(tmp_path / "x.png", pos, goal, centre, radius, start, obstacle_half_extents=half[:2])
+
+
+def test_margin_plot_has_one_panel_per_unit_and_never_mixes_units():
+    t = torch.linspace(0, 1, 21)[:, None, None]
+    # three constraints: two joint limits (rad, the second the tighter) and a clearance (m)
+    h = torch.cat([0.5 - 0.2 * t, 0.3 - 0.1 * t, 0.1 + 0 * t], 2).expand(21, 3, 3).clone()
+    fig = report.plot_margins(os.devnull, {"cbf": h, "mcbf": h + 0.01}, dt=0.1, units=("rad", "rad", "m"),
+                              names=("joint1_limit", "joint2_limit", "table"))
+    assert len(fig.axes) == 4  # two methods x two units
+    assert [ax.get_ylabel() for ax in fig.axes] == ["h (rad)", "h (m)"] * 2
+    rad_panel = fig.axes[0]
+    thick = next(line for line in rad_panel.lines if line.get_label() == "min over trials")
+    assert thick.get_ydata() == pytest.approx((0.3 - 0.1 * t[:, 0, 0]).numpy())  # the rad rows' minimum only
+    assert "joint1_limit, joint2_limit" in rad_panel.get_title() and "table" in fig.axes[1].get_title()
+    with pytest.raises(ValueError, match="units"):
+        report.plot_margins(os.devnull, {"cbf": h}, dt=0.1, units=("rad", "m"))

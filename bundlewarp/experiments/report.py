@@ -10,7 +10,7 @@ import csv
 import json
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import torch
 
@@ -18,7 +18,7 @@ from ..atomic import write_atomic, write_torch_atomic
 from ..metrics import METRICS, PERCENT, UNITS
 
 __all__ = ["format_table", "format_safety_table", "write_json_atomic", "write_csv_atomic", "write_trials_csv_atomic",
-           "write_torch_atomic", "write_npz_atomic", "plot_trajectories"]
+           "write_torch_atomic", "write_npz_atomic", "plot_trajectories", "plot_margins"]
 
 Summary = Mapping[str, Mapping[str, float]]  # metric -> {"mean", "std", "n"}, as metrics.summarize
 
@@ -187,23 +187,27 @@ def _check(name: str, t, shape: tuple) -> torch.Tensor:
 def plot_trajectories(path_png: str | os.PathLike, pos: Mapping[str, torch.Tensor], goal: torch.Tensor,
                       obstacle_centres: torch.Tensor, obstacle_radii: torch.Tensor, start: torch.Tensor,
                       margin: float = 0.0, max_trials: int = 6, title: str | None = None,
-                      floor: float | None = 0.0) -> None:
-    """Plot trajectories to a PNG: per method a top view (x–y) and a side view (x–z).
+                      floor: float | None = 0.0, obstacle_half_extents: torch.Tensor | None = None):
+    """Plot trajectories to a PNG: per method a top view (x–y) and a side view (x–z); returns the
+    matplotlib ``Figure``.
 
     pos: ``{method: [T+1, N, 3]}`` positions (m); T may differ between methods, N may not.
     goal, start: ``[N, 3]`` (m). obstacle_centres ``[N, 3]`` or ``[N, K, 3]`` (m) and
     obstacle_radii ``[N]`` or ``[N, K]`` (m): K spheres per trial, each drawn as its true outline
-    (solid) and, when ``margin > 0``, the outline grown by the safety margin (dashed). floor: the
-    height (m) of the arena floor, drawn in the side views (``None``: no floor). Trial i keeps one
-    colour in every panel. Only the first ``max_trials`` trials are drawn. Uses matplotlib's Agg
-    canvas (no global backend change).
+    (solid) and, when ``margin > 0``, the outline grown by the safety margin (dashed).
+    obstacle_half_extents ``[N, 3]`` or ``[N, K, 3]`` (m): the obstacles are axis-aligned boxes
+    instead (drawn as rectangles; the margin outline is the box grown by ``margin``, with rounded
+    corners; ``obstacle_radii`` is then not drawn). floor: the height (m) of the arena floor,
+    drawn in the side views (``None``: no floor). Trial i keeps one colour in every panel. Only the
+    first ``max_trials`` trials are drawn, and the title says how many of how many. Uses
+    matplotlib's Agg canvas (no global backend change).
     """
     try:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
         from matplotlib.lines import Line2D
         from matplotlib.colors import to_rgba
-        from matplotlib.patches import Circle, Patch
+        from matplotlib.patches import Circle, FancyBboxPatch, Patch, Rectangle
     except ImportError as err:
         raise ImportError("plot_trajectories needs matplotlib: pip install 'bundlewarp[plot]'") from err
     if not isinstance(pos, Mapping) or not pos:
@@ -221,6 +225,8 @@ def plot_trajectories(path_png: str | os.PathLike, pos: Mapping[str, torch.Tenso
     k = obstacle_centres.shape[1] if isinstance(obstacle_centres, torch.Tensor) and obstacle_centres.ndim == 3 else 0
     centres = _check("obstacle_centres", obstacle_centres, (n, k, 3) if k else (n, 3)).reshape(n, -1, 3)
     radii = _check("obstacle_radii", obstacle_radii, (n, k) if k else (n,)).reshape(n, -1)
+    halves = None if obstacle_half_extents is None else _check(
+        "obstacle_half_extents", obstacle_half_extents, (n, k, 3) if k else (n, 3)).reshape(n, -1, 3)
     if not isinstance(max_trials, int) or max_trials < 1:
         raise ValueError(f"max_trials: got {max_trials!r}; accepted: an int >= 1")
     if not math.isfinite(margin) or margin < 0:
@@ -236,12 +242,21 @@ def plot_trajectories(path_png: str | os.PathLike, pos: Mapping[str, torch.Tenso
     for row, (method, p) in zip(axes, paths.items()):
         for ax, (j, view) in zip(row, [(1, "top view (x–y)"), (2, "side view (x–z)")]):
             for i, c in enumerate(colours):
-                for centre, radius in zip(centres[i], radii[i]):
-                    ax.add_patch(Circle((centre[0], centre[j]), radius, facecolor=to_rgba(c, 0.2),
-                                        edgecolor=c, linewidth=1.2))
-                    if margin > 0:
-                        ax.add_patch(Circle((centre[0], centre[j]), radius + margin, fill=False,
-                                            edgecolor=c, linestyle="--", linewidth=1.0))
+                for o, (centre, radius) in enumerate(zip(centres[i], radii[i])):
+                    if halves is None:
+                        ax.add_patch(Circle((centre[0], centre[j]), radius, facecolor=to_rgba(c, 0.2),
+                                            edgecolor=c, linewidth=1.2))
+                        if margin > 0:
+                            ax.add_patch(Circle((centre[0], centre[j]), radius + margin, fill=False,
+                                                edgecolor=c, linestyle="--", linewidth=1.0))
+                        continue
+                    hx, hy = halves[i, o, 0], halves[i, o, j]
+                    corner = (centre[0] - hx, centre[j] - hy)
+                    ax.add_patch(Rectangle(corner, 2 * hx, 2 * hy, facecolor=to_rgba(c, 0.2), edgecolor=c,
+                                           linewidth=1.2))
+                    if margin > 0:  # the box grown by the margin: its projection is a rounded rectangle
+                        ax.add_patch(FancyBboxPatch(corner, 2 * hx, 2 * hy, boxstyle=f"round,pad={margin}",
+                                                    fill=False, edgecolor=c, linestyle="--", linewidth=1.0))
                 ax.plot(p[:, i, 0], p[:, i, j], color=c, linewidth=1.6)
                 ax.plot(start[i, 0], start[i, j], "o", color=c, markeredgecolor="k", markersize=7)
                 ax.plot(goal[i, 0], goal[i, j], "*", color=c, markeredgecolor="k", markersize=13)
@@ -257,14 +272,17 @@ def plot_trajectories(path_png: str | os.PathLike, pos: Mapping[str, torch.Tenso
                Line2D([], [], marker="o", color="0.6", markeredgecolor="k", linestyle="", label="start"),
                Line2D([], [], marker="*", color="0.6", markeredgecolor="k", markersize=12, linestyle="",
                       label="goal"),
-               Patch(facecolor=to_rgba("0.3", 0.2), edgecolor="0.3", label="obstacle")]
+               Patch(facecolor=to_rgba("0.3", 0.2), edgecolor="0.3",
+                     label="obstacle (box)" if halves is not None else "obstacle")]
     if margin > 0:
         handles.append(Line2D([], [], color="0.3", linestyle="--", label=f"obstacle + {margin:g} m margin"))
     if floor is not None:
         handles.append(Line2D([], [], color="0.25", linewidth=2.0, label=f"floor (z = {floor:g} m)"))
     fig.legend(handles=handles, loc="outside lower center", ncols=len(handles), frameon=False)
-    fig.suptitle(title or f"Trajectories (first {shown} of {n} trials; one colour per trial)")
+    drawn = f"{'all' if shown == n else f'the first {shown} of'} {n} trials drawn, one colour per trial"
+    fig.suptitle(f"{title}\n{drawn}" if title else f"Trajectories ({drawn})")
     write_atomic(path_png, lambda f: fig.savefig(f, format="png", dpi=110), binary=True)
+    return fig
 
 
 def _mark_events(ax, ev: Mapping, h, dt: float, max_trials: int) -> None:
@@ -290,13 +308,30 @@ def _mark_events(ax, ev: Mapping, h, dt: float, max_trials: int) -> None:
         twin.legend(loc="lower right", frameon=False)
 
 
-def plot_margins(path_png: str | os.PathLike, margins: Mapping[str, torch.Tensor], dt: float,
-                 max_trials: int = 12, title: str | None = None, events: Mapping[str, Mapping] | None = None) -> None:
-    """Plot the true safety margin over time to a PNG, one panel per method.
+def _unit_groups(units: Sequence[str], names: Sequence[str]) -> list[tuple[str, list[int], str]]:
+    """``[(unit, constraint indices, label)]`` in first-seen order of the units."""
+    groups: dict[str, list[int]] = {}
+    for i, unit in enumerate(units):
+        groups.setdefault(unit, []).append(i)
+    out = []
+    for unit, rows in groups.items():
+        picked = [names[i] for i in rows]
+        label = ", ".join(picked) if len(picked) <= 3 else f"{picked[0]} … {picked[-1]} ({len(picked)} constraints)"
+        out.append((unit, rows, label))
+    return out
 
-    margins: ``{method: [T+1, N]}`` smallest constraint margin per step (m, rad, °C, ... — the
-    scene's unit), safe when ``>= 0``; dt: seconds per step. The first ``max_trials`` trials are
-    drawn thin, the minimum over all trials thick, the boundary ``h = 0`` dashed.
+
+def plot_margins(path_png: str | os.PathLike, margins: Mapping[str, torch.Tensor], dt: float,
+                 max_trials: int = 12, title: str | None = None, events: Mapping[str, Mapping] | None = None,
+                 units: Sequence[str] | None = None, names: Sequence[str] | None = None):
+    """Plot the true safety margins over time to a PNG, one row of panels per method and one panel
+    per unit, so metres, radians, °C, mol/L or Hz never share an axis; returns the ``Figure``.
+
+    margins: ``{method: [T+1, N, c]}`` true margins per constraint (or ``[T+1, N]``: one already
+    reduced), safe when ``>= 0``; units: the unit of each of the c constraints (default: one
+    unnamed unit); names: their names (for the panel titles). A panel draws, for the constraints of
+    its unit, the smallest margin per step: the first ``max_trials`` trials thin, the minimum over
+    all trials thick, the boundary ``h = 0`` dashed. dt: seconds per step.
     events: ``{method: {"detect": [N] s (NaN: none), "fallback": [T, N] bool}}`` (optional, per
     method): a marker on each drawn trial's curve at its first fault detection, and the share of
     all trials in fallback shaded against the right axis (0..1).
@@ -307,30 +342,44 @@ def plot_margins(path_png: str | os.PathLike, margins: Mapping[str, torch.Tensor
     except ImportError as err:
         raise ImportError("plot_margins needs matplotlib: pip install 'bundlewarp[plot]'") from err
     if not isinstance(margins, Mapping) or not margins:
-        raise ValueError("margins: expected a non-empty dict method -> [T+1, N] tensor")
+        raise ValueError("margins: expected a non-empty dict method -> [T+1, N, c] tensor")
     if not (math.isfinite(dt) and dt > 0):
         raise ValueError(f"dt: got {dt!r}; accepted: a finite number > 0 (s)")
     series = {}
     for method, h in margins.items():
-        if not isinstance(h, torch.Tensor) or h.ndim != 2:
-            raise ValueError(f"margins[{method!r}]: got {tuple(getattr(h, 'shape', ()))}; accepted: [T+1, N]")
-        series[method] = h.detach().cpu().double().numpy()
-    fig = Figure(figsize=(10, 2.8 * len(series)), layout="constrained")
+        if not isinstance(h, torch.Tensor) or h.ndim not in (2, 3):
+            raise ValueError(f"margins[{method!r}]: got {tuple(getattr(h, 'shape', ()))}; accepted: [T+1, N, c] "
+                             "or [T+1, N]")
+        series[method] = (h if h.ndim == 3 else h[..., None]).detach().cpu().double().numpy()
+    widths = {h.shape[2] for h in series.values()}
+    if len(widths) != 1:
+        raise ValueError(f"margins: constraint counts {sorted(widths)} differ between methods; accepted: one c")
+    (c,) = widths
+    units = ("",) * c if units is None else tuple(units)
+    names = tuple(f"h{i}" for i in range(c)) if names is None else tuple(names)
+    if len(units) != c or len(names) != c:
+        raise ValueError(f"units, names: got {len(units)} units and {len(names)} names for {c} constraints; "
+                         "accepted: one each")
+    groups = _unit_groups(units, names)
+    fig = Figure(figsize=(10 if len(groups) == 1 else 6.5 * len(groups), 2.8 * len(series)), layout="constrained")
     FigureCanvasAgg(fig)
-    axes = fig.subplots(len(series), 1, squeeze=False)[:, 0]
-    for ax, (method, h) in zip(axes, series.items()):
-        t = dt * torch.arange(h.shape[0]).numpy()
-        ax.plot(t, h[:, :max_trials], linewidth=0.8, alpha=0.6)
-        ax.plot(t, h.min(axis=1), color="k", linewidth=1.8, label="min over trials")
-        ev = (events or {}).get(method)
-        if ev is not None:
-            _mark_events(ax, ev, h, dt, max_trials)
-        ax.axhline(0.0, color="r", linestyle="--", linewidth=1.0, label="h = 0 (boundary)")
-        ax.set_title(f"{method}: true margin h(x(t)), {h.shape[1]} trials")
-        ax.set_xlabel("time (s)")
-        ax.set_ylabel("h")
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper right", frameon=False)
+    axes = fig.subplots(len(series), len(groups), squeeze=False)
+    for row, (method, hall) in zip(axes, series.items()):
+        for ax, (unit, rows, label) in zip(row, groups):
+            h = hall[:, :, rows].min(axis=2)
+            t = dt * torch.arange(h.shape[0]).numpy()
+            ax.plot(t, h[:, :max_trials], linewidth=0.8, alpha=0.6)
+            ax.plot(t, h.min(axis=1), color="k", linewidth=1.8, label="min over trials")
+            ev = (events or {}).get(method)
+            if ev is not None:
+                _mark_events(ax, ev, h, dt, max_trials)
+            ax.axhline(0.0, color="r", linestyle="--", linewidth=1.0, label="h = 0 (boundary)")
+            ax.set_title(f"{method}: smallest margin of {label}, {h.shape[1]} trials", fontsize=10)
+            ax.set_xlabel("time (s)")
+            ax.set_ylabel(f"h ({unit})" if unit else "h")
+            ax.grid(True, alpha=0.3)
+            ax.legend(loc="upper right", frameon=False, fontsize=8)
     if title:
         fig.suptitle(title)
     write_atomic(path_png, lambda f: fig.savefig(f, format="png", dpi=110), binary=True)
+    return fig
