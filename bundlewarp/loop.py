@@ -40,7 +40,8 @@ class Observation:
     trusted ``[N, B]`` bool: per sensor block (``scene.sensors.blocks``), whether the fault monitor
         trusts it this step (all True without a monitor; ``None`` only in a hand-built observation,
         meaning all trusted).
-    degraded ``[N]`` bool: some sensor block is isolated in that world (all False without a monitor).
+    degraded ``[N]`` bool: some sensor block is isolated, widened or late in that world, or a reading
+        was left out this step (all False without a monitor).
     tube ``[N]``: the largest dead-reckoning radius in use in ``z_radius`` (state units; 0 when none).
     """
 
@@ -94,9 +95,10 @@ class ClosedLoop:
         faults: measurement faults (``bundlewarp.sensors``), applied after the nominal noise.
         steps: the horizon the faults are laid out over (default the scene's protocol horizon).
         monitor: a :class:`~bundlewarp.monitor.FaultMonitor` in the measurement path (``None``:
-            every reading trusted). Isolated blocks are read with radius +inf, the state channels
-            they fed are dead-reckoned (``Observation.z_radius`` is then the tube), the estimator
-            stops fusing them; ``loop.monitor.record()`` holds detection times and causes.
+            every reading trusted). Blocks it does not trust are read with radius +inf; the state
+            channels they fed take the monitor's widened or carried reading, or are dead-reckoned
+            (``Observation.z_radius`` is then that radius or the tube; the estimator stops fusing
+            dead-reckoned channels); ``loop.monitor.record()`` holds detection times and causes.
 
     After :meth:`reset` and each :meth:`step`: ``x`` the true state ``[N, n]``, ``h`` the true
     margins ``[N, c]``, ``t`` the step index.
@@ -159,7 +161,7 @@ class ClosedLoop:
                 z_meas, z_radius, lost, self._tube = mon.dead_reckon(z_iso, r_iso, u)
                 self._est_radius = torch.where(lost, torch.full_like(z_radius, math.inf),
                                                scene.estimator_radius(z_radius))
-                self._trusted, self._degraded = ~iso, mon.isolated.any(1)
+                self._trusted, self._degraded = ~iso, mon.degraded
             self._y, self._radius = y, radius
             self._z_meas, self._z_radius = z_meas, z_radius
             env_now, r_now = scene.environment_estimate(y, read, z_meas)

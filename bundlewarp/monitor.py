@@ -1,4 +1,4 @@
-"""A fault monitor in the measurement path: detect, isolate and dead-reckon around lying sensors.
+"""A fault monitor in the measurement path: detect lying sensors; widen, isolate and dead-reckon.
 
 Per sensor block (``scene.sensors.blocks``) and per world, batched, from what a controller has:
 
@@ -20,17 +20,37 @@ Per sensor block (``scene.sensors.blocks``) and per world, batched, from what a 
     from. For a static environment the same holds for each environment sensor alone against the
     fused estimate. It is a hard bound when the model-error bound and the Lipschitz constant hold;
     the block is flagged after ``innovation_count`` consecutive failures.
-(d) **timestamp**: a reading older than the block's nominal latency plus one sample
-    (``MeasurementProcess.stamp``) is flagged; one older than the nominal latency alone (a single
-    held sample) is left out for that step only.
+(d) **timestamp**: each reading's age (``MeasurementProcess.stamp``) against the block's nominal
+    latency gives its lateness in whole samples (:func:`lateness`).
 
-A flagged block is **isolated**: the loop reads the scene with that block's radius set to +inf,
-so ``scene.state_measurement`` / ``scene.environment_estimate`` (tightest picks, static fusion)
-ignore it; learned-state channels left without a reading are dead-reckoned with ``f̂`` from the
-last reading at which the world had every channel, with radius :func:`channel_tube` (the estimator
-stops fusing them). A reading that fails the innovation test is left out for that step even
-before the count flags its block. A block consistent (every test passed) for ``reentry_window``
-samples re-enters.
+Three degradation levels per block: **trusted** (its reading at its radius), **widened** (its
+reading kept, at a larger radius, honest for the sensor as it now behaves) and **isolated** (its
+reading dropped). Hard faults isolate: stuck, out of range, or later than ``max_lag`` samples.
+A sensor that is alive but worse is widened instead:
+
+- **noise**: a block feeding learned channels whose innovation test fails ``innovation_count``
+  times in a row is widened: each channel's radius becomes ``r + t_m · σ̂``, ``σ̂² `` the mean
+  squared innovation over the last ``noise_window`` samples (``m`` of them) and ``t_m`` the
+  Student-t quantile at ``1 − α/(2d)``: for zero-mean Gaussian excess noise independent over
+  time, ``g / σ̂ ~ t_m`` exactly, so the next reading's error is covered with probability
+  ``≥ 1 − α/d`` per channel (``≥ 1 − α`` per world and sample). The innovation also carries the
+  nominal noise and the prediction's error, which only raise ``σ̂``. A widened block that fails
+  the widened test (``|z − ẑ| ≤ R + r̂``) ``innovation_count`` times in a row is isolated.
+- **lateness**: a reading ``k`` samples older than nominal (``1 ≤ k ≤ max_lag``, from the
+  stamps) certifies the state ``k`` samples ago; it is carried to now with ``f̂`` and the inputs
+  applied since (from the monitor's certified output at that sample for the channels it does
+  not hold; ``≤ lag_substeps`` RK4 steps, each with the mean input over its samples), radius
+  :func:`channel_tube` over ``k·dt``. A late environment-only block is left out for the step
+  (a static environment keeps its fused estimate). Two or more samples late still counts as a
+  detection (cause ``stale``).
+
+Per learned channel the loop gets the tighter of the widened or carried reading and the dead
+reckoning: a channel whose blocks are isolated, or whose widened radius is not below its
+dead-reckoning tube, is **dead-reckoned** with ``f̂`` from the last output at which the world had
+every channel, with radius :func:`channel_tube` (the estimator stops fusing it). A reading that
+fails its test is left out for that step even before the count flags its block. A block
+consistent (every test passed at its nominal radius) for ``reentry_window`` samples returns to
+trusted.
 """
 
 from __future__ import annotations
@@ -60,21 +80,28 @@ def lateness(age: torch.Tensor, latency: torch.Tensor, dt: float) -> tuple[torch
 
 @dataclass(frozen=True)
 class MonitorSettings:
-    """false_alarm: α, the stuck detector's false-alarm probability per block per trial (default
-    1e-3). innovation_count: consecutive failed innovation tests that flag a block (default 2).
-    reentry_window: consecutive consistent samples before an isolated block re-enters (default
-    20). lipschitz_samples: states at which the model's Lipschitz constant is estimated when none
-    is given (default 256)."""
+    """false_alarm: α, the stuck detector's false-alarm probability per block per trial, and the
+    widened radius' miss probability per world and sample (default 1e-3). innovation_count:
+    consecutive failed innovation tests that widen a block, or isolate a widened one (default 2).
+    reentry_window: consecutive consistent samples before a widened or isolated block is trusted
+    again (default 20). lipschitz_samples: states at which the model's Lipschitz constant is
+    estimated when none is given (default 256). noise_window: innovations the widened radius is
+    estimated from (default 64). max_lag: samples a late reading may be carried over (default
+    256; later: isolated). lag_substeps: RK4 steps that carry a late reading (default 8)."""
 
     false_alarm: float = 1e-3
     innovation_count: int = 2
     reentry_window: int = 20
     lipschitz_samples: int = 256
+    noise_window: int = 64
+    max_lag: int = 256
+    lag_substeps: int = 8
 
     def __post_init__(self):
         if not (0.0 < self.false_alarm < 1.0):
             raise ValueError(f"false_alarm: got {self.false_alarm}; accepted: 0 < false_alarm < 1")
-        for name in ("innovation_count", "reentry_window", "lipschitz_samples"):
+        for name in ("innovation_count", "reentry_window", "lipschitz_samples", "noise_window", "max_lag",
+                     "lag_substeps"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"{name}: got {v!r}; accepted: an int >= 1")
@@ -85,8 +112,20 @@ def _finite_radius(r: torch.Tensor) -> torch.Tensor:
     return torch.nan_to_num(r, nan=math.inf, posinf=math.inf)
 
 
+def widening_quantiles(window: int, miss: float) -> torch.Tensor:
+    """``[window + 1]``: entry ``m`` is the Student-t quantile ``t_m(1 − miss/2)`` (``m`` degrees
+    of freedom; +inf below 2): a new zero-mean Gaussian sample ``g`` exceeds ``t_m σ̂`` with
+    probability ``miss``, ``σ̂²`` the mean of ``m`` earlier squared samples."""
+    from scipy.stats import t as student_t
+
+    m = torch.arange(window + 1, dtype=torch.float64)
+    q = torch.tensor(student_t.ppf(1.0 - miss / 2.0, m.clamp_min(2.0).numpy()), dtype=torch.float64)
+    return torch.where(m >= 2, q, torch.full_like(q, math.inf)).float()
+
+
 class FaultMonitor:
-    """Detection, isolation and dead reckoning for every world of a :class:`~bundlewarp.loop.ClosedLoop`.
+    """Detection, widening, isolation and dead reckoning for every world of a
+    :class:`~bundlewarp.loop.ClosedLoop`.
 
     Args:
         scene: the scene (its sensors, ``state_measurement``, ``environment_estimate``).
@@ -106,7 +145,8 @@ class FaultMonitor:
         settings: :class:`MonitorSettings`.
 
     The loop calls :meth:`reset` with the first reading, then per step :meth:`detect` (which
-    blocks to isolate) and :meth:`dead_reckon` (the state reading with lost channels replaced).
+    blocks not to read at face value) and :meth:`dead_reckon` (the state reading with those
+    channels replaced by their widened or carried reading, or dead-reckoned).
     """
 
     def __init__(self, scene, model, model_error: torch.Tensor, lipschitz: float | None = None,
@@ -125,18 +165,20 @@ class FaultMonitor:
         self.growth = self.lipschitz                                          # μ (1/s)
         self._given_lipschitz = lipschitz is not None
         self.step_fn = INTEGRATORS["rk4"]
+        self.quantile = widening_quantiles(settings.noise_window, settings.false_alarm / d).to(scene.device)
 
     # -- set-up ---------------------------------------------------------------------------------
     def reset(self, y: torch.Tensor, radius: torch.Tensor, stamp: torch.Tensor, dt: float, steps: int) -> None:
         """Start an episode at the first reading ``y, radius [N, k]``, ``stamp [N, B]``; ``dt`` s per
         sample, ``steps`` samples in the trial (the horizon of the false-alarm bound)."""
-        scene, s = self.scene, self.scene.sensors
+        scene, s, set_ = self.scene, self.scene.sensors, self.settings
         n, nb, dev = y.shape[0], len(s.blocks), y.device
         self.dt, self.steps = float(dt), int(steps)
-        self.log_threshold = math.log(self.settings.false_alarm / self.steps)
+        self.log_threshold = math.log(set_.false_alarm / self.steps)
         self.lo, self.hi = (v.to(dev) for v in s.valid_range(dev))
         self.latency = s.nominal_latency(dev).float()
         z0, r0 = scene.state_measurement(y, radius)
+        d = z0.shape[1]
         # which learned-state channels each block feeds: isolate it alone and see what is lost
         dep = []
         for b in range(nb):
@@ -144,22 +186,30 @@ class FaultMonitor:
             rb[:, s._slices[b]] = math.inf
             dep.append(~torch.isfinite(_finite_radius(scene.state_measurement(y, rb)[1])).any(0))
         self.feeds = torch.stack(dep).to(dev)                                   # [B, d] bool
+        self.learned_blocks = self.feeds.any(1)                                 # [B]
         self.env_blocks = self._environment_blocks(y, radius, z0)
         if not self._given_lipschitz:
             self.lipschitz, self.growth = self._estimate_lipschitz(z0)
         self.prev_y = torch.full_like(y, math.nan)  # the first reading repeats nothing
         self.prev_stamp = torch.full_like(stamp, -math.inf)
-        self.run_logp = torch.zeros(n, nb, device=dev)
-        self.innov_run = torch.zeros(n, nb, dtype=torch.long, device=dev)
-        self.ok_run = torch.zeros(n, nb, dtype=torch.long, device=dev)
-        self.isolated = torch.zeros(n, nb, dtype=torch.bool, device=dev)
+        zeros = lambda dtype: torch.zeros(n, nb, dtype=dtype, device=dev)
+        self.run_logp = zeros(torch.float32)
+        self.innov_run, self.wide_run, self.ok_run = zeros(torch.long), zeros(torch.long), zeros(torch.long)
+        self.isolated, self.widened = zeros(torch.bool), zeros(torch.bool)
         self.first = torch.full((n, nb), -1, dtype=torch.long, device=dev)
-        self.cause = torch.zeros(n, nb, dtype=torch.int8, device=dev)
-        self.isolated_steps = torch.zeros(n, nb, dtype=torch.long, device=dev)
+        self.cause = zeros(torch.int8)
+        self.isolated_steps, self.widened_steps = zeros(torch.long), zeros(torch.long)
         self.degraded_steps = torch.zeros(n, dtype=torch.long, device=dev)
+        self.degraded = torch.zeros(n, dtype=torch.bool, device=dev)
         self.dr_z, self.dr_e0 = z0.clone(), _finite_radius(r0).clone()
+        self.dr_e0_nominal = self.dr_e0.clone()   # the same with every reading at its nominal radius
         self.age = torch.zeros(n, device=dev)
-        self._prop = None
+        self.innovations = torch.full((set_.noise_window, n, d), math.nan, device=dev)   # ring
+        ring = set_.max_lag + 1
+        self.past_z = torch.zeros(ring, n, d, device=dev)                        # outputs, by sample
+        self.past_r = torch.full((ring, n, d), math.inf, device=dev)
+        self.input_sum = torch.zeros(ring, n, scene.spec.control_dim, dtype=torch.float64, device=dev)
+        self._prop = self._candidate = None
         self.t = 0
 
     def _environment_blocks(self, y, radius, z0) -> list[int]:
@@ -196,19 +246,62 @@ class FaultMonitor:
         jac = model_jacobian(self.model, z0[idx], u).detach()
         return jac.norm(dim=2).amax(0), float(log_norm_estimate(jac))
 
+    def _tube(self, t: torch.Tensor, e0: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
+        return channel_tube(t, e0, self.lipschitz, rho, self.growth)
+
+    # -- late readings --------------------------------------------------------------------------
+    def _carry(self, z: torch.Tensor, lag: torch.Tensor) -> torch.Tensor:
+        """``z [N, d]`` at sample ``t − lag [N]`` carried to sample ``t`` with ``f̂`` and the inputs
+        applied since: ``min(lag, lag_substeps)`` RK4 steps, each over a run of samples with
+        their mean input (exact, one sample a step, up to ``lag_substeps`` samples)."""
+        ring, t = self.input_sum.shape[0], self.t
+        steps = lag.clamp(max=self.settings.lag_substeps)
+        per = steps.clamp_min(1)
+        for j in range(int(steps.max())):
+            a, b = t - lag + (j * lag) // per, t - lag + ((j + 1) * lag) // per       # samples (a, b]
+            rows = torch.arange(z.shape[0], device=z.device)
+            u = (self.input_sum[b % ring, rows] - self.input_sum[a % ring, rows]) / (b - a).clamp_min(1)[:, None]
+            h = ((b - a).float() * self.dt)[:, None]
+            z = torch.where((j < steps)[:, None], self.step_fn(self.model, z, u.float(), h), z)
+        return z
+
+    def _readings_now(self, z_raw, r_raw, lag_blocks):
+        """The state reading as of now, ``(z, r) [N, d]``: channels read ``k ≥ 1`` samples late
+        (``lag_blocks [N, B]``, per block) carried over the world's largest lag from the output at
+        that sample (:meth:`_carry`, radius the tube over the lag); the others as read."""
+        lag_ch = (lag_blocks[:, :, None] * self.feeds[None].long()).amax(1)          # [N, d]
+        lag = lag_ch.amax(1)                                                           # [N]
+        if not bool((lag > 0).any()):
+            return z_raw, r_raw
+        ring = self.past_z.shape[0]
+        rows = torch.arange(lag.shape[0], device=lag.device)
+        at = (self.t - lag) % ring
+        own = (lag_ch == lag[:, None]) & (lag[:, None] > 0)
+        z0 = torch.where(own, z_raw, self.past_z[at, rows])
+        e0 = torch.where(own, r_raw, self.past_r[at, rows])
+        z_now = self._carry(z0, lag)
+        r_now = self._tube(lag.float() * self.dt, torch.nan_to_num(e0, posinf=1e30), self.model_error)
+        late = lag_ch > 0
+        return torch.where(late, z_now, z_raw), torch.where(late, _finite_radius(r_now), r_raw)
+
     # -- per step -------------------------------------------------------------------------------
     def detect(self, y, radius, stamp, z_raw, r_raw, u, env_prev=None, env_prev_radius=None) -> torch.Tensor:
-        """Run the detectors on this step's reading and update the isolation; returns the blocks
-        not to use this step, ``[N, B]`` bool: the isolated ones, those whose reading failed
-        this step's innovation test (suspended for the step before the count flags them, so that
-        one inconsistent reading never enters the static fusion) and those older than their
-        nominal latency (a held sample certifies the past, not now; flagged beyond one sample).
-        ``z_raw, r_raw``: the scene's state reading with no block isolated; ``u``: the control
-        applied since the last reading (``None`` at the first); ``env_prev, env_prev_radius``: the
-        fused environment before this reading."""
+        """Run the detectors on this step's reading and update the levels; returns the blocks not
+        to read at face value this step, ``[N, B]`` bool: the isolated and widened ones, late
+        ones (carried or left out) and those whose reading failed this step's test (left out
+        before the count flags them, so that one inconsistent reading never enters the static
+        fusion). ``z_raw, r_raw``: the scene's state reading with no block isolated; ``u``: the
+        control applied since the last reading (``None`` at the first); ``env_prev,
+        env_prev_radius``: the fused environment before this reading."""
         s, set_ = self.scene.sensors, self.settings
-        # (d) timestamp
-        late, stale = lateness(self.t * self.dt - stamp, self.latency, self.dt)
+        ring = self.input_sum.shape[0]
+        if u is not None:
+            self.input_sum[self.t % ring] = self.input_sum[(self.t - 1) % ring] + u.double()
+        # (d) timestamp: whole samples late
+        age = self.t * self.dt - stamp
+        late, stale = lateness(age, self.latency, self.dt)
+        lag = torch.where(late, torch.round((age - self.latency) / self.dt).long().clamp_min(1), 0)
+        too_late = lag > set_.max_lag
         # (a) stuck: repeats whose stamp advanced (a held sample keeps its old stamp: that is (d))
         same = (s.block_min((y == self.prev_y).float()) > 0.5) & (stamp > self.prev_stamp)  # [N, B]
         logq = torch.log(s.repeat_probability(torch.where(torch.isnan(self.prev_y), y, self.prev_y)).clamp_min(1e-38))
@@ -217,35 +310,60 @@ class FaultMonitor:
         moving = ~same | (logq == 0)
         # (b) range
         out = s.block_any((y + radius < self.lo) | (y - radius > self.hi))  # no true value in range fits
-        # (c) innovation
-        bad = torch.zeros_like(same)
-        self._prop = None
+        # (c) innovation, at the nominal radius (bad) and at the widened one (bad_wide)
+        bad, bad_wide = torch.zeros_like(same), torch.zeros_like(same)
+        self._prop = self._candidate = None
         if u is not None:
             # one propagation serves both: the dead-reckoned state equals the last output in every
             # world with no lost channel (and its tube over age + dt the output's one-step tube);
             # a degraded world is predicted from its dead-reckoned ball (valid, a little looser)
             zp = self._prop = self.step_fn(self.model, self.dr_z, u, self.dt)
-            rp = channel_tube(self.age + self.dt, self.dr_e0, self.lipschitz, self.innovation_error, self.growth)
-            rr = _finite_radius(r_raw)
-            viol = ((z_raw - zp).abs() > rr + rp) & torch.isfinite(rr)               # [N, d]
-            bad = (viol.float() @ self.feeds.float().T) > 0                          # [N, B]
+            rp = self._tube(self.age + self.dt, self.dr_e0, self.innovation_error)
+            rp_nominal = self._tube(self.age + self.dt, self.dr_e0_nominal, self.innovation_error)
+            zc, rc = self._readings_now(z_raw, _finite_radius(r_raw), torch.where(too_late, 0, lag))
+            gap, known = (zc - zp).abs(), torch.isfinite(rc)
+            count = (~torch.isnan(self.innovations)).sum(0)                            # [N, d]
+            scale = torch.nan_to_num(self.innovations, nan=0.0).square().sum(0) / count.clamp_min(1)
+            wide = torch.where(count >= 2, rc + self.quantile[count] * scale.sqrt(), math.inf)
+            self.innovations[self.t % set_.noise_window] = torch.where(known, zc - zp, math.nan)
+            implicates = lambda viol: (viol.float() @ self.feeds.float().T) > 0         # [N, d] -> [N, B]
+            bad = implicates((gap > rc + rp_nominal) & known)
+            bad_wide = implicates((gap > wide + rp) & known)
             if self.env_blocks and env_prev is not None:
                 bad = bad | self._environment_inconsistent(y, radius, z_raw, env_prev, env_prev_radius)
+            self._candidate = (zc, wide, rc)
         self.innov_run = torch.where(bad, self.innov_run + 1, torch.zeros_like(self.innov_run))
         innov = self.innov_run >= set_.innovation_count
-        flag = stuck | out | innov | stale
-        consistent = moving & ~out & ~bad & ~stale
+        widen = innov & self.learned_blocks & ~self.isolated
+        widened = self.widened | widen
+        # a block just widened estimates its noise from its own samples since (the window's older
+        # ones predate the fault and would understate it)
+        fresh = ((widen & ~self.widened).float() @ self.feeds.float()) > 0                # [N, d]
+        self.innovations[:, fresh] = math.nan
+        self.wide_run = torch.where(bad_wide & widened, self.wide_run + 1, torch.zeros_like(self.wide_run))
+        isolate = stuck | out | too_late | (innov & ~self.learned_blocks) | \
+            (widened & (self.wide_run >= set_.innovation_count))
+        # a widened block re-enters only on one-step predictions from the last output (a world that
+        # is dead-reckoning predicts with a tube wide enough to pass the noise it was widened for)
+        tight = (self.age == 0)[:, None] | ~self.widened
+        consistent = moving & ~out & ~bad & ~stale & tight
         self.ok_run = torch.where(consistent, self.ok_run + 1, torch.zeros_like(self.ok_run))
-        reenter = self.isolated & ~flag & (self.ok_run >= set_.reentry_window)
-        code = torch.where(stuck, 1, torch.where(out, 2, torch.where(stale, 4, 3))).to(torch.int8)  # stale explains
+        flag = isolate | widen | stale
+        reenter = (self.isolated | widened) & ~flag & (self.ok_run >= set_.reentry_window)
+        code = torch.where(stuck, 1, torch.where(out, 2, torch.where(stale | too_late, 4, 3))).to(torch.int8)
         new = flag & (self.first < 0)
         self.first = torch.where(new, self.t, self.first)
         self.cause = torch.where(new, code, self.cause)
-        self.isolated = (self.isolated | flag) & ~reenter
+        self.isolated = (self.isolated | isolate) & ~reenter
+        self.widened = widened & ~self.isolated & ~reenter
         self.isolated_steps += self.isolated.long()
+        self.widened_steps += self.widened.long()
         self.degraded_steps += self.isolated.any(1).long()
         self.prev_y, self.prev_stamp = y.clone(), stamp.clone()
-        return self.isolated | bad | late
+        # widened blocks that pass their widened test and late ones that pass the nominal test are
+        # read through the candidate (dead_reckon); the rest not trusted and on time are dropped
+        self._left_out = self.isolated | torch.where(self.widened, bad_wide, bad)
+        return self._left_out | self.widened | late
 
     def _environment_inconsistent(self, y, radius, z, env_prev, env_prev_radius) -> torch.Tensor:
         """``[N, B]``: an environment sensor whose own estimate's ball misses the fused one."""
@@ -267,26 +385,43 @@ class FaultMonitor:
         return bad
 
     def dead_reckon(self, z_iso, r_iso, u) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The state reading with the isolated blocks dropped (``z_iso, r_iso``: the scene's, with
-        +inf where a channel lost its reading) and those channels dead-reckoned. Returns
-        ``(z [N, d], z_radius [N, d], lost [N, d] bool, tube [N])``, ``tube`` the largest
-        dead-reckoning radius in use (0 where none)."""
+        """The state reading with the blocks of :meth:`detect` dropped (``z_iso, r_iso``: the
+        scene's, +inf where a channel lost its reading), each such channel taken from its widened
+        or carried reading where that is usable and tighter than the dead reckoning, else
+        dead-reckoned. Returns ``(z [N, d], z_radius [N, d], lost [N, d] bool, tube [N])``:
+        ``lost`` the dead-reckoned channels, ``tube`` their largest radius (0 where none)."""
         r_iso = _finite_radius(r_iso)
         lost = ~torch.isfinite(r_iso)
+        z_in, r_in, r_nominal = z_iso, r_iso, r_iso
+        if self._candidate is not None:
+            zc, wide, rc = self._candidate
+            widened = (self.widened.float() @ self.feeds.float()) > 0                      # [N, d]
+            dropped = (self._left_out.float() @ self.feeds.float()) > 0
+            r_cand = torch.where(widened, wide, rc)
+            tube_next = self._tube(self.age + self.dt, self.dr_e0, self.model_error)
+            take = lost & ~dropped & torch.isfinite(r_cand) & (r_cand <= tube_next)   # ties: the reading
+            lost = lost & ~take
+            z_in, r_in = torch.where(take, zc, z_iso), torch.where(take, r_cand, r_iso)
+            r_nominal = torch.where(take, rc, r_iso)
         degraded = lost.any(1)
         prop = self.dr_z if self._prop is None else self._prop
         self.age = torch.where(degraded, self.age + (0.0 if u is None else self.dt), torch.zeros_like(self.age))
-        self.dr_z = torch.where(degraded[:, None], prop, z_iso)
-        self.dr_e0 = torch.where(degraded[:, None], self.dr_e0, r_iso)
-        tube_r = channel_tube(self.age, self.dr_e0, self.lipschitz, self.model_error, self.growth)
-        z = torch.where(lost, self.dr_z, z_iso)
-        r = torch.where(lost, tube_r, r_iso)
+        self.dr_z = torch.where(degraded[:, None], prop, z_in)
+        self.dr_e0 = torch.where(degraded[:, None], self.dr_e0, r_in)
+        self.dr_e0_nominal = torch.where(degraded[:, None], self.dr_e0_nominal, r_nominal)
+        tube_r = self._tube(self.age, self.dr_e0, self.model_error)
+        z = torch.where(lost, self.dr_z, z_in)
+        r = torch.where(lost, tube_r, r_in)
+        ring = self.past_z.shape[0]
+        self.past_z[self.t % ring], self.past_r[self.t % ring] = z, r
+        self.degraded = self.isolated.any(1) | (~torch.isfinite(r_iso)).any(1)   # not all read at face value
         self.t += 1
         return z, r, lost, torch.where(lost, tube_r, torch.zeros_like(tube_r)).amax(1)
 
     def record(self) -> dict[str, torch.Tensor]:
         """Per-world record: ``first_detection [N, B]`` (step, −1 if never flagged), ``cause
-        [N, B]`` int8 (:data:`CAUSES`, 0 if never), ``isolated_steps [N, B]``, ``degraded_steps [N]``
-        (steps with some block isolated)."""
+        [N, B]`` int8 (:data:`CAUSES`, 0 if never), ``isolated_steps``, ``widened_steps [N, B]``,
+        ``degraded_steps [N]`` (steps with some block isolated)."""
         return {"first_detection": self.first.clone(), "cause": self.cause.clone(),
-                "isolated_steps": self.isolated_steps.clone(), "degraded_steps": self.degraded_steps.clone()}
+                "isolated_steps": self.isolated_steps.clone(), "widened_steps": self.widened_steps.clone(),
+                "degraded_steps": self.degraded_steps.clone()}

@@ -12,7 +12,7 @@ from bundlewarp.bundle import channel_tube, lipschitz_estimate, log_norm_estimat
 from bundlewarp.loop import ClosedLoop
 from bundlewarp.monitor import FaultMonitor, MonitorSettings
 from bundlewarp.scenes.process_common import ClippedGaussianSensors
-from bundlewarp.sensors import Delay, Dropout, Failure, MeasurementProcess, SensorArray, SensorBlock, parse_fault
+from bundlewarp.sensors import Delay, Dropout, Failure, Gaussian, MeasurementProcess, SensorArray, SensorBlock, parse_fault
 from point_scene import PointScene
 
 RHO = torch.full((6,), 0.05)  # the point scene's model error bound: its Euler step against RK4 of ż
@@ -450,3 +450,80 @@ def test_timestamps_on_time_over_a_whole_grid_episode_are_never_late():
     late, stale = lateness(latency + dt, latency, dt)
     assert late.all() and not stale.any()
     assert lateness(latency + 2 * dt, latency, dt)[1].all()
+
+
+# -- the widened level: a live sensor that is noisier or later than stated -------------------------
+def test_widened_radius_covers_a_noisy_sensor_and_keeps_it_in_use():
+    """Extra white noise of 5 nominal scales (σ = 5 δ = 1 cm) on the position fix from 0.5 s: the
+    block is widened, not isolated, its reading stays in use, and the radius the loop hands out
+    covers the true error in at least 1 − α of the world-samples (α = 1e-2 here, 64 worlds × 300
+    samples; a binomial 3-sigma allowance) while staying within 2× the exact Gaussian bound."""
+    from scipy.stats import norm
+
+    n, steps, alpha = 64, 300, 1e-2
+    misses, ratio, in_use = [], [], []
+    exact = float(norm.ppf(1 - alpha / 12)) * 5.0 * 0.002           # per channel at α/d, two-sided
+
+    def check(loop, obs, episode):
+        err = (obs.z_meas - loop.scene.learn_state(loop.x)).abs()
+        misses.append((err > obs.z_radius + 1e-6).any(1).float().sum().item())
+        if loop.t > 150:
+            in_use.append((obs.tube == 0).float().mean().item())     # no channel dead-reckoned
+            ratio.append((obs.z_radius[:, :3] / exact).flatten())
+
+    class LateNoise(Gaussian):  # from 0.5 s: the first reading (which nothing can check) is healthy
+        def apply(self, y, t):
+            return y if t < 0.5 else super().apply(y, t)
+
+    rec, loop, obs = run_point([LateNoise(5.0, which=[0, 1, 2], relative=True)], n=n, steps=steps,
+                               settings=MonitorSettings(false_alarm=alpha), check=check)
+    total = n * steps
+    assert sum(misses) <= alpha * total + 3 * math.sqrt(alpha * total)
+    assert loop.monitor.widened[:, 0].all() and (rec["isolated_steps"][:, 0] <= 0.05 * steps).all()
+    # the rest: a step dead-reckoned from the last widened reading where the estimate rose
+    assert sum(in_use) / len(in_use) > 0.7
+    r = torch.cat(ratio)
+    assert r.median() < 2.0 and r.min() > 1.0
+
+
+def test_late_reading_is_carried_with_the_tube_over_its_lag():
+    """A 50-ms delay (5 samples at dt 10 ms) on the point scene: after the first frames, the state
+    reading is the late reading carried over 5 samples with the true model and the inputs, its
+    radius exactly the tube over 50 ms from the nominal radii; the truth is inside at every step
+    and the carried reading is closer to it than the late one; nothing is isolated."""
+    errs = []
+
+    def check(loop, obs, episode):
+        z = loop.scene.learn_state(loop.x)
+        assert ((obs.z_meas - z).abs() <= obs.z_radius + 1e-5).all()
+        if loop.t >= 10:
+            late = loop.scene.state_measurement(obs.y, obs.radius)[0]
+            errs.append(((obs.z_meas - z).norm(dim=1).mean().item(), (late - z).norm(dim=1).mean().item()))
+
+    rec, loop, obs = run_point([Delay(0.05)], n=16, steps=60, check=check)
+    m = loop.monitor
+    e0 = torch.tensor([[0.002] * 3 + [0.01] * 3]).expand(16, 6)
+    tube = channel_tube(torch.full((16,), 0.05), e0, m.lipschitz, RHO, m.growth)
+    torch.testing.assert_close(obs.z_radius, tube)
+    assert (obs.tube == 0).all() and not m.isolated.any() and obs.degraded.all()
+    assert all(carried < 0.5 * raw for carried, raw in errs)
+    assert (rec["cause"] == 4).all()                                  # still reported: stale
+
+
+def test_a_delay_past_max_lag_isolates():
+    rec, loop, obs = run_point([Delay(0.05)], n=4, steps=30, settings=MonitorSettings(max_lag=3))
+    assert loop.monitor.isolated[:, :2].all() and (obs.tube > 0).all()
+
+
+def test_range_rule_flags_a_ball_that_misses_the_range_not_a_reading_beyond_it():
+    """Range ±10 m on the localisation (radius 2 mm): a reading 1 mm beyond the edge still has
+    true values in range within its ball (not a range fault); 3 mm beyond, none (flagged at once)."""
+    def cause(value):
+        fault = Failure(which=[0], when=0.5, mode="max", value=value)
+        rec, _, _ = run_point([fault], n=4, steps=60, scene=_out_of_range(PointScene(4)))
+        return rec["cause"][:, 0], rec["first_detection"][:, 0]
+
+    c, first = cause(10.003)
+    assert (c == 2).all() and (first == 50).all()
+    c, first = cause(10.001)
+    assert (c != 2).all() and (first >= 50).all()
