@@ -16,7 +16,8 @@ affine rows are then exact for the model, not a linearisation at the nominal con
 network's ``B`` elsewhere, so the learner cannot invent couplings the plant does not have.
 
 Integrators hold ``u`` constant over a step (zero-order hold) and are chosen by name from
-:data:`INTEGRATORS`. Everything is differentiable with ``torch.autograd``.
+:data:`INTEGRATORS`: ``"euler"`` (forward Euler) or ``"rk4"`` (classical Runge-Kutta, the default).
+Everything is differentiable with ``torch.autograd``.
 """
 
 from __future__ import annotations
@@ -233,13 +234,15 @@ class NeuralODE(nn.Module):
 
     # -- integration ----------------------------------------------------------------------------
     def step(self, x: torch.Tensor, u: torch.Tensor, dt: float, method: str = "rk4") -> torch.Tensor:
-        """One step of length ``dt`` s with ``u`` held: ``[N, n], [N, m] -> [N, n]``."""
+        """One step of length ``dt`` s with ``u`` held: ``[N, n], [N, m] -> [N, n]``; ``method``:
+        ``"rk4"`` (default) or ``"euler"`` (the keys of :data:`INTEGRATORS`)."""
         self._check_xu(x, u)
         return _integrator(method)(self._f, x, u, _check_dt(dt))
 
     def rollout(self, x0: torch.Tensor, us: torch.Tensor, dt: float, method: str = "rk4") -> torch.Tensor:
         """Integrate from ``x0 [N, n]`` under ``us [T, N, m]`` -> states ``[T+1, N, n]``
-        (``x0`` first). Differentiable in ``x0``, ``us`` and the parameters."""
+        (``x0`` first), ``method`` ``"rk4"`` (default) or ``"euler"``. Differentiable in ``x0``, ``us``
+        and the parameters."""
         self._check_xu(x0, us, "x0", "us", time_major=True)
         step = _integrator(method)
         dt = _check_dt(dt)

@@ -499,6 +499,19 @@ def _shapes(u_nom, A, l, u_min, u_max, scale):
     return _check_structure(u_nom, A, l, u_min, u_max, scale)
 
 
+def _as_bound(value, name: str, u_nom):
+    """A float, a sequence of n floats or a 0-d tensor as a bound tensor ``[n]`` of ``u_nom``'s dtype
+    and device (tensors ``[n]`` / ``[N, n]`` pass through unchanged)."""
+    if not isinstance(u_nom, torch.Tensor) or u_nom.ndim != 2 or (isinstance(value, torch.Tensor) and value.ndim):
+        return value
+    try:
+        t = torch.as_tensor(value, dtype=u_nom.dtype, device=u_nom.device)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"{name}: got {value!r}; accepted: a float, n = {u_nom.shape[1]} floats, "
+                         f"or a tensor [n] / [N, n]") from None
+    return t.expand(u_nom.shape[1]) if t.ndim == 0 else t
+
+
 def _check_structure(u_nom, A, l, u_min, u_max, scale):
     """Types, dtypes, devices and shapes, with a ValueError naming the first problem."""
     named = (("u_nom", u_nom), ("A", A), ("l", l), ("u_min", u_min), ("u_max", u_max))
@@ -577,14 +590,23 @@ class SafetyFilter:
 
     def solve(self, u_nom, A, l, u_min, u_max, scale=None, differentiable: bool = False
               ) -> tuple[torch.Tensor, FilterInfo]:
-        """Filter a batch. u_nom [N,n], A [N,c,n], l [N,c] (-inf: inactive row), u_min/u_max [n] or
-        [N,n], all one float dtype and device; scale [n] or [N,n] > 0 (optional): the unit of each
-        input's change in the objective. Returns u [N,n] (input dtype) and a :class:`FilterInfo`.
+        """Filter a batch: ``min ‖u − u_nom‖²`` s.t. ``A u ≥ l``, ``u_min ≤ u ≤ u_max``, per world.
+
+        Shapes (N worlds, n controls, c rows; tensors of one float dtype and device):
+        ``u_nom [N, n]``; ``A [N, c, n]`` and ``l [N, c]`` (``l = -inf``: an inactive row; c may
+        be 0), e.g. a :class:`~bundlewarp.mcbf.BarrierRows`' ``A`` and ``l``; ``u_min``, ``u_max``
+        finite, each a float (every input), n floats, a tensor ``[n]`` or ``[N, n]``;
+        ``scale [n]`` or ``[N, n]`` > 0 (optional): the unit of each input's change in the
+        objective. Returns ``u [N, n]`` (input dtype) and a :class:`FilterInfo`.
         differentiable: u carries the exact active-set gradient with respect to the inputs that
         require grad (module docstring; ``FilterInfo.exact_grad`` says per world where it holds).
         """
         if not isinstance(differentiable, bool):
             raise ValueError(f"differentiable: must be a bool, got {differentiable!r}")
+        if type(u_min) is not torch.Tensor or not u_min.ndim:
+            u_min = _as_bound(u_min, "u_min", u_nom)
+        if type(u_max) is not torch.Tensor or not u_max.ndim:
+            u_max = _as_bound(u_max, "u_max", u_nom)
         N, n, c = _shapes(u_nom, A, l, u_min, u_max, scale)
         dtype, dev = u_nom.dtype, u_nom.device
         if N == 0:

@@ -2,8 +2,16 @@
 
 The paper's bundle-weighted loss is the Mahalanobis norm of the residual under each sample's
 measurement covariance, ``(1/B) Σᵢ (f̂ᵢ − ẋᵢ)ᵀ Σᵢ⁻¹ (f̂ᵢ − ẋᵢ)``: samples whose fiber is wide
-(poor sensing) count less. :func:`mse_loss` is the unweighted ablation with the same scale
-(``Σᵢ = I``).
+(poor sensing) count less. :func:`mse_loss` is the unweighted ablation, the same formula with
+``Σᵢ = I``.
+
+Units differ, so the two never compare by value: the bundle-weighted loss is dimensionless (a
+squared Mahalanobis distance per sample; about n, the state dimension, for a model whose errors
+are exactly the measurement noise Σᵢ describes, less where Σᵢ is conservative), while the MSE is in
+the squared units of ``ẋ`` summed over its components (e.g. (m/s²)² + (rad/s)²). The trainer's
+``train`` / ``val`` / ``best_val`` numbers are in the units of its configured loss
+(``TrainConfig.loss``); to compare a bundle-trained and an MSE-trained model, evaluate both with one
+loss (or by rollout error) on the same data.
 """
 
 from __future__ import annotations
@@ -23,7 +31,8 @@ def _check_pair(pred: torch.Tensor, target: torch.Tensor) -> None:
 
 
 def mse_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """``(1/B) Σᵢ ‖predᵢ − targetᵢ‖²`` for ``pred, target [B, n]`` (sum over components)."""
+    """``(1/B) Σᵢ ‖predᵢ − targetᵢ‖²`` for ``pred, target [B, n]`` (sum over components), in the
+    squared units of ``pred``."""
     _check_pair(pred, target)
     return (pred - target).pow(2).sum(dim=1).mean()
 
@@ -33,7 +42,8 @@ def bundle_weighted_loss(pred: torch.Tensor, target: torch.Tensor, sigma: torch.
 
     ``sigma`` is either the diagonal of each ``Σᵢ`` (variances ``[B, n]``, all > 0) or the full
     matrices ``[B, n, n]`` (symmetric positive definite; solved by Cholesky, never inverted).
-    Units: ``sigma`` in the squared units of ``pred``; the loss is dimensionless.
+    Units: ``sigma`` in the squared units of ``pred``; the loss is dimensionless (module docstring:
+    it does not compare with :func:`mse_loss` by value).
     """
     _check_pair(pred, target)
     if not (torch.is_tensor(sigma) and sigma.is_floating_point()):

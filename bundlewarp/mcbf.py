@@ -76,12 +76,55 @@ def linear_class_k(gain: float = 1.0) -> Callable[[torch.Tensor], torch.Tensor]:
 
 @dataclass
 class BarrierRows:
-    """Affine safety constraints ``A u ≥ l`` and what went into them (all batched ``[N, c, …]``)."""
+    """Affine safety constraints ``A u ≥ l`` and what went into them (all batched ``[N, c, …]``).
 
-    A: torch.Tensor       # [N, c, m]
-    l: torch.Tensor       # [N, c]
-    b0: torch.Tensor      # [N, c] nominal barrier at the measured point
-    margin: torch.Tensor  # [N, c] total measurement margin subtracted from the final constraint
+    A: ``[N, c, m]`` each row's coefficients in u (``∂C/∂u``, units of C per unit of u).
+    l: ``[N, c]`` each row's bound (units of C: the barrier's units per second at relative degree
+        1, per second² at degree 2); ``-inf`` never occurs here (every barrier row is active).
+    b0: ``[N, c]`` the nominal barrier ``b0(z, env)`` at the measured point (the barrier's units,
+        e.g. metres; ≥ 0 where the measured state is safe).
+    margin: ``[N, c]`` the total margin taken off each row's condition C (units of C; so ``l``
+        exceeds the measurement-blind row's bound by exactly ``margin``): ``κ·α(L_b·δ)`` (the
+        barrier's fiber worst case through the class-K α, κ = ``α1`` or ``α1·α2``), plus the
+        first-order worst case of the Lie-derivative terms over the fiber, plus the model-error
+        term; 0 without radii (the measurement-blind CBF). A row reads ``C(u) − margin ≥ 0``.
+    """
+
+    A: torch.Tensor
+    l: torch.Tensor
+    b0: torch.Tensor
+    margin: torch.Tensor
+
+
+def _as_rows(barrier: Callable) -> Callable:
+    """``barrier`` with its output checked and shaped ``[N, c]`` (an ``[N]`` output is one row)."""
+
+    def rows(zz: torch.Tensor, ee: torch.Tensor) -> torch.Tensor:
+        val = barrier(zz, ee)
+        if isinstance(val, torch.Tensor) and val.ndim == 1 and val.shape[0] == zz.shape[0]:
+            return val[:, None]
+        if not (isinstance(val, torch.Tensor) and val.ndim == 2 and val.shape[0] == zz.shape[0]):
+            raise ValueError(f"barrier: returned {tuple(getattr(val, 'shape', ()))} for z of shape "
+                             f"{tuple(zz.shape)}; accepted: a tensor [N] (one row) or [N, c] (c rows), "
+                             f"N = {zz.shape[0]}")
+        return val
+
+    return rows
+
+
+class _CheckedModel:
+    """``model`` with its output checked to be ``ż [N, d]`` (``control_affine`` forwarded)."""
+
+    def __init__(self, model: Callable):
+        self.model = model
+        self.control_affine = getattr(model, "control_affine", False)
+
+    def __call__(self, zz: torch.Tensor, uu: torch.Tensor) -> torch.Tensor:
+        out = self.model(zz, uu)
+        if not (isinstance(out, torch.Tensor) and out.shape == zz.shape):
+            raise ValueError(f"model: returned {tuple(getattr(out, 'shape', ()))} for z {tuple(zz.shape)}, "
+                             f"u {tuple(uu.shape)}; accepted: ż of z's shape [N, {zz.shape[1]}]")
+        return out
 
 
 def _row_grads(val: torch.Tensor, inputs: tuple[torch.Tensor, ...], create_graph: bool = False
@@ -320,7 +363,7 @@ def _stacked_rows(barrier, model, z, env, u0, c, config_dim, relative_degree, al
     A = rows(A)
     c_val = rows(c_val) - coef * shrink
     l = -(c_val - c_margin) + (A * u0.unsqueeze(1)).sum(-1)
-    return BarrierRows(A=A.detach(), l=l.detach(), b0=rows(b0), margin=c_margin + shrink)
+    return BarrierRows(A=A.detach(), l=l.detach(), b0=rows(b0), margin=c_margin + coef * shrink)
 
 
 def barrier_rows(barrier: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], model: Callable,
@@ -331,10 +374,14 @@ def barrier_rows(barrier: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], 
                  model_error: torch.Tensor | None = None, stacked: bool | None = None) -> BarrierRows:
     """Affine CBF rows in u for every world.
 
+    Returns a :class:`BarrierRows` (``A [N, c, m]``, ``l [N, c]``: the filter's rows ``A u ≥ l``).
+
     Args:
-        barrier: ``b0(z [N, d], env [N, e]) -> [N, c]``, depends on the configuration ``z[:, :config_dim]``.
+        barrier: ``b0(z [N, d], env [N, e]) -> [N, c]`` (or ``[N]``: one row), depends on the
+            configuration ``z[:, :config_dim]`` at relative degree 2.
         model: ``f̂(z, u) -> ż [N, d]``; for relative degree 2 its ``[:, config_dim:]`` part is ``q̈``.
-        z, env: the measured learned state and environment estimate.
+        z, env: the measured learned state ``[N, d]`` and environment estimate ``[N, e]`` (``e ≥ 1``;
+            pass ``z.new_zeros(N, 1)`` when the barrier reads no environment).
         u_nom: ``[N, m]`` linearisation point (the nominal control).
         z_radius ``[N, d]``, env_radius ``[N]`` or ``[N, B]``: fiber radius bounds (``[N, B]``: env's
             columns in B equal consecutive blocks, each within its own radius, e.g. K obstacle
@@ -349,7 +396,10 @@ def barrier_rows(barrier: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], 
             ``True``: taken without the probe (the caller vouches for batch independence; any
             model); ``False``: the general path (the reference).
     """
+    if not (isinstance(z, torch.Tensor) and z.ndim == 2):
+        raise ValueError(f"z: shape {tuple(getattr(z, 'shape', ()))}; accepted: [N, d]")
     n, d = z.shape
+    barrier, model = _as_rows(barrier), _CheckedModel(model)
     if u_nom.ndim != 2 or u_nom.shape[0] != n:
         raise ValueError(f"u_nom: shape {tuple(u_nom.shape)}; accepted: [{n}, m]")
     if env.ndim != 2 or env.shape[0] != n:
@@ -415,14 +465,14 @@ def barrier_rows(barrier: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], 
         g_u, g_dz = _row_grads(c_val, (uu, dz))                                    # [c, N, ·]
     A = g_u.transpose(0, 1)
     c_val = c_val.detach()
+    coef = alpha1 if relative_degree == 1 else alpha1 * alpha2
     if robust:
         # C = coef·b + rest(z, env): the b term is already a certified lower bound (b ≤ b0_true),
         # so only the rest (the Lie-derivative terms) takes a worst case of its own.
-        coef = alpha1 if relative_degree == 1 else alpha1 * alpha2
         _, c_margin = _worst_case(lambda zz, ee: constraint(zz, ee, u0) - coef * barrier(zz, ee), z, env, zr, er)
         if model_error is not None:
             c_margin = c_margin + (g_dz.abs() * model_error).sum(-1).T
     else:
         c_margin = torch.zeros_like(c_val)
     l = -(c_val - c_margin) + (A * u0.unsqueeze(1)).sum(-1)
-    return BarrierRows(A=A.detach(), l=l.detach(), b0=b0_val, margin=c_margin + shrink)
+    return BarrierRows(A=A.detach(), l=l.detach(), b0=b0_val, margin=c_margin + coef * shrink)

@@ -340,7 +340,8 @@ def _bad_inputs():
         ("u_min, u_max", (u_nom, A, l, hi, lo)),
         ("dtype", (u_nom.int(), A, l, lo, hi)),
         ("A: dtype", (u_nom, A.float(), l, lo, hi)),
-        ("u_max", (u_nom, A, l, lo, hi.numpy())),
+        ("u_max", (u_nom, A, l, lo, "wide")),
+        ("u_max", (u_nom, A, l, lo, [1.0, 2.0])),  # floats are accepted, n of them
     ]
 
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from ..sensors import SensorArray
+from ..sensors import SensorArray, _to_implement
 
 
 @dataclass(frozen=True)
@@ -58,6 +58,26 @@ class Episode:
     seed: int = 0
 
 
+#: How ``Scene.step`` treats a control beyond its bounds (:meth:`Scene.set_saturation`).
+SATURATIONS = ("clip", "smooth")
+#: Width of the smooth saturation's bend, as a share of each channel's half range.
+SMOOTH_BAND = 0.1
+
+
+def smooth_clip(u: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, band: float = SMOOTH_BAND) -> torch.Tensor:
+    """A C¹ saturation of ``u [N, m]`` into the open box ``(lo, hi)`` (``[m]`` each): the identity
+    on the inner ``1 − band`` of each half range, then ``k + band·tanh((s − k)/band)`` (``s`` the
+    normalised distance from the centre, ``k = 1 − band``) up to the bound. Its derivative is 1
+    inside, ``sech²(1) ≈ 0.42`` at the bound, positive beyond (decaying as sech²: 2.5e-5 half a
+    half range out); a control commanded at the bound applies ``1 − 0.24·band`` of the half
+    range. Channels with ``lo == hi`` read ``lo``."""
+    mid, half = 0.5 * (hi + lo), 0.5 * (hi - lo)
+    s = (u - mid) / torch.where(half > 0, half, torch.ones_like(half))
+    k = 1.0 - band
+    bent = torch.sign(s) * (k + band * torch.tanh((s.abs() - k).clamp_min(0.0) / band))
+    return torch.where(s.abs() <= k, u, mid + half * bent)
+
+
 def parse_device(device) -> torch.device:
     """``device`` as a ``torch.device``; only CPU and CUDA are accepted."""
     try:
@@ -95,9 +115,36 @@ class Scene:
 
     #: Per-world parameters an episode must carry, name -> trailing shape (``[N, *shape]``).
     PARAM_SHAPES: dict[str, tuple[int, ...]] = {}
+    #: One of :data:`SATURATIONS` (:meth:`set_saturation`).
+    saturation: str = "clip"
 
     def reset(self, seed: int) -> Episode:
-        raise NotImplementedError
+        """Sample one batch of protocol trials (start states, goals, obstacles, parameters)."""
+        raise NotImplementedError(_to_implement(self, "reset(seed) -> Episode"))
+
+    # -- control saturation --------------------------------------------------------------------
+    def set_saturation(self, mode: str) -> None:
+        """How :meth:`step` treats a control beyond ``spec.control_min/max``.
+
+        ``"clip"`` (default, the plant): the control is clamped to its bounds, so the gradient of
+        anything downstream with respect to a control on or beyond its bound is exactly zero
+        (and a finite difference there is one-sided). ``"smooth"``: the control passes through
+        :func:`smooth_clip` first (identity on the inner 90 % of each half range, a tanh bend to
+        the bound), so every control has a nonzero gradient, at the price of applying slightly
+        less than the bound when the bound is commanded. The safety filter's box keeps filtered
+        controls inside the bounds either way; the internal limits of a plant (rotor speeds,
+        muscle activations in [0, 1]) stay hard."""
+        if mode not in SATURATIONS:
+            raise ValueError(f"saturation: got {mode!r}; accepted: {SATURATIONS}")
+        self.saturation = mode
+
+    def saturate(self, u: torch.Tensor) -> torch.Tensor:
+        """``u [N, m]`` as :meth:`step` passes it to the plant's own clamp (:meth:`set_saturation`)."""
+        if self.saturation == "clip":
+            return u
+        lo = torch.tensor(self.spec.control_min, dtype=u.dtype, device=u.device)
+        hi = torch.tensor(self.spec.control_max, dtype=u.dtype, device=u.device)
+        return smooth_clip(u, lo, hi)
 
     # -- input checks shared by the scenes -----------------------------------------------------
     def check_tensor(self, name: str, t, width: int) -> None:
@@ -121,15 +168,18 @@ class Scene:
         return {k: params[k].detach().clone() for k in self.PARAM_SHAPES}
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        raise NotImplementedError
+        """``x [N, state_dim]``, ``u [N, control_dim]`` -> ``x_next`` one ``spec.dt`` later,
+        differentiable in x and u. Controls beyond the bounds saturate (:meth:`set_saturation`:
+        clipped by default, with zero gradient there)."""
+        raise NotImplementedError(_to_implement(self, "step(x [N, n], u [N, m]) -> x_next [N, n]"))
 
     def constraints(self, x: torch.Tensor) -> torch.Tensor:
         """True safety margins ``h [N, c]``, safe when ``>= 0`` (metres or radians)."""
-        raise NotImplementedError
+        raise NotImplementedError(_to_implement(self, "constraints(x [N, n]) -> h [N, c]"))
 
     def learn_state(self, x: torch.Tensor) -> torch.Tensor:
         """``z [N, learn_dim]``, laid out ``[q, q̇]``."""
-        raise NotImplementedError
+        raise NotImplementedError(_to_implement(self, "learn_state(x [N, n]) -> z [N, learn_dim]"))
 
     def symmetry(self):
         """The group acting on the learned state that the dynamics respect (a
@@ -152,7 +202,7 @@ class Scene:
     def position(self, x: torch.Tensor) -> torch.Tensor:
         """What the protocol's goal and path length refer to, ``[N, p]`` (a position in metres for
         the robots); ``Episode.goal[:, :p]`` is its goal."""
-        raise NotImplementedError
+        raise NotImplementedError(_to_implement(self, "position(x [N, n]) -> [N, p]"))
 
     def obstacle_spheres(self, episode: Episode) -> tuple[torch.Tensor, torch.Tensor] | None:
         """Obstacles to draw in the trajectory plot as ``(centres [N, K, 3], radii [N, K])`` metres
@@ -161,11 +211,11 @@ class Scene:
 
     def nominal_controller(self, z_hat: torch.Tensor, episode: Episode) -> torch.Tensor:
         """``u_nom [N, m]`` from the estimated learned state (never the true state)."""
-        raise NotImplementedError
+        raise NotImplementedError(_to_implement(self, "nominal_controller(z_hat [N, d], episode) -> u_nom [N, m]"))
 
     def success(self, record: dict[str, torch.Tensor]) -> torch.Tensor:
         """``[N] bool`` by the protocol's criteria from a rollout record (``"x": [T+1, N, n]``)."""
-        raise NotImplementedError
+        raise NotImplementedError(_to_implement(self, "success(record) -> [N] bool"))
 
     def fallback_action(self, obs, hold: torch.Tensor | None = None) -> torch.Tensor:
         """``u [N, m]``: the scene's safe degradation (hover, brake, the safe-side input) from an
@@ -178,7 +228,8 @@ class Scene:
     def state_measurement(self, y: torch.Tensor, radius: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The learned state as read from the measurement: ``(z_meas [N, d], z_radius [N, d])``,
         ``z_radius`` bounding ``|z_meas − z|`` per component (from the fiber radius bound)."""
-        raise NotImplementedError
+        raise NotImplementedError(_to_implement(self, "state_measurement(y [N, k], radius [N, k]) "
+                                                      "-> (z_meas [N, d], z_radius [N, d])"))
 
     def estimator_radius(self, z_radius: torch.Tensor) -> torch.Tensor:
         """``[N, d]``: the radius by which the state estimator weighs the reading (its measurement
@@ -191,9 +242,10 @@ class Scene:
                              ) -> tuple[torch.Tensor, torch.Tensor]:
         """What the sensors say about the environment, ``(env [N, e], env_radius [N])``, with
         ``env_radius`` bounding ``‖env − env_true‖`` (e.g. the obstacle centre in world frame)."""
-        raise NotImplementedError
+        raise NotImplementedError(_to_implement(self, "environment_estimate(y, radius, z_meas) "
+                                                      "-> (env [N, e], env_radius [N])"))
 
     def barrier(self, z: torch.Tensor, env: torch.Tensor) -> torch.Tensor:
         """Nominal barrier ``b0(z, env) -> [N, c]`` (depends on the configuration part of z),
         differentiable in both; ``b0 >= 0`` is the safe set."""
-        raise NotImplementedError
+        raise NotImplementedError(_to_implement(self, "barrier(z [N, d], env [N, e]) -> b0 [N, c]"))

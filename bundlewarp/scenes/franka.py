@@ -709,11 +709,13 @@ class FrankaScene(Scene):
 
     # -- dynamics -----------------------------------------------------------------------------
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """One control step: ``x [N, 14]``, joint torques ``u [N, 7]`` N m (clamped to ±τ_max)
-        -> ``x_next [N, 14]``. Differentiable in x and u (Warp tape, per-step solver buffers)."""
+        """One control step: ``x [N, 14]``, joint torques ``u [N, 7]`` N m (clamped to ±τ_max:
+        zero gradient beyond unless ``saturation="smooth"``, see
+        :meth:`~bundlewarp.scenes.base.Scene.set_saturation`) -> ``x_next [N, 14]``.
+        Differentiable in x and u (Warp tape, per-step solver buffers)."""
         self.check_tensor("x", x, 2 * DOF)
         self.check_tensor("u", u, DOF)
-        return warp_call(self._step_op, x, u)[0]
+        return warp_call(self._step_op, x, self.saturate(u).contiguous())[0]
 
     def friction(self, qd: torch.Tensor, params: dict | None = None) -> torch.Tensor:
         """Joint friction torque ``b q̇ + f_c tanh(q̇ / v_s)`` [N m] ``[N, 7]`` (true per-world

@@ -247,7 +247,7 @@ class GridScene(ProcessScene):
         self.check_tensor("x", x, self.spec.state_dim)
         self.check_tensor("u", u, 4)
         x = self._with_load(x)
-        u = self.clamp_control(u)
+        u = self.clamp_control(self.saturate(u))  # clipped: zero gradient beyond the bounds (set_saturation)
         frame = torch.cat([x[:, 4:8], self.rocof(x)], dim=1)
         ode = self.integrate(x[:, :ODE_DIM], u)
         buffer = torch.cat([frame, x[:, ODE_DIM:ODE_DIM + (DELAY_STEPS - 1) * FRAME]], dim=1)

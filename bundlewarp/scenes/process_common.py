@@ -207,10 +207,12 @@ class ProcessScene(Scene):
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """One control period: ``x [N, state_dim]``, ``u [N, control_dim]`` (clamped to the
-        bounds) -> ``x [N, state_dim]``. Differentiable in x and u."""
+        bounds: zero gradient beyond unless ``saturation="smooth"``, see
+        :meth:`~bundlewarp.scenes.base.Scene.set_saturation`) -> ``x [N, state_dim]``.
+        Differentiable in x and u."""
         self.check_tensor("x", x, self.spec.state_dim)
         self.check_tensor("u", u, self.spec.control_dim)
-        return self.integrate(x, self.clamp_control(u))
+        return self.integrate(x, self.clamp_control(self.saturate(u)))
 
     def clamp_control(self, u: torch.Tensor) -> torch.Tensor:
         lo = torch.tensor(self.spec.control_min, device=u.device)

@@ -500,10 +500,12 @@ class QuadrotorScene(Scene):
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """One control step: ``x [N, 13]``, ``u = a_cmd [N, 3]`` m/s² (clamped to the control
-        bounds by the firmware) -> ``x_next [N, 13]``. Differentiable in x and u."""
+        bounds by the firmware: zero gradient beyond them unless ``saturation="smooth"``, see
+        :meth:`~bundlewarp.scenes.base.Scene.set_saturation`) -> ``x_next [N, 13]``.
+        Differentiable in x and u."""
         self._check_state(x)
         self.check_tensor("u", u, 3)
-        return warp_call(self._step_op, x, u)[0]
+        return warp_call(self._step_op, x, self.saturate(u).contiguous())[0]
 
     def step_rotors(self, x: torch.Tensor, omega_rpm: torch.Tensor) -> torch.Tensor:
         """Raw level: rotor speeds ``omega_rpm [N, 4]`` (rotor order in ``kernels.quadrotor``,

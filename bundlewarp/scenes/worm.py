@@ -727,9 +727,12 @@ class WormScene(Scene):
 
     def step(self, x: torch.Tensor, u: torch.Tensor, params: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
         """One control step (``spec.dt``): ``u = [drive, steer] [N, 2]`` through the pattern
-        generator. Differentiable in x, u and ``params`` (``mu, lam, muscle [N]``)."""
+        generator (clamped to the bounds: zero gradient beyond unless ``saturation="smooth"``, see
+        :meth:`~bundlewarp.scenes.base.Scene.set_saturation`). Differentiable in x, u and
+        ``params`` (``mu, lam, muscle [N]``)."""
         self.check_tensor("x", x, self.spec.state_dim)
         self.check_tensor("u", u, 2)
+        u = self.saturate(u)
         k = torch.arange(self.steps_per_control, device=self.device, dtype=torch.float32)
         phases = x[:, 0][None, :] + (2 * math.pi * GAIT_FREQ * MPM_DT) * k[:, None]  # [T, N]
         return self._advance(x, self.muscle_pattern(phases, u), params)
