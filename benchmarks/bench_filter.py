@@ -19,12 +19,10 @@ wrong optima, NaN and untruthful statuses. Prints a table and writes JSON atomic
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -39,6 +37,7 @@ from bundlewarp.filter import BACKENDS, SafetyFilter
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import test_filter_fuzz as fuzz  # noqa: E402  (the fuzz generator and checks, shared with the tests)
+from benchlib import row, write_json  # noqa: E402
 
 WORLDS = (1, 64, 1024, 4096)
 CONTROLS = (4, 7)
@@ -132,7 +131,8 @@ def timed(fn, repeats, calls=1):
     return statistics.median(times), result
 
 
-def bench_case(N, n, c, repeats, sample, proxsuite_threads):
+def bench_case(N, n, c, repeats, sample, proxsuite_threads, backends=None):
+    """The rows of one problem size: each of our ``backends`` (default every one) and each reference."""
     tensors = problems(N, n, c, seed=1000 * n + 10 * c + N)
     arrays = [t.numpy() for t in tensors]
     u_ref, _ = daqp_loop(*arrays, N)
@@ -152,7 +152,7 @@ def bench_case(N, n, c, repeats, sample, proxsuite_threads):
         rows.append(row)
 
     calls = 200 if N == 1 else 1
-    for backend in [b for b in BACKENDS if b != "closed_form" or c == 1]:
+    for backend in [b for b in (backends or BACKENDS) if b != "closed_form" or c == 1]:
         filt = SafetyFilter(backend, num_threads=proxsuite_threads if N >= 64 else 1)
         seconds, (u, info) = timed(lambda: filt.solve(*tensors), repeats, calls)
         record(f"ours:{backend}", seconds, u.numpy(), N, info)
@@ -207,12 +207,30 @@ def table(rows):
     return "\n".join(lines)
 
 
-def write_atomic(path: Path, payload: dict):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(payload, f, indent=1)
-    os.replace(tmp, path)
+REFERENCES = {"daqp.solve loop (reference)": "DAQP loop (daqp.solve)", "daqp C solve_time": "DAQP own C solve time",
+              "proxsuite bare BatchQP": "ProxSuite BatchQP (exact settings)", "clarabel loop": "Clarabel loop"}
+
+
+def run(quick: bool = False) -> list[dict]:
+    """``bundlewarp bench`` rows: the whole default ``SafetyFilter.solve`` call (backend ``auto``)
+    beside each reference on the same problems, seconds per QP (wall; thread CPU time and the max
+    error against DAQP in the extras). One torch and ProxSuite thread. Quick: N = 1, 256 at n = 7,
+    c = 4, one repeat; else N = 1, 64, 4096 at (n, c) = (4, 1), (7, 4), (7, 8), five repeats."""
+    torch.set_num_threads(1)
+    worlds, shapes = ((1, 256), ((7, 4),)) if quick else ((1, 64, 4096), ((4, 1), (7, 4), (7, 8)))
+    repeats, sample = (1, 16) if quick else (5, 64)
+    rows = []
+    for N in worlds:
+        for n, c in shapes:
+            detail = bench_case(N, n, c, repeats, sample, 1, backends=("auto",))
+            ours = detail[0]
+            for r in detail[1:]:
+                rows.append(row("filter", f"N={N} n={n} c={c}+box", "SafetyFilter.solve (auto)", 1e-6 * ours["us_per_qp"],
+                                "per QP", REFERENCES[r["method"]], 1e-6 * r["us_per_qp"], True,
+                                ours_cpu_s=1e-6 * ours["cpu_us_per_qp"], reference_cpu_s=1e-6 * r["cpu_us_per_qp"],
+                                ours_max_err=ours["max_err"], reference_max_err=r["max_err"],
+                                reference_sampled=r["sampled"]))
+    return rows
 
 
 def main(argv=None):
@@ -277,7 +295,7 @@ def main(argv=None):
         for e in examples:
             print(f"  {e}")
     print("\n".join(f"note: {x}" for x in notes))
-    write_atomic(args.out, payload)
+    write_json(args.out, payload)
     print(f"wrote {args.out}")
 
 

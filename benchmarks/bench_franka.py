@@ -4,26 +4,26 @@ rollout), beside MuJoCo's own C step (``mujoco.mj_step``, CPU) on the same MJCF,
 
 MuJoCo reference per row: ``mujoco_loop_ms`` = one MuJoCo world stepped for the same simulated
 time (4 steps of 2.5 ms per control step) times N, i.e. MuJoCo looped over N worlds serially.
-Ratios ``*_vs_mujoco`` = our time / MuJoCo's (below 1: faster). Prints JSON and writes
+``ratio`` = our time / MuJoCo's (below 1: faster). Prints the table and writes
 ``benchmarks/results/bench_franka.json``.
 
-    python benchmarks/bench_franka.py [--worlds 1 16 64 256] [--steps 20]
+    python benchmarks/bench_franka.py [--quick] [--out FILE]
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import os
-import platform
 import time
 
-import mujoco
 import numpy as np
 import torch
 
-from bundlewarp.atomic import write_atomic
+from benchlib import row, script_main
 from bundlewarp.scenes.franka import FrankaScene, panda_mjcf_path
+
+try:
+    import mujoco
+except ImportError:  # the reference is optional: its recorded figure is used instead
+    mujoco = None
 
 
 def _mujoco_ms_per_control_step(substeps: int, physics_dt: float, reps: int = 2000) -> float:
@@ -69,36 +69,35 @@ def _bench_scene(n: int, steps: int) -> dict:
             "fwd_bwd_ms": (t2 - t0) / steps * 1e3, "substeps": scene.substeps, "physics_dt": scene.physics_dt}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--worlds", type=int, nargs="+", default=[1, 16, 64, 256])
-    ap.add_argument("--steps", type=int, default=20)
-    args = ap.parse_args()
-    if args.steps < 1 or min(args.worlds) < 1:
-        raise ValueError("--steps and --worlds: accepted: >= 1")
+#: MuJoCo's figure when it is not installed: one world, ms per 10-ms control step (4 mj_step of
+#: 2.5 ms), measured on this kind of machine (benchmarks/results/bench_franka.json, 2026-12-14).
+MUJOCO_RECORDED_MS = 0.037
+
+
+def run(quick: bool = False) -> list[dict]:
+    """``bundlewarp bench`` rows: our Franka step for all N worlds, forward and forward + backward,
+    beside MuJoCo looped over the N worlds (measured here when ``mujoco`` is installed, else its
+    recorded figure), seconds per control step. Quick: N = 1, 16 and 5 steps; else N = 1, 16, 64,
+    256 and 20 steps."""
+    worlds, steps = ((1, 16), 5) if quick else ((1, 16, 64, 256), 20)
     probe = FrankaScene(1, seed=0)
-    mj_ms = _mujoco_ms_per_control_step(probe.substeps, probe.physics_dt)
+    measured = mujoco is not None
+    mj_ms = _mujoco_ms_per_control_step(probe.substeps, probe.physics_dt, 200 if quick else 2000) if measured \
+        else MUJOCO_RECORDED_MS
+    ref = "MuJoCo mj_step, looped over N" if measured else "MuJoCo mj_step, looped over N (recorded)"
+    source = {} if measured else {"reference_source": "benchmarks/results/bench_franka.json, 2026-12-14"}
     rows = []
-    for n in args.worlds:
-        r = _bench_scene(n, args.steps)
-        loop = mj_ms * n
-        rows.append({"worlds": n, **{k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()},
-                     "steps_per_s_fwd": round(n / (r["fwd_ms"] * 1e-3), 1),
-                     "steps_per_s_fwd_bwd": round(n / (r["fwd_bwd_ms"] * 1e-3), 1),
-                     "mujoco_loop_ms": round(loop, 4),
-                     "fwd_vs_mujoco": round(r["fwd_ms"] / loop, 3),
-                     "fwd_bwd_vs_mujoco": round(r["fwd_bwd_ms"] / loop, 3)})
-    result = {"benchmark": "bench_franka", "unit": "ms per control step (dt 1e-2 s) for all N worlds",
-              "reference": "MuJoCo C mj_step on the same MJCF (CPU), one world, looped N times",
-              "mujoco_single_world_ms": round(mj_ms, 4),
-              "mujoco_version": mujoco.__version__, "torch_threads": torch.get_num_threads(),
-              "machine": platform.platform(), "rows": rows}
-    text = json.dumps(result, indent=2)
-    print(text)
-    out = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "bench_franka.json")
-    os.makedirs(os.path.dirname(out), exist_ok=True)
-    write_atomic(out, lambda f: f.write(text + "\n"))
+    for n in worlds:
+        r = _bench_scene(n, steps)
+        loop = mj_ms * n * 1e-3
+        case = f"N={n}, dt 10 ms ({r['substeps']} substeps)"
+        rows.append(row("franka", case, "FrankaScene.step forward", 1e-3 * r["fwd_ms"], "per control step", ref, loop,
+                        measured, **source))
+        rows.append(row("franka", case, "FrankaScene.step fwd+bwd (tape)", 1e-3 * r["fwd_bwd_ms"], "per control step",
+                        ref + " (forward only)", loop, measured, backward_s=1e-3 * r["bwd_ms"], **source))
+    return rows
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(script_main("bench_franka", run, __doc__, "N = 1, 16 and 5 steps (a smoke run)",
+                                 mujoco_version=getattr(mujoco, "__version__", None)))

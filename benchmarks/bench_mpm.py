@@ -3,22 +3,21 @@
 beside the paper simulator's figure measured on this machine (Genesis 1.4.5: 7.4 ms per substep
 forward, ~0.45 s per 5e-4 s step backward; ../shared/PLATFORM.md). Wall and process CPU time
 are both reported: Warp CPU kernels run single-threaded in this process, so CPU time is the
-compute cost when other jobs share the cores (wall time then includes waiting). If ``genesis`` is importable it
-is not run here (not installed on this machine); the reference is the measured figure.
+compute cost when other jobs share the cores (wall time then includes waiting). Genesis is not
+run by this script (not installed on this machine, and its worm set-up is not scripted here): the
+reference is the recorded figure, marked as such.
 
-Usage: python benchmarks/bench_mpm.py [--worlds 1 4] [--steps 4]
+Usage: python benchmarks/bench_mpm.py [--quick] [--out FILE]
 """
 
 from __future__ import annotations
 
-import argparse
 import importlib.util
-import json
-import os
 import time
 
 import torch
 
+from benchlib import row, script_main
 from bundlewarp.scenes.worm import MPM_DT, WormScene, simulate
 
 GENESIS = {"forward_ms_per_substep": 7.4, "backward_s_per_step": 0.45, "particles": 3750,
@@ -51,19 +50,24 @@ def bench(worlds: int, steps: int) -> dict:
             "speedup_forward_vs_genesis": GENESIS["forward_ms_per_substep"] / (1e3 * fwd / sub / worlds)}
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--worlds", type=int, nargs="+", default=[1, 4])
-    ap.add_argument("--steps", type=int, default=4)
-    args = ap.parse_args()
-    rows = [bench(n, args.steps) for n in args.worlds]
-    out = {"ours": rows, "reference": GENESIS,
-           "genesis_installed": importlib.util.find_spec("genesis") is not None}
-    print(json.dumps(out, indent=2))
-    os.makedirs(os.path.join(os.path.dirname(__file__), "results"), exist_ok=True)
-    with open(os.path.join(os.path.dirname(__file__), "results", "bench_mpm.json"), "w") as f:
-        json.dump(out, f, indent=2)
+def run(quick: bool = False) -> list[dict]:
+    """``bundlewarp bench`` rows: our substep forward (process CPU time per world; wall time in the
+    extras) and our backward per 5e-4 s step beside Genesis's figures. Genesis is not run here
+    (its worm set-up is not scripted in this repository): the rows say so (``reference_measured``
+    false) whether or not it is installed. Quick: one world, one step; else 1 and 4 worlds, 4 steps."""
+    worlds, steps = ((1,), 1) if quick else ((1, 4), 4)
+    source = {"reference_source": GENESIS["source"], "genesis_installed": importlib.util.find_spec("genesis") is not None}
+    rows = []
+    for n in worlds:
+        r = bench(n, steps)
+        case = f"worm paper scale, {r['particles_per_world']} particles, N={n}"
+        rows.append(row("mpm", case, "MLS-MPM substep forward (CPU time)", 1e-3 * r["forward_cpu_ms_per_substep_per_world"],
+                        "per substep per world", "Genesis 1.4.5 substep", 1e-3 * GENESIS["forward_ms_per_substep"], False,
+                        wall_s=1e-3 * r["forward_ms_per_substep_per_world"], **source))
+        rows.append(row("mpm", case, "MLS-MPM backward (tape)", r["backward_s_per_step"], "per 5e-4 s step",
+                        "Genesis 1.4.5 backward", GENESIS["backward_s_per_step"], False, **source))
+    return rows
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(script_main("bench_mpm", run, __doc__, "one world, one step (a smoke run)", reference=GENESIS))

@@ -1,6 +1,6 @@
 """Robust HOCBF barrier rows: the row-stacked path beside the general path, per world-step.
 
-    python benchmarks/bench_rows.py [--quick] [--worlds 1,64,256] [--out benchmarks/results/bench_rows.json]
+    python benchmarks/bench_rows.py [--quick] [--out benchmarks/results/bench_rows.json]
 
 For the Franka (the scene's barrier: 7 joint-limit rows, the table row and one row per cube through
 the screw-Jacobian FK; 14-D state) and the quadrotor (one row per obstacle + the arena rows; 6-D state), it builds the measurement-robust rows
@@ -14,17 +14,13 @@ rows (float32 here; the tests check 1e-10 in float64), and writes JSON atomicall
 
 from __future__ import annotations
 
-import argparse
-import json
-import os
-import platform
 import statistics
-import tempfile
+import sys
 import time
-from pathlib import Path
 
 import torch
 
+from benchlib import row, script_main
 from bundlewarp.dynamics import NeuralODE
 from bundlewarp.mcbf import barrier_rows
 from bundlewarp.scenes import make
@@ -105,51 +101,38 @@ def bench_scene(name: str, worlds, repeats: int) -> list[dict]:
         t_gen, r_gen = timed(call(False), max(1, repeats // 2) if n > 64 else repeats)
         t_auto, r_auto = timed(call(None), repeats)
         scale = max(r_gen.l.abs().max().item(), 1.0)
-        row = {"scene": name, "worlds": n, "rows": int(r_gen.l.shape[1]), "state_dim": int(z.shape[1]),
-               "general_ms": 1e3 * t_gen, "stacked_ms": 1e3 * t_auto,
-               "general_us_per_world": 1e6 * t_gen / n, "stacked_us_per_world": 1e6 * t_auto / n,
-               "speedup": t_gen / t_auto,
-               "max_abs_diff_A": (r_gen.A - r_auto.A).abs().max().item(),
-               "max_rel_diff_l": (r_gen.l - r_auto.l).abs().max().item() / scale,
-               "max_abs_diff_margin": (r_gen.margin - r_auto.margin).abs().max().item()}
-        rows_out.append(row)
-        print(f"{name:9s} N={n:4d} c={row['rows']:2d} | general {row['general_ms']:9.1f} ms "
-              f"{row['general_us_per_world']:9.0f} µs/world | stacked {row['stacked_ms']:8.1f} ms "
-              f"{row['stacked_us_per_world']:8.0f} µs/world | x{row['speedup']:6.1f} | "
-              f"|ΔA| {row['max_abs_diff_A']:.1e} |Δl|/|l| {row['max_rel_diff_l']:.1e}", flush=True)
+        r = {"scene": name, "worlds": n, "rows": int(r_gen.l.shape[1]), "state_dim": int(z.shape[1]),
+             "general_ms": 1e3 * t_gen, "stacked_ms": 1e3 * t_auto,
+             "general_us_per_world": 1e6 * t_gen / n, "stacked_us_per_world": 1e6 * t_auto / n,
+             "speedup": t_gen / t_auto,
+             "max_abs_diff_A": (r_gen.A - r_auto.A).abs().max().item(),
+             "max_rel_diff_l": (r_gen.l - r_auto.l).abs().max().item() / scale,
+             "max_abs_diff_margin": (r_gen.margin - r_auto.margin).abs().max().item()}
+        rows_out.append(r)
+        print(f"{name:9s} N={n:4d} c={r['rows']:2d} | general {r['general_ms']:9.1f} ms "
+              f"{r['general_us_per_world']:9.0f} µs/world | stacked {r['stacked_ms']:8.1f} ms "
+              f"{r['stacked_us_per_world']:8.0f} µs/world | x{r['speedup']:6.1f} | "
+              f"|ΔA| {r['max_abs_diff_A']:.1e} |Δl|/|l| {r['max_rel_diff_l']:.1e}", file=sys.stderr, flush=True)
     return rows_out
 
 
-def write_json_atomic(path: str, obj) -> None:
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(tmp, path)
-
-
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true", help="worlds 1, 16 and one repeat (a smoke test)")
-    p.add_argument("--worlds", default=None, help="comma-separated world counts (default 1,64,256)")
-    p.add_argument("--scenes", default="franka,quadrotor")
-    p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--out", default="benchmarks/results/bench_rows.json")
-    args = p.parse_args(argv)
-    worlds = tuple(int(w) for w in args.worlds.split(",")) if args.worlds else ((1, 16) if args.quick else WORLDS)
-    repeats = 1 if args.quick else args.repeats
+def run(quick: bool = False) -> list[dict]:
+    """``bundlewarp bench`` rows: the row-stacked barrier rows beside the general path (our own
+    reference: one autograd pass per row) on the same inputs, seconds per world-step, Franka and
+    quadrotor. Quick: N = 1, 16, one repeat; else N = 1, 64, 256, five repeats."""
     torch.set_num_threads(1)
-    results = []
-    for name in args.scenes.split(","):
-        results += bench_scene(name, worlds, repeats)
-    write_json_atomic(args.out, {
-        "what": "robust HOCBF rows (radii + model error), general path vs row-stacked path, float32, 1 thread",
-        "torch": torch.__version__, "python": platform.python_version(), "machine": platform.machine(),
-        "cpu_count": os.cpu_count(), "load_average": os.getloadavg(), "repeats": repeats,
-        "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "results": results})
-    print(f"wrote {args.out}")
-    return 0
+    worlds, repeats = ((1, 16), 1) if quick else (WORLDS, 5)
+    rows = []
+    for name in CASES:
+        for r in bench_scene(name, worlds, repeats):
+            rows.append(row("rows", f"{name} N={r['worlds']} c={r['rows']}", "barrier_rows (stacked)",
+                            1e-6 * r["stacked_us_per_world"], "per world-step", "barrier_rows (general path)",
+                            1e-6 * r["general_us_per_world"], True, max_abs_diff_A=r["max_abs_diff_A"],
+                            max_rel_diff_l=r["max_rel_diff_l"], max_abs_diff_margin=r["max_abs_diff_margin"]))
+    return rows
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(script_main("bench_rows", run, __doc__, "worlds 1, 16 and one repeat (a smoke test)",
+                                 what="robust HOCBF rows (radii + model error), general path vs row-stacked "
+                                      "path, float32, 1 thread"))

@@ -1,0 +1,58 @@
+"""``bundlewarp bench``: the benchmarks found by their ``run`` function, one JSON with the
+side-by-side fields, references measured in the same run (or marked), bad input named. No
+timing is asserted: only that the figures are there and agree with each other."""
+
+import json
+import math
+
+from bundlewarp.cli import main
+from bundlewarp.commands.bench import available, load
+
+FIELDS = {"name", "case", "ours", "ours_s", "unit", "reference", "reference_s", "ratio", "reference_measured"}
+
+
+def exit_status(argv) -> int:
+    try:
+        return main(argv)
+    except SystemExit as err:
+        return err.code
+
+
+def test_every_benchmark_has_the_one_interface():
+    names = available()
+    assert {"filter", "filter_grad", "franka", "mpm", "rows"} <= set(names) and "monitor" not in names
+    for name in names:
+        assert callable(load(name).run)
+
+
+def test_quick_filter_bench_writes_the_side_by_side_rows(tmp_path, capsys):
+    out = tmp_path / "x.json"
+    assert main(["bench", "--only", "filter", "--quick", "--out", str(out)]) == 0
+    payload = json.loads(out.read_text())
+    rows = payload["rows"]
+    assert payload["benchmarks"] == ["filter"] and payload["quick"] is True and "load_avg" in payload["machine"]
+    refs = {r["reference"] for r in rows}
+    assert {"DAQP loop (daqp.solve)", "ProxSuite BatchQP (exact settings)", "Clarabel loop"} <= refs
+    for r in rows:
+        assert FIELDS <= set(r) and r["name"] == "filter" and r["reference_measured"] is True
+        assert r["ours_s"] > 0 and r["reference_s"] > 0
+        assert math.isclose(r["ratio"], r["ours_s"] / r["reference_s"], rel_tol=1e-12)
+        assert r["ours_max_err"] < 1e-9  # ours solves the same problems as DAQP, to rounding
+    table = capsys.readouterr().out
+    assert all(ref in table for ref in refs) and "N=256 n=7 c=4+box" in table
+
+
+def test_a_recorded_reference_is_marked_in_the_table():
+    lib = load("lib")
+    rows = [lib.row("mpm", "case", "ours", 1e-3, "per step", "Genesis", 4e-3, False, reference_source="notes"),
+            lib.row("rows", "case", "ours", 2e-6, "per world", "general", None, True)]
+    assert rows[0]["ratio"] == 0.25 and rows[1]["ratio"] is None
+    table = lib.format_table(rows)
+    assert "Genesis *" in table and "not measured in this run" in table and "general *" not in table
+
+
+def test_bad_input_is_named(tmp_path, capsys):
+    assert exit_status(["bench", "--only", "nope", "--out", str(tmp_path / "x.json")]) == 2
+    assert "only: unknown benchmark(s) ['nope']" in capsys.readouterr().err
+    assert exit_status(["bench", "--only", "filter", "--out", str(tmp_path)]) == 2
+    assert "out:" in capsys.readouterr().err
