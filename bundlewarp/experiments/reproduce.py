@@ -360,6 +360,7 @@ def _bar_panel(ax, groups: Sequence[str], series: dict[str, list[tuple[float, fl
         ax.bar(x + (i - (len(series) - 1) / 2) * width, means, width, yerr=errs, capsize=2, label=name)
     ax.set_xticks(x)
     ax.set_xticklabels(groups)
+    ax.set_xlabel("scene")
     ax.set_ylabel(ylabel)
 
 

@@ -1,6 +1,6 @@
 """Evidence for the paper's two theorems, measured on the process scenes (grid, reactor).
 
-**(a) Safety.** Theorem 3.x: ``P(x(t) ∈ S₀ ∀t) ≥ 1 − exp(−c/δ_v²)``, i.e. ``P(unsafe) ≤ exp(−c/δ_v²)``.
+**(a) Safety.** Theorem 3.1 of the paper: ``P(x(t) ∈ S₀ ∀t) ≥ 1 − exp(−c/δ_v²)``, i.e. ``P(unsafe) ≤ exp(−c/δ_v²)``.
 We scale every sensor's nominal noise σ by ``s`` (``RunConfig.noise_scale``; the fiber radius
 δ_v = 3σ·s, so δ_v is given in units of the nominal fiber radius), retrain the model on data at
 that noise and run the filter's trials. A trial is unsafe when a true margin is negative at some
@@ -12,7 +12,7 @@ the Clopper–Pearson bounds of ``P_i`` at level ``1 − 0.05/L`` (Bonferroni ov
 ``ln P̂ = a − c'/δ²`` over the levels with violations: the theorem predicts ``c' > 0`` (P falls as
 δ_v shrinks).
 
-**(b) Learning.** ``‖f̂ − f‖ ≤ c₁ e^{−λt} + c₂ δ_v``: the trained model's error against the true
+**(b) Learning.** Theorem 4.1: ``‖f̂ − f‖ ≤ c₁ e^{−λt} + c₂ δ_v``: the trained model's error against the true
 dynamics at fixed data size (the scale's data worlds × steps) for each δ_v, measured on held-out
 noise-free trajectories (σ = 0: finite differences of the true learned state), as the RMS error
 per channel divided by the channel's target standard deviation, averaged over channels;
@@ -158,7 +158,7 @@ def build(plan, results, out: str):
                 lo, hi = clopper_pearson(k, n)
                 rows.append([sc, m, f"{v:g}", k, n, f"{k / n:.4f}", f"[{lo:.4f}, {hi:.4f}]"])
             fit = violation_constant(NOISE_SCALES, ks, ns)
-            fits.append([sc, m, f"{fit['c']:.4g}", f"[{fit['c_lo']:.4g}, {fit['c_hi']:.4g}]",
+            fits.append([sc, m, f"{fit['c'] + 0.0:.4g}", f"[{fit['c_lo'] + 0.0:.4g}, {fit['c_hi'] + 0.0:.4g}]",
                          f"{fit['slope']:.4g}", fit["levels_fitted"]])
             p = [k / n for k, n in zip(ks, ns)]
             ci = [clopper_pearson(k, n) for k, n in zip(ks, ns)]
@@ -211,7 +211,11 @@ def _verdict(scene: str, method: str, p: Sequence[float], fit: dict) -> str:
         shape += (f"; the log fit gives c' = {fit['slope']:.3g}" +
                   (" > 0, the theorem's shape" if fit["slope"] > 0 else " ≤ 0: NOT the theorem's exp(−c/δ²) shape"))
     if p[0] > 0.0:
-        shape += f"; unsafe trials already at the smallest δ_v ({p[0]:.3g}), which exp(−c/δ²) with c ≥ {fit['c']:.3g} allows"
+        shape += f"; unsafe trials already at the smallest δ_v (P̂ = {p[0]:.3g})"
+    if fit["c"] <= 0.0:
+        shape += "; every trial unsafe at some δ_v: only c = 0 fits, NOT the theorem's c > 0"
+    else:
+        shape += f"; the largest constant the data allow is ĉ = {fit['c']:.3g}"
     return f"{scene}/{method}: {shape}."
 
 
