@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import json
-import sys
 
+from ..atomic import check_writable_folder
 from ..experiments.runner import RunConfig
 from ..scenes import REGISTRY
+from ..training.policy import POLICY_SCALES
+from . import add_output_arguments
 
 NAME = "train-policy"
 ORDER = 30
@@ -15,21 +17,27 @@ HELP = "train a SAC nominal policy inside the closed loop with a safety layer"
 
 def add_arguments(t) -> None:
     t.add_argument("scene", help=f"one of {sorted(REGISTRY)}")
+    sizes = "; ".join(f"{k}: {v['num_worlds']} worlds, {v['updates']} updates, a checkpoint every "
+                      f"{v['checkpoint_every']}" for k, v in POLICY_SCALES.items())
     t.add_argument("--scale", default="quick", choices=("quick", "paper"),
-                   help="worlds, updates and checkpoint spacing (bundlewarp.training.policy.POLICY_SCALES); the "
-                        "dynamics model is made at the same scale")
-    t.add_argument("--updates", type=int, default=None, help="gradient updates in all (default: the scale's)")
-    t.add_argument("--worlds", type=int, default=None, help="parallel worlds (default: the scale's)")
+                   help=f"worlds, updates and checkpoint spacing ({sizes}); the dynamics model is made at the "
+                        "same scale")
+    t.add_argument("--updates", type=int, default=None, help="gradient updates in all, >= 1 (default: the scale's)")
+    t.add_argument("--worlds", type=int, default=None, help="parallel worlds, >= 1 (default: the scale's)")
     t.add_argument("--method", default="mcbf", help="safety layer inside the loop: none, cbf, mcbf (default)")
     t.add_argument("--horizon", type=int, default=None, help="control steps per episode (default: the protocol's)")
-    t.add_argument("--action-repeat", type=int, default=None, help="control steps per decision (default: ~20 ms)")
+    t.add_argument("--action-repeat", type=int, default=None,
+                   help="control steps per decision (default: the count nearest 20 ms)")
     t.add_argument("--model-run", default=None,
                    help="a `bundlewarp run` folder (its shared model folder is used) or a folder with data.pt / "
                         "model-bundle.pt (default: made in the "
                         "policy folder at --scale)")
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--device", default="cpu", help="cpu or cuda")
-    t.add_argument("--out", default="runs", help="parent folder; results in OUT/policy-SCENE-SCALE-seedK/")
+    t.add_argument("--seed", type=int, default=0,
+                   help="seeds the agent, its episodes and the model's data, 0 <= seed < 2**32")
+    t.add_argument("--device", default="cpu", help="cpu, or cuda / cuda:K where CUDA is present")
+    t.add_argument("--out", default="runs", help="parent folder; results in OUT/policy-SCENE-SCALE-seedK/ "
+                                                 "(TensorBoard log in its tensorboard/)")
+    add_output_arguments(t)
 
 
 def main(args) -> int:
@@ -39,8 +47,9 @@ def main(args) -> int:
     from ..experiments.episode import FilterSettings, safety_layer
     from ..experiments.methods import get_method
     from ..experiments.runner import learned_model
+    from ..progress import say
     from ..scenes import make
-    from ..training.policy import POLICY_SCALES, PolicyTrainConfig, train_policy
+    from ..training.policy import PolicyTrainConfig, train_policy
 
     if args.scene not in REGISTRY:
         raise ValueError(f"scene: unknown scene {args.scene!r}; accepted: {sorted(REGISTRY)}")
@@ -53,6 +62,7 @@ def main(args) -> int:
     config.validate()
     run_cfg = RunConfig(scene=args.scene, methods=(method.name,), seed=args.seed, scale=args.scale, device=args.device)
     run_cfg.validate()
+    check_writable_folder(args.out, "out")
     out = os.path.join(args.out, f"policy-{args.scene}-{args.scale}-seed{args.seed}")
     model_dir = args.model_run or out
     if args.model_run is not None and not os.path.isdir(args.model_run):
@@ -62,10 +72,12 @@ def main(args) -> int:
         model_dir = json.load(open(run_config)).get("model_folder", model_dir)
     os.makedirs(model_dir, exist_ok=True)
     scene = make(args.scene, config.num_worlds, args.device, seed=args.seed, **run_cfg.sizes()["scene_params"])
-    model, process_var, model_error = learned_model(run_cfg, model_dir, scene, method.loss)
+    model, process_var, model_error = learned_model(run_cfg, model_dir, scene, method.loss,
+                                                    tensorboard=not args.no_tensorboard)
     layer = safety_layer(scene, method, model, FilterSettings(*run_cfg.gains()), model_error)
-    print(f"policy folder: {out}", file=sys.stderr, flush=True)
-    row = train_policy(scene, model, process_var, out, config, model_error=model_error, safety=layer)
+    say(f"policy folder: {out}")
+    row = train_policy(scene, model, process_var, out, config, model_error=model_error, safety=layer,
+                       tensorboard=not args.no_tensorboard)
     print(", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()))
     print(f"policy: {os.path.join(out, 'policy.pt')}  curve: {os.path.join(out, 'learning_curve.csv')}")
     return 0

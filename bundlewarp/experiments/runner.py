@@ -4,11 +4,15 @@ skipped when that result is already there, so an interrupted run resumes where i
 
 Files: ``config.json``; in the shared model folder ``<root>/models/<model_id>/`` (reused by
 every run that differs only in trials, faults, horizon, gains, methods or nominal policy):
-``data.pt`` (measured training trajectories), ``model-<variant>.pt`` and ``train-<variant>/`` (trainer
-checkpoints); in the run folder: ``eval-<nominal>-<method>.pt`` (rollout record: true positions ``pos``, learned
+``data.pt`` (measured training trajectories; ``data.partial.pt`` while collection is under way, so that
+it resumes mid-way), ``model-<variant>.pt``, ``train-<variant>/`` (trainer checkpoints) and
+``tensorboard/<variant>/`` (the training's TensorBoard log); in the run folder: ``eval-<nominal>-<method>.pt`` (rollout record: true positions ``pos``, learned
 states ``z`` and margins ``h`` per step, estimates, controls, filter status, per nominal policy and
-method; data and models are shared by every nominal policy); ``metrics.json`` (this invocation's nominal and methods), ``metrics.csv``, ``trials.csv``,
-``trajectories.npz``, ``trajectories.png``.
+method; data and models are shared by every nominal policy); ``metrics.json`` (this invocation's nominal and methods;
+the same bytes for the same command), ``timings.json`` (wall-clock seconds per method's evaluation, kept apart), ``metrics.csv``, ``trials.csv``,
+``trajectories.npz`` (``pos_<method>``, ``margin_<method> [T+1, N, c]`` true margins per constraint,
+``constraint_names``, ``constraint_units``, ``goal``, ``obstacles``), ``trajectories.png``, ``margins.png``
+(one panel per method and unit).
 """
 
 from __future__ import annotations
@@ -19,24 +23,25 @@ import inspect
 import json
 import math
 import os
-import sys
 import time
 from dataclasses import dataclass, field
 
 import torch
 
 from .. import metrics as metrics_mod
+from ..atomic import check_writable_folder, read_or_discard
 from ..dynamics import NeuralODE
 from ..scenes import make, scene_class
 from ..sensors import parse_fault
 from ..training.data import finite_difference_dataset
-from ..training.collect import collect_transitions
+from ..training.collect import PARTIAL_NAME, collect_transitions
 from ..training.dynamics import TrainConfig, train_dynamics
 from . import report
 from ..policies import NOMINALS, make_policy
 from .episode import FilterSettings, run_episode
 from ..safety.region import OperatingRegion
 from .methods import ModelVariant, get_method
+from ..progress import say
 from .variants import scale_noise
 
 #: Data and training sizes per scale. The protocol (trials, horizon, noise) is the paper's at both
@@ -54,6 +59,18 @@ SCALES = {
               "data_feedback": 1.0, "correlation_time": 1.0,
               "data_excitation": 0.5, "model_error_quantile": None},
 }
+
+
+def check_device(device: str) -> None:
+    """Raise ``ValueError`` unless ``device`` is ``cpu``, or ``cuda`` / ``cuda:K`` with CUDA present
+    (K below the device count)."""
+    accepted = "cpu" + (f", cuda, cuda:0..cuda:{torch.cuda.device_count() - 1}" if torch.cuda.is_available()
+                        else " (CUDA is not available here)")
+    kind, _, index = str(device).partition(":")
+    ok = device == "cpu" or (kind == "cuda" and torch.cuda.is_available() and
+                             (device == "cuda" or (index.isdigit() and int(index) < torch.cuda.device_count())))
+    if not ok:
+        raise ValueError(f"device: got {device!r}; accepted: {accepted}")
 
 
 @dataclass(frozen=True)
@@ -103,8 +120,9 @@ class RunConfig:
             raise ValueError(f"horizon: got {self.horizon}; accepted: >= 1 steps")
         if not (math.isfinite(self.noise_scale) and self.noise_scale > 0):
             raise ValueError(f"noise_scale: got {self.noise_scale}; accepted: a finite factor > 0")
-        if self.device.startswith("cuda") and not torch.cuda.is_available():
-            raise ValueError(f"device: {self.device!r} asked but CUDA is not available; accepted: cpu")
+        check_device(self.device)
+        if not (isinstance(self.seed, int) and 0 <= self.seed < 2**32):
+            raise ValueError(f"seed: got {self.seed!r}; accepted: an int with 0 <= seed < 2**32")
 
     def nominal_policy(self) -> str:
         """The nominal policy's name: the config's own, else the scene's ``DEFAULT_NOMINAL``."""
@@ -168,23 +186,23 @@ def code_digest() -> str:
     return h.hexdigest()
 
 
-def _log(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
-
-
 def _stage_data(cfg: RunConfig, out: str) -> dict:
     path = os.path.join(out, "data.pt")
-    if os.path.exists(path):
-        _log(f"[data] reusing {path}")
-        return torch.load(path)
+    data = read_or_discard(path, torch.load)
+    if data is not None:
+        say(f"[data] reusing {path}")
+        return data
     s = cfg.sizes()
-    _log(f"[data] collecting {s['data_worlds']} worlds x {s['data_steps']} steps")
+    say(f"[data] collecting {s['data_worlds']} worlds x {s['data_steps']} steps")
     scene = scale_noise(make(cfg.scene, s["data_worlds"], cfg.device, seed=cfg.seed + 1000, **s["scene_params"]),
                         cfg.noise_scale)
     data = {k: v.cpu() for k, v in collect_transitions(scene, s["data_steps"], seed=cfg.seed + 1000,
                                                          feedback=s["data_feedback"], excitation=s["data_excitation"],
-                                                         correlation_time=s["correlation_time"]).items()}
+                                                         correlation_time=s["correlation_time"],
+                                                         checkpoint=os.path.join(out, PARTIAL_NAME)).items()}
     report.write_torch_atomic(path, data)
+    if os.path.exists(os.path.join(out, PARTIAL_NAME)):
+        os.remove(os.path.join(out, PARTIAL_NAME))
     return data
 
 
@@ -210,12 +228,13 @@ def _model_error_bound(model: NeuralODE, ds, num_worlds: int, quantile: float | 
     return bound
 
 
-def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str | ModelVariant, scene
+def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str | ModelVariant, scene, tensorboard: bool = True
                  ) -> tuple[NeuralODE, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Train (or load) the Neural ODE of the model variant ``loss`` (a ``ModelVariant``, or a loss
     name: that loss with the scene's symmetry); returns it, the estimator's process_var, the
     model error bound and the pointwise bound for the fault monitor's innovation test (at least
-    the ``1 − INNOVATION_FALSE_ALARM`` quantile of the per-sample residual)."""
+    the ``1 − INNOVATION_FALSE_ALARM`` quantile of the per-sample residual). ``tensorboard``: log
+    the training under ``out/tensorboard/<variant>/``."""
     variant = loss if isinstance(loss, ModelVariant) else ModelVariant(loss=loss)
     loss, key = variant.loss, variant.key
     path = os.path.join(out, f"model-{key}.pt")
@@ -227,9 +246,9 @@ def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str | ModelVariant,
         invariance = scene.symmetry() if variant.symmetry else None
         model = NeuralODE(spec.learn_dim, spec.control_dim, invariance=invariance, prior=scene.dynamics_prior(),
                           control_affine=cfg.control_affine, input_mask=mask)
-    if os.path.exists(path):
-        _log(f"[train:{key}] reusing {path}")
-        saved = torch.load(path)
+    saved = read_or_discard(path, torch.load)
+    if saved is not None:
+        say(f"[train:{key}] reusing {path}")
         model.load_state_dict(saved["state_dict"])
         return (model.to(cfg.device).eval(), saved["process_var"].to(cfg.device), saved["model_error"].to(cfg.device),
                 saved["innovation_error"].to(cfg.device))
@@ -237,9 +256,10 @@ def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str | ModelVariant,
     ds = finite_difference_dataset(data["z_meas"], data["z_radius"], data["u"], float(data["dt"]), window=s["window"])
     model.fit_normalisation(ds.z, ds.u, ds.zdot)
     tc = TrainConfig(max_epochs=s["max_epochs"], patience=s["patience"], loss=loss)
-    _log(f"[train:{key}] {len(ds)} samples, up to {tc.max_epochs} epochs")
+    say(f"[train:{key}] {len(ds)} samples, up to {tc.max_epochs} epochs")
     t0 = time.time()
-    result = train_dynamics(model, ds, tc, checkpoint_dir=os.path.join(out, f"train-{key}"), seed=cfg.seed)
+    result = train_dynamics(model, ds, tc, checkpoint_dir=os.path.join(out, f"train-{key}"), seed=cfg.seed,
+                            tensorboard=os.path.join(out, "tensorboard", key) if tensorboard else None)
     model.eval()
     with torch.no_grad():
         _, val = ds.split(tc.val_fraction, cfg.seed)
@@ -250,7 +270,7 @@ def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str | ModelVariant,
     # altogether on the Franka (gains ~0.01 per step: an open-loop estimator).
     process_var = resid.var(0) * spec.dt
     model_error = _model_error_bound(model, ds, data["u"].shape[1], s["model_error_quantile"])
-    _log(f"[train:{key}] model error bound per channel: {[round(v, 4) for v in model_error.tolist()]}")
+    say(f"[train:{key}] model error bound per channel: {[round(v, 4) for v in model_error.tolist()]}")
     innovation_error = _model_error_bound(model, ds, data["u"].shape[1], 1.0 - INNOVATION_FALSE_ALARM)
     report.write_torch_atomic(path, {"state_dict": model.state_dict(), "process_var": process_var,
                                      "model_error": model_error, "innovation_error": innovation_error,
@@ -259,21 +279,23 @@ def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str | ModelVariant,
     return model.to(cfg.device), process_var.to(cfg.device), model_error.to(cfg.device), innovation_error.to(cfg.device)
 
 
-def learned_model(cfg: RunConfig, out: str, scene, loss: str = "bundle") -> tuple[NeuralODE, torch.Tensor, torch.Tensor]:
+def learned_model(cfg: RunConfig, out: str, scene, loss: str = "bundle", tensorboard: bool = True
+                  ) -> tuple[NeuralODE, torch.Tensor, torch.Tensor]:
     """The run's learned model for ``scene`` with ``loss``: ``(model, process_var [d], model_error [d])``,
     collecting the data and training in ``out`` unless they are already there (the run's stages)."""
-    return _stage_model(cfg, out, _stage_data(cfg, out), loss, scene)[:3]
+    return _stage_model(cfg, out, _stage_data(cfg, out), loss, scene, tensorboard)[:3]
 
 
 def _stage_eval(cfg: RunConfig, out: str, method_name: str, model, process_var, model_error, scene, episode, faults,
                 region: OperatingRegion | None = None, innovation_error: torch.Tensor | None = None):
     nominal = get_method(method_name).policy or cfg.nominal_policy()
     rec_path = os.path.join(out, f"eval-{nominal}-{method_name}.pt")
-    if os.path.exists(rec_path):
-        _log(f"[eval:{method_name}] reusing {rec_path}")
-        return torch.load(rec_path)
+    rec = read_or_discard(rec_path, torch.load)
+    if rec is not None:
+        say(f"[eval:{method_name}] reusing {rec_path}")
+        return rec
     method = get_method(method_name)
-    _log(f"[eval:{method_name}] {cfg.trials} trials, nominal {nominal}")
+    say(f"[eval:{method_name}] {cfg.trials} trials, nominal {nominal}")
     t0 = time.time()
     policy = make_policy(nominal, scene, episode, checkpoint=cfg.policy_checkpoint)
     rec = run_episode(scene, episode, method, model, process_var, seed=cfg.seed + 2000,
@@ -304,15 +326,17 @@ def _plots(cfg: RunConfig, out: str, scene, episode, pos: dict, margins: dict, e
     """``margins.png`` for every scene; ``trajectories.png`` where the scene has spatial obstacles."""
     title = f"{cfg.scene}: {cfg.trials} trials, seed {cfg.seed}"
     try:
-        report.plot_margins(os.path.join(out, "margins.png"), margins, scene.spec.dt, title=title, events=events)
-        spheres = scene.obstacle_spheres(episode)
+        report.plot_margins(os.path.join(out, "margins.png"), margins, scene.spec.dt, title=title, events=events,
+                            units=scene.constraint_units(), names=scene.spec.constraint_names)
+        spheres, boxes = scene.obstacle_spheres(episode), scene.obstacle_boxes(episode)
         first = pos[cfg.methods[0]]
         if spheres is not None and first.shape[-1] == 3:
             report.plot_trajectories(os.path.join(out, "trajectories.png"), pos, episode.goal[:, :3].cpu(),
                                      spheres[0].cpu(), spheres[1].cpu(), first[0],
-                                     margin=float(getattr(scene, "d_safe", 0.0)), title=title)
+                                     margin=float(getattr(scene, "d_safe", 0.0)), title=title,
+                                     obstacle_half_extents=None if boxes is None else boxes[1].cpu())
     except ImportError as err:
-        _log(f"[plot] skipped: {err}")
+        say(f"[plot] skipped: {err}")
 
 
 def degradation(scene, rec: dict, per_trial: dict) -> tuple[dict, dict]:
@@ -353,27 +377,30 @@ def degradation(scene, rec: dict, per_trial: dict) -> tuple[dict, dict]:
     return mon, summary
 
 
-def run(cfg: RunConfig, root: str = "runs") -> dict:
-    """Run (or resume) the whole job; returns ``{method: summary}`` and writes every file."""
+def run(cfg: RunConfig, root: str = "runs", tensorboard: bool = True) -> dict:
+    """Run (or resume) the whole job; returns ``{method: summary}`` and writes every file.
+    ``tensorboard``: log the dynamics training under ``<model folder>/tensorboard/`` (no result
+    depends on it). Everything is checked before a folder is made."""
     cfg.validate()
+    check_writable_folder(root, "out")
     out = os.path.join(root, cfg.run_id())
     model_out = os.path.join(root, "models", cfg.model_id())
     os.makedirs(out, exist_ok=True)
     os.makedirs(model_out, exist_ok=True)
     report.write_json_atomic(os.path.join(out, "config.json"), {**dataclasses.asdict(cfg), "code": code_digest(),
                                                                "model_folder": model_out})
-    _log(f"run folder: {out}  (data and models: {model_out})")
+    say(f"run folder: {out}  (data and models: {model_out})")
     data = _stage_data(cfg, model_out)
     scene = scale_noise(make(cfg.scene, cfg.trials, cfg.device, seed=cfg.seed, **cfg.sizes()["scene_params"]),
                         cfg.noise_scale)
     episode = scene.reset(cfg.seed)
     region = OperatingRegion.from_data(data, seed=cfg.seed)  # the fixed-bound layers' operating region
     models = {}
-    summaries, per_trial, pos, margins, events = {}, {}, {}, {}, {}
+    summaries, per_trial, pos, margins, events, timings = {}, {}, {}, {}, {}, {}
     for name in cfg.methods:
         method = get_method(name)
         if method.model not in models:
-            models[method.model] = _stage_model(cfg, model_out, data, method.model, scene)
+            models[method.model] = _stage_model(cfg, model_out, data, method.model, scene, tensorboard)
         model, process_var, model_error, innovation_error = models[method.model]
         rec = _stage_eval(cfg, out, name, model, process_var, model_error, scene, episode, cfg.faults,
                           region=region, innovation_error=innovation_error)
@@ -384,20 +411,23 @@ def run(cfg: RunConfig, root: str = "runs") -> dict:
                                                  "n": int(rec["status"].numel())}
         summaries[name]["filter_failed_steps"] = {"mean": float((rec["status"] == 2).float().mean()), "std": 0.0,
                                                   "n": int(rec["status"].numel())}
-        summaries[name]["seconds"] = {"mean": float(rec["seconds"]), "std": 0.0, "n": 1}
+        timings[name] = float(rec["seconds"])
         summaries[name]["MMC"]["min"] = float(per_trial[name]["MMC"].min())
         mon, degraded = degradation(scene, rec, per_trial[name])
         per_trial[name].update(mon)
         summaries[name].update(degraded)
         events[name] = {"detect": mon["detect_time"], "fallback": rec.get("fallback")}
         pos[name] = mrec["pos"]
-        margins[name] = rec["h"].amin(-1)
+        margins[name] = rec["h"]
     report.write_json_atomic(os.path.join(out, "metrics.json"), summaries)
+    report.write_json_atomic(os.path.join(out, "timings.json"), {"eval_seconds": timings})
     report.write_csv_atomic(os.path.join(out, "metrics.csv"), summaries)
     report.write_trials_csv_atomic(os.path.join(out, "trials.csv"), per_trial)
     report.write_npz_atomic(os.path.join(out, "trajectories.npz"),
                             {**{f"pos_{k}": v.numpy() for k, v in pos.items()},
                              **{f"margin_{k}": v.numpy() for k, v in margins.items()},
+                             "constraint_names": list(scene.spec.constraint_names),
+                             "constraint_units": list(scene.constraint_units()),
                              "goal": episode.goal.cpu().numpy(), "obstacles": episode.obstacles.cpu().numpy()})
     _plots(cfg, out, scene, episode, pos, margins, events)
     table = report.format_table({k: {m: v[m] for m in metrics_mod.METRICS} for k, v in summaries.items()})

@@ -204,6 +204,17 @@ class Scene:
         the robots); ``Episode.goal[:, :p]`` is its goal."""
         raise NotImplementedError(_to_implement(self, "position(x [N, n]) -> [N, p]"))
 
+    def constraint_units(self) -> tuple[str, ...]:
+        """The unit of each margin of :meth:`constraints`, in ``spec.constraint_names`` order
+        (``"m"``, ``"rad"``, ``"°C"``, ``"Hz"`` ...; plots never put two units on one axis).
+        Default: metres for every row."""
+        return ("m",) * len(self.spec.constraint_names)
+
+    def obstacle_boxes(self, episode: Episode) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Box obstacles to draw in the trajectory plot as ``(centres [N, K, 3], half extents
+        [N, K, 3])`` metres (axis-aligned), or ``None`` when the scene's obstacles are not boxes."""
+        return None
+
     def obstacle_spheres(self, episode: Episode) -> tuple[torch.Tensor, torch.Tensor] | None:
         """Obstacles to draw in the trajectory plot as ``(centres [N, K, 3], radii [N, K])`` metres
         (``[N, 3]``, ``[N]`` for one obstacle), or ``None`` when the scene has no spatial obstacle."""

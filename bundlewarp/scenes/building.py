@@ -225,6 +225,10 @@ class BuildingScene(ProcessScene):
         t_on, t_off = self._schedule()
         return (t >= t_on) & (t < t_off)
 
+    def constraint_units(self) -> tuple[str, ...]:
+        """Temperature bands in °C, humidity bands in % RH."""
+        return tuple("°C" if name.startswith("T") else "% RH" for name in self.spec.constraint_names)
+
     def constraints(self, x: torch.Tensor) -> torch.Tensor:
         """``[N, 12]`` margins of the step schedule's bands (°C, % RH); rows may be ``[M·N, 7]``
         stacked over time (the schedule repeats per world)."""

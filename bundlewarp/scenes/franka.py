@@ -765,8 +765,17 @@ class FrankaScene(Scene):
         """Flange position ``[N, 3]`` m (what the goal refers to)."""
         return self.kin.flange_position(x[:, :DOF])
 
+    def constraint_units(self) -> tuple[str, ...]:
+        """Joint limits in rad, the table and the cubes in m."""
+        return ("rad",) * DOF + ("m",) * (len(self.spec.constraint_names) - DOF)
+
+    def obstacle_boxes(self, episode: Episode):
+        """The cubes: ``(centres [N, K, 3], half extents [N, K, 3])`` m."""
+        centres = episode.obstacles[:, :, :3]
+        return centres, episode.obstacles[:, :, 3:4].expand_as(centres)
+
     def obstacle_spheres(self, episode: Episode):
-        """The cubes drawn as their circumscribed spheres: ``(centres [N, K, 3], radii [N, K])`` m."""
+        """The cubes as their circumscribed spheres: ``(centres [N, K, 3], radii [N, K])`` m."""
         return episode.obstacles[:, :, :3], episode.obstacles[:, :, 3] * math.sqrt(3.0)
 
     def goal_velocity(self, q: torch.Tensor, q_goal: torch.Tensor) -> torch.Tensor:

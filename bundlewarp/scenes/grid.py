@@ -277,6 +277,9 @@ class GridScene(ProcessScene):
         return mask
 
     # -- protocol -----------------------------------------------------------------------------
+    def constraint_units(self) -> tuple[str, ...]:
+        return ("Hz",) * len(self.spec.constraint_names)
+
     def constraints(self, x: torch.Tensor) -> torch.Tensor:
         """``[N, 8] = [Δf + 0.5, 0.5 − Δf]`` Hz."""
         return band_margins(x[:, 4:8], -F_LIMIT, F_LIMIT)

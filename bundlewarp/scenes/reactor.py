@@ -172,6 +172,9 @@ class ReactorScene(ProcessScene):
         return torch.cat([torch.stack([dT, dA, dB], 1), ds], 1)
 
     # -- protocol -----------------------------------------------------------------------------
+    def constraint_units(self) -> tuple[str, ...]:
+        return ("°C", "mol/L")
+
     def constraints(self, x: torch.Tensor) -> torch.Tensor:
         """``[N, 2] = [85 − T (°C), C_B − 1.3 (mol/L)]``."""
         return torch.stack([T_MAX - x[:, 0], x[:, 2] - QUALITY_MIN], dim=1)
