@@ -20,7 +20,8 @@ __all__ = ["SB3VecEnv"]
 
 class SB3VecEnv(VecEnv):
     """``env``: a Gymnasium vector env whose ``unwrapped`` is a BundleVectorEnv with
-    ``terminate_on_success=False``. Per-world infos carry ``cost``, ``margin``, ``success``."""
+    ``terminate_on_success=False``. Per-world infos carry the env's keys (``cost``, ``margin``,
+    ``success``, with a filter ``intervened``)."""
 
     def __init__(self, env):
         if env.unwrapped.terminate_on_success:
@@ -42,7 +43,7 @@ class SB3VecEnv(VecEnv):
     def step_wait(self):
         obs, reward, terminated, truncated, info = self.env.step(self._actions)
         done = terminated | truncated
-        infos = [{k: info[k][i] for k in ("cost", "margin", "success")} for i in range(self.num_envs)]
+        infos = [{k: v[i] for k, v in info.items() if not k.startswith("_")} for i in range(self.num_envs)]
         for i in range(self.num_envs):
             infos[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
         if done.any():

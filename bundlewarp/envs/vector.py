@@ -95,6 +95,7 @@ class BundleVectorEnv(VectorEnv):
     """
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+    render_mode = None
 
     def __init__(self, scene: str, num_envs: int = 1, device: str = "cpu", seed: int = 0,
                  horizon: int | None = None, action_repeat: int | None = None, scale: str = "paper",

@@ -27,16 +27,17 @@ from ..sensors import Fault
 __all__ = ["SafetyFilter", "MeasurementFaults", "quick_model"]
 
 
-def quick_model(scene, root: str = "runs", seed: int = 0, scale: str = "quick"
+def quick_model(scene, root: str = "runs", seed: int = 0, scale: str = "quick", folder: str | None = None
                 ) -> tuple[torch.nn.Module, torch.Tensor, torch.Tensor]:
     """``(model, process_var [d], model_error [d])`` for ``scene`` from the runner's data and model
-    stages at ``scale``, kept in (and reused from) ``root/models/<model id>/`` like ``bundlewarp run``.
-    Collecting and training takes minutes on a CPU the first time (it says so on stderr)."""
+    stages at ``scale``, kept in (and reused from) ``folder``, by default ``root/models/<model id>/``
+    like ``bundlewarp run`` (the id changes with the package's source). Collecting and training
+    takes a minute or more on a CPU the first time (it says so on stderr)."""
     from ..experiments.runner import RunConfig, learned_model  # noqa: PLC0415 (the runner only when asked)
 
     cfg = RunConfig(scene=scene.spec.name, scale=scale, seed=seed, device=str(scene.device))
     cfg.validate()
-    out = os.path.join(root, "models", cfg.model_id())
+    out = folder if folder is not None else os.path.join(root, "models", cfg.model_id())
     fresh = not os.path.exists(os.path.join(out, "model-bundle.pt"))
     print(f"[bundlewarp.envs] {'training' if fresh else 'loading'} the {scale}-scale learned model of "
           f"{scene.spec.name!r} in {out}" + (" (data collection + training: minutes on a CPU; reused next time)"
