@@ -252,16 +252,16 @@ def test_make_rejects_an_unknown_saturation():
 @pytest.fixture(scope="module")
 def rollout_cost():
     """A 10-step quadrotor rollout cost of commands ``us [T, 2, 3]``, two worlds, one channel each
-    on its bound (world 0 channel 0, world 1 channel 1)."""
+    on its bound (world 0 channel 0, world 1 channel 1), for a given saturation."""
     from bundlewarp import make
+    scene = make("quadrotor", num_worlds=2, seed=0)
+    ep = scene.reset(0)
+    hi = torch.tensor(scene.spec.control_max)
+    u0 = torch.stack([hi * torch.tensor([1.0, -0.3, 0.5]), hi * torch.tensor([0.2, 1.0, 0.3])])[None].repeat(10, 1, 1)
 
     def build(saturation):
-        scene = make("quadrotor", num_worlds=2, seed=0, saturation=saturation)
-        ep = scene.reset(0)
-        hi = torch.tensor(scene.spec.control_max)
-        u0 = torch.stack([hi * torch.tensor([1.0, -0.3, 0.5]), hi * torch.tensor([0.2, 1.0, 0.3])])[None].repeat(10, 1, 1)
-
         def cost(us):
+            scene.set_saturation(saturation)
             x = ep.x0
             for t in range(us.shape[0]):
                 x = scene.step(x, us[t])
