@@ -6,7 +6,7 @@ Robot scenes: a top view (x–y, metres) and, unless planar, a side view (x–z)
 saw it (red dashed: the fused estimate inflated by its certified radius, with the certified ball
 of the centre shaded; for the measurement-blind ``cbf`` the raw reading taken as exact), the
 steps where the filter changed the nominal control (red dots) or the fallback acted (magenta),
-and below it the true clearance to the obstacles over time. Process scenes have no spatial
+and below it the true margin to the obstacles (beyond the safety distance) over time. Process scenes have no spatial
 obstacle: each constraint's true margin over time (the tighter side of a band), with the same
 intervention marks, is animated instead.
 """
@@ -145,7 +145,7 @@ class _SpatialPanel:
         strip.plot(steps, clear, color="0.8", lw=1)
         strip.axhline(0.0, color="k", lw=0.8)
         strip.set(xlim=(0, steps[-1]), xlabel="t (s)")
-        strip.set_ylabel("clearance (m)")
+        strip.set_ylabel("obstacle margin (m)")
         self.clear, self.steps = clear, steps
         self.line, = strip.plot([], [], color=TRUE, lw=1.2)
         self.cursor = strip.axvline(0.0, color="k", lw=0.6, ls=":")
