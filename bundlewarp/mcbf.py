@@ -54,7 +54,8 @@ __all__ = ["sphere_barrier", "box_barrier", "linear_class_k", "BarrierRows", "ba
 
 
 def sphere_barrier(p: torch.Tensor, centre: torch.Tensor, radius: torch.Tensor | float) -> torch.Tensor:
-    """``‖p − c‖ − r`` (m) for points ``p [N, 3]``, centres ``[N, 3]``, radii scalar or ``[N]``. ``[N]``."""
+    """``‖p − c‖ − r`` (m) for points ``p [N, 3]``, centres ``[N, 3]``, radii scalar or ``[N]``. ``[N]``
+    (one row: :func:`barrier_rows` takes a barrier of ``[N]`` or ``[N, c]``)."""
     return (p - centre).norm(dim=-1) - radius
 
 

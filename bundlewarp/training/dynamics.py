@@ -77,7 +77,9 @@ class TrainConfig:
 class TrainResult:
     """``best_val``: best validation loss (the restored weights'); ``epochs``: epochs run in total
     (over all resumed calls); ``history``: one dict per epoch (epoch, train, val, lr);
-    ``path``: the checkpoint file or None; ``stopped_early``: patience ran out."""
+    ``path``: the checkpoint file or None; ``stopped_early``: patience ran out. Losses are per
+    sample in the units of ``TrainConfig.loss`` (:data:`~bundlewarp.training.tensorboard.LOSS_UNITS`:
+    bundle dimensionless, mse (state units / s)²), so a bundle and an MSE run do not compare by value."""
 
     best_val: float
     epochs: int
