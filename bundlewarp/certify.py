@@ -14,6 +14,7 @@ into the model ``f(x, u) = a(x) + B(x) u``.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Callable
 
@@ -94,7 +95,10 @@ def _active(A: torch.Tensor, l: torch.Tensor, u: torch.Tensor, lo: torch.Tensor,
     return (norm > 0) & (resid <= tol * norm * width)
 
 
-_DEFAULT_FILTER: list[SafetyFilter] = []
+@functools.lru_cache(maxsize=1)
+def _shared_filter() -> SafetyFilter:
+    """The :class:`SafetyFilter` of calls that pass none (its workspaces are kept per shape)."""
+    return SafetyFilter()
 
 
 def certify_action(model: Callable, barrier, x: torch.Tensor, u_nom: torch.Tensor, radius=0.0, *,
@@ -188,10 +192,7 @@ def certify_action(model: Callable, barrier, x: torch.Tensor, u_nom: torch.Tenso
                          "for a position barrier under acceleration or force control (x = [q, q̇]) pass "
                          "relative_degree=2")
 
-    if safety_filter is None:
-        if not _DEFAULT_FILTER:
-            _DEFAULT_FILTER.append(SafetyFilter())
-        safety_filter = _DEFAULT_FILTER[0]
+    safety_filter = _shared_filter() if safety_filter is None else safety_filter
     scale = None if spec is None or spec.control_scale is None else torch.tensor(spec.control_scale, dtype=x.dtype,
                                                                                  device=x.device)
     A, l = rows.A.to(x.dtype), rows.l.to(x.dtype)

@@ -291,3 +291,13 @@ def test_smooth_saturation_gradient_matches_finite_differences_along_it(rollout_
     eps = 1e-2 * float(u0.abs().max())
     fd = (cost(u0 + eps * d) - cost(u0 - eps * d)) / (2 * eps)
     torch.testing.assert_close(fd, (g * d).sum(), rtol=0.02, atol=0.0)
+
+
+def test_scene_subclass_missing_a_method_is_told_what_to_implement():
+    from bundlewarp.scenes import Scene
+
+    class Bare(Scene):
+        pass
+
+    with pytest.raises(NotImplementedError, match=r"Bare must implement step\(x \[N, n\], u \[N, m\]\)"):
+        Bare().step(torch.zeros(1, 2), torch.zeros(1, 1))
