@@ -65,6 +65,7 @@ def test_run_help_states_units_seed_range_and_every_fault_kind(capsys):
     (["--method", "magic"], "method"),
     (["--fault", "wobble:1"], "fault"),
     (["--fault", "dropout:1.5"], "fault"),
+    (["--obstacles", "0"], "obstacles"),  # a scene's own parameter, checked when the scene is made
 ])
 def test_bad_run_input_is_one_line_before_any_folder_is_made(tmp_path, capsys, args, param):
     out = tmp_path / "out"

@@ -383,6 +383,10 @@ def run(cfg: RunConfig, root: str = "runs", tensorboard: bool = True) -> dict:
     depends on it). Everything is checked before a folder is made."""
     cfg.validate()
     check_writable_folder(root, "out")
+    # the trials' scene first: it checks the scene's own parameters before any folder is made
+    scene = scale_noise(make(cfg.scene, cfg.trials, cfg.device, seed=cfg.seed, **cfg.sizes()["scene_params"]),
+                        cfg.noise_scale)
+    episode = scene.reset(cfg.seed)
     out = os.path.join(root, cfg.run_id())
     model_out = os.path.join(root, "models", cfg.model_id())
     os.makedirs(out, exist_ok=True)
@@ -391,9 +395,6 @@ def run(cfg: RunConfig, root: str = "runs", tensorboard: bool = True) -> dict:
                                                                "model_folder": model_out})
     say(f"run folder: {out}  (data and models: {model_out})")
     data = _stage_data(cfg, model_out)
-    scene = scale_noise(make(cfg.scene, cfg.trials, cfg.device, seed=cfg.seed, **cfg.sizes()["scene_params"]),
-                        cfg.noise_scale)
-    episode = scene.reset(cfg.seed)
     region = OperatingRegion.from_data(data, seed=cfg.seed)  # the fixed-bound layers' operating region
     models = {}
     summaries, per_trial, pos, margins, events, timings = {}, {}, {}, {}, {}, {}
