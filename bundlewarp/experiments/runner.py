@@ -18,6 +18,7 @@ the same bytes for the same command), ``timings.json`` (wall-clock seconds per m
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import inspect
 import json
@@ -172,8 +173,11 @@ class RunConfig:
         return f"{self.scene}-{self.scale}-seed{self.seed}-{digest}"
 
 
+@functools.lru_cache(maxsize=None)
 def code_digest() -> str:
-    """SHA-1 of every ``.py`` file of the installed ``bundlewarp`` package (paths and contents)."""
+    """SHA-1 of every ``.py`` file of the installed ``bundlewarp`` package (paths and contents), read
+    once per process: the source this process runs, so a sweep keeps its run and model folders
+    while the files are edited under it (a new process sees the edits)."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     h = hashlib.sha1()
     for folder, dirs, files in sorted(os.walk(root)):
