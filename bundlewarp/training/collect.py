@@ -12,7 +12,7 @@ import os
 import torch
 
 from ..atomic import read_or_discard, write_torch_atomic
-from ..progress import progress as progress_bar
+from ..progress import progress as progress_bar, say
 from ..scenes.base import Scene
 from ..sensors import MeasurementProcess
 
@@ -80,6 +80,8 @@ def collect_transitions(scene: Scene, steps: int, seed: int, excitation: float =
         gen.set_state(saved["generator"])
         _restore_process(process, saved["process"])
         z = zs[-1]
+        if progress:
+            say(f"[data] resuming {checkpoint} at step {start}/{steps}")
     else:
         x, start = episode.x0, 0
         y, radius = process.measure(x)
