@@ -6,8 +6,8 @@
 
 Each subcommand is a module of `bundlewarp.commands`; this file only builds the parser, sends
 Warp's start-up lines to stderr (stdout carries only results), applies ``--quiet``, turns a bad
-argument (``ValueError``) into one line on stderr and exit status 2, and Ctrl-C into one line and
-exit status 130 (every stage resumes: rerunning the command continues where it stopped).
+argument (``ValueError``) into one line on stderr and exit status 2, a failing file operation
+(``OSError``) into one line and exit status 1, and Ctrl-C into one line and exit status 130 (every stage resumes: rerunning the command continues where it stopped).
 """
 
 from __future__ import annotations
@@ -65,6 +65,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         print(f"bundlewarp: error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:  # the machine, not the input: a full disk, a file taken away, permissions
+        print(f"bundlewarp: error: {err}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("\nbundlewarp: interrupted; rerun the same command to resume", file=sys.stderr)
         return INTERRUPTED

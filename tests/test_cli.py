@@ -109,6 +109,31 @@ def test_ctrl_c_says_how_to_resume_and_exits_130(monkeypatch, capsys):
     assert "interrupted; rerun the same command to resume" in capsys.readouterr().err
 
 
+def test_a_failing_file_operation_is_one_line_and_exit_1(monkeypatch, capsys):
+    from bundlewarp.commands import list as list_command
+
+    def disk_full(args):
+        raise OSError(28, "No space left on device", "/runs/x/data.pt")
+
+    monkeypatch.setattr(list_command, "main", disk_full)
+    assert main(["list"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "No space left on device" in err and "/runs/x/data.pt" in err
+
+
+def test_table_names_a_damaged_or_unfinished_run_folder(tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "metrics.json").write_text('{"mcbf": {"SR": ')  # truncated
+    (run / "config.json").write_text('{"scene": "quadrotor"}')
+    assert main(["table", str(run)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("bundlewarp: error: runs:") and "unreadable" in err
+    (run / "config.json").unlink()
+    assert main(["table", str(run)]) == 2
+    assert "config.json is missing" in capsys.readouterr().err
+
+
 def _cli(args, env_extra=None):
     env = {**os.environ, "OMP_NUM_THREADS": "1", **(env_extra or {})}
     return subprocess.run([sys.executable, "-m", "bundlewarp.cli", *args], capture_output=True, text=True, env=env,
