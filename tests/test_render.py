@@ -147,7 +147,8 @@ def exit_status(argv) -> int:
 def test_cli_names_bad_input(quad_run, tmp_path, capsys):
     for args, words in (([quad_run, "--trial", "2"], "trial: got 2; accepted: an int in [0, 1]"),
                         ([quad_run, "--method", "none"], "method: ['none'] were not run"),
-                        ([str(tmp_path)], "has no config.json")):
+                        ([str(tmp_path)], "has no config.json"),
+                        ([quad_run, "--frames", "1"], "frames: got 1; accepted: >= 2")):
         assert exit_status(["render", *args]) == 2
         assert words in capsys.readouterr().err
     try:

@@ -33,6 +33,11 @@ def main(args) -> int:
 
     if not os.path.isdir(args.run_dir):
         raise ValueError(f"run_dir: {args.run_dir!r} is not a folder; accepted: a folder written by `bundlewarp run`")
+    for name, value, ok, accepted in (("frames", args.frames, args.frames >= 2, ">= 2"),
+                                      ("fps", args.fps, args.fps > 0, "> 0"), ("dpi", args.dpi, args.dpi >= 10, ">= 10"),
+                                      ("stride", args.stride, args.stride >= 1, ">= 1")):
+        if not ok:  # before the (slow) scene is built
+            raise ValueError(f"{name}: got {value}; accepted: {accepted}")
     methods = tuple(x for item in (args.method or []) for x in item.split(",") if x) or None
     ext = "usda" if args.format == "usd" else args.format
     out = args.output or os.path.join(args.run_dir, f"render-trial{args.trial}.{ext}")
