@@ -348,6 +348,8 @@ def _channels(which, dim: int, block_of: torch.Tensor, names: Sequence[str]) -> 
         if w.shape != (dim,):
             raise ValueError(f"which: bool mask of shape {tuple(w.shape)}; {accepted}")
         return w.clone()
+    if w.numel() == 0:
+        return torch.zeros(dim, dtype=torch.bool)
     if w.is_floating_point() or w.is_complex():
         raise ValueError(f"which: got {which!r}; {accepted}")
     idx = w.reshape(-1).long()
