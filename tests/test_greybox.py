@@ -10,27 +10,40 @@ from bundlewarp.training.data import DynamicsDataset, finite_difference_dataset
 from bundlewarp.training.greybox import PhysicalPrior, greybox_prior, identify, quadrotor_prior, true_parameters
 
 
+def _per_world_fit(name, steps, window, **collect):
+    """Collect ``steps`` steps in 8 worlds (seed 5) and fit one prior per world on the
+    window-``window`` derivatives; returns the fitted, the true and the nominal values."""
+    n, seed = 8, 5
+    scene = make(name, n, "cpu", seed=seed)
+    d = collect_transitions(scene, steps, seed=seed, progress=False, **collect)
+    prior = greybox_prior(name, n)
+    identify(prior, finite_difference_dataset(d["z_meas"], d["z_radius"], d["u"], float(d["dt"]), window=window))
+    nominal = dict(zip(prior.names, prior.nominal.tolist()))
+    return prior.values(), true_parameters(name, scene.reset(seed).params), nominal
+
+
 def test_reactor_rate_constant_jacket_and_feed_recovered_per_world_from_noisy_readings():
     """8 reactors, one 3-h campaign each (30-s samples, thermometer σ 0.3 °C, analysers
     σ 0.02 mol/L, 5-s sensor lag): k0 and UA (±10 % spread) within 5 %, C_A0 within 4 %."""
-    n, seed = 8, 5
-    scene = make("reactor", n, "cpu", seed=seed)
-    d = collect_transitions(scene, 360, seed=seed, correlation_time=180.0, progress=False)
-    ds = finite_difference_dataset(d["z_meas"], d["z_radius"], d["u"], float(d["dt"]), window=3)
-    prior = greybox_prior("reactor", n)
-    identify(prior, ds)
-    fitted, true = prior.values(), true_parameters("reactor", scene.reset(seed).params)
+    fitted, true, nominal = _per_world_fit("reactor", 360, 3, correlation_time=180.0)
     rel = {k: (fitted[k] / true[k] - 1).abs() for k in ("k0", "UA", "C_A0")}
     assert float(rel["k0"].max()) < 0.05 and float(rel["UA"].max()) < 0.05 and float(rel["C_A0"].max()) < 0.04
     # the nominal values are further off than the fit: the fit learned something
-    nominal = {k: (torch.full_like(true[k], float(v)) / true[k] - 1).abs().mean()
-               for k, v in zip(prior.names, prior.nominal) if k in rel}
-    assert all(float(rel[k].mean()) < 0.5 * float(nominal[k]) for k in rel)
+    assert all(float(rel[k].mean()) < 0.5 * float((nominal[k] / true[k] - 1).abs().mean()) for k in rel)
+
+
+def test_quadrotor_thrust_gain_recovered_per_world_from_noisy_flights():
+    """8 drones, 0.6 s of exploratory flight each (the runner's collection: weak nominal, OU
+    excitation), gusts up to 0.2 N, localisation noise: the thrust gain (k_f/k_f0)(m0/m), spread
+    about ±10 % over the worlds, within 3 % per world (measured: ≤ 2.0 %)."""
+    fitted, true, _ = _per_world_fit("quadrotor", 300, 10, feedback=0.2)
+    rel = (fitted["thrust_gain"] / true["thrust_gain"] - 1).abs()
+    assert float(rel.max()) < 0.03 and float((true["thrust_gain"] - 1).abs().max()) > 0.05
 
 
 def test_quadrotor_thrust_gain_and_drag_identified_on_data_from_the_prior():
     """Data from the prior itself (known per-world values) plus derivative noise: the per-world
-    fit returns them (thrust gain within 1 %, gravity within 0.1 m/s²)."""
+    fit returns them (thrust gain within 1 %, drag per mass within 5 %)."""
     n, T = 4, 2000
     g = torch.Generator().manual_seed(0)
     truth = quadrotor_prior(n)
@@ -45,7 +58,7 @@ def test_quadrotor_thrust_gain_and_drag_identified_on_data_from_the_prior():
     identify(fit, DynamicsDataset(z, u, zdot, sigma))
     want, got = truth.values(), fit.values()
     assert torch.allclose(got["thrust_gain"], want["thrust_gain"], rtol=0.01)
-    assert torch.allclose(got["gravity"], want["gravity"], atol=0.1)
+    assert torch.allclose(got["drag_per_mass"], want["drag_per_mass"], rtol=0.05)
     assert float((got["thrust_gain"] - want["thrust_gain"]).abs().max()) < 0.5 * float(
         (want["thrust_gain"] - 1.0).abs().max())
 
@@ -57,3 +70,13 @@ def test_prior_rejects_bad_input():
         quadrotor_prior(4)(torch.zeros(6, 6), torch.zeros(6, 3))
     with pytest.raises(ValueError, match="scene"):
         greybox_prior("worm")
+
+
+def test_learning_recipe_is_checked_and_keeps_models_apart():
+    from bundlewarp.experiments.runner import RunConfig
+    with pytest.raises(ValueError, match="learning"):
+        RunConfig(scene="quadrotor", learning="adjoint").validate()
+    with pytest.raises(ValueError, match="greybox"):
+        RunConfig(scene="worm", learning="greybox").validate()
+    ids = {RunConfig(scene="quadrotor", learning=m).model_id() for m in ("fd", "rollout", "jacobian", "greybox")}
+    assert len(ids) == 4

@@ -6,6 +6,7 @@ from ..experiments.methods import METHODS
 from ..experiments.runner import SCALES, RunConfig, run
 from ..policies import NOMINALS
 from ..scenes import REGISTRY
+from ..training.learning import LEARNING
 from . import add_output_arguments
 
 NAME = "run"
@@ -41,6 +42,10 @@ def add_arguments(r) -> None:
     r.add_argument("--horizon", type=int, default=None, help="control steps per trial (default: the protocol's)")
     r.add_argument("--model", default="affine", choices=("affine", "general"),
                    help="Neural ODE form: a(z) + B(z) u (affine: exact QP rows) or a general f(z, u)")
+    r.add_argument("--learning", default="fd", choices=LEARNING,
+                   help="how the Neural ODE is fitted: fd (finite-difference derivatives, default), rollout "
+                        "(multi-step rollout loss), jacobian (plus the simulator tape's Jacobians), greybox "
+                        "(identified physical prior + residual network; quadrotor, reactor)")
     r.add_argument("--nominal", default=None, choices=NOMINALS,
                    help="nominal policy: obstacle-aware guidance, straight at the goal, or a trained SAC policy "
                         "(default: the scene's: guidance for the quadrotor and the Franka, straight otherwise)")
@@ -63,6 +68,6 @@ def main(args) -> int:
                     device=args.device, faults=tuple(args.fault), horizon=args.horizon,
                     control_affine=args.model == "affine", nominal=args.nominal, policy_checkpoint=args.policy,
                     scene_params={} if args.obstacles is None else {"obstacles": args.obstacles},
-                    noise_scale=args.noise_scale)
+                    noise_scale=args.noise_scale, learning=args.learning)
     run(cfg, root=args.out, tensorboard=not args.no_tensorboard)
     return 0

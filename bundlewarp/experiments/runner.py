@@ -37,6 +37,8 @@ from ..sensors import parse_fault
 from ..training.data import finite_difference_dataset
 from ..training.collect import PARTIAL_NAME, collect_transitions
 from ..training.dynamics import TrainConfig, train_dynamics
+from ..training.fit import write_curve_csv
+from ..training.learning import check_learning, fit_learned, learning_prior
 from . import report
 from ..policies import NOMINALS, make_policy
 from .episode import FilterSettings, run_episode
@@ -93,6 +95,7 @@ class RunConfig:
     nominal: str | None = None
     policy_checkpoint: str | None = None
     noise_scale: float = 1.0  # the sensors' nominal noise σ times this (data and trials; variants.scale_noise)
+    learning: str = "fd"  # how the bundle-loss models are fitted (training.learning.LEARNING)
 
     def validate(self) -> None:
         if self.scale not in SCALES:
@@ -121,6 +124,7 @@ class RunConfig:
             raise ValueError(f"horizon: got {self.horizon}; accepted: >= 1 steps")
         if not (math.isfinite(self.noise_scale) and self.noise_scale > 0):
             raise ValueError(f"noise_scale: got {self.noise_scale}; accepted: a finite factor > 0")
+        check_learning(self.learning, self.scene)
         check_device(self.device)
         if not (isinstance(self.seed, int) and 0 <= self.seed < 2**32):
             raise ValueError(f"seed: got {self.seed!r}; accepted: an int with 0 <= seed < 2**32")
@@ -168,9 +172,12 @@ class RunConfig:
         d = {k: getattr(self, k) for k in ("scene", "scale", "seed", "device", "control_affine", "scene_params")}
         if self.noise_scale != 1.0:
             d["noise_scale"] = self.noise_scale
+        learning = "" if self.learning == "fd" else f"-{self.learning}"
+        if learning:
+            d["learning"] = self.learning
         d["code"] = code_digest()
         digest = hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:8]
-        return f"{self.scene}-{self.scale}-seed{self.seed}-{digest}"
+        return f"{self.scene}-{self.scale}-seed{self.seed}{learning}-{digest}"
 
 
 @functools.lru_cache(maxsize=None)
@@ -241,6 +248,7 @@ def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str | ModelVariant,
     the training under ``out/tensorboard/<variant>/``."""
     variant = loss if isinstance(loss, ModelVariant) else ModelVariant(loss=loss)
     loss, key = variant.loss, variant.key
+    learning = cfg.learning if loss == "bundle" else "fd"  # the mse ablation keeps its own recipe
     path = os.path.join(out, f"model-{key}.pt")
     spec = scene.spec
     # the general form has no input matrix to mask: it runs without the scene's wiring
@@ -248,7 +256,7 @@ def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str | ModelVariant,
     with torch.random.fork_rng(devices=[]):  # initial weights from the run's seed, not the global stream
         torch.manual_seed(cfg.seed)
         invariance = scene.symmetry() if variant.symmetry else None
-        model = NeuralODE(spec.learn_dim, spec.control_dim, invariance=invariance, prior=scene.dynamics_prior(),
+        model = NeuralODE(spec.learn_dim, spec.control_dim, invariance=invariance, prior=learning_prior(learning, scene),
                           control_affine=cfg.control_affine, input_mask=mask)
     saved = read_or_discard(path, torch.load)
     if saved is not None:
@@ -262,8 +270,13 @@ def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str | ModelVariant,
     tc = TrainConfig(max_epochs=s["max_epochs"], patience=s["patience"], loss=loss)
     say(f"[train:{key}] {len(ds)} samples, up to {tc.max_epochs} epochs")
     t0 = time.time()
-    result = train_dynamics(model, ds, tc, checkpoint_dir=os.path.join(out, f"train-{key}"), seed=cfg.seed,
-                            tensorboard=os.path.join(out, "tensorboard", key) if tensorboard else None)
+    result = fit_learned(learning, model, ds, data, s, cfg.seed, data_seed=cfg.seed + 1000,
+                         data_scene=lambda: scale_noise(make(cfg.scene, s["data_worlds"], cfg.device, seed=cfg.seed + 1000,
+                                                             **s["scene_params"]), cfg.noise_scale),
+                         train_fd=lambda: train_dynamics(model, ds, tc, checkpoint_dir=os.path.join(out, f"train-{key}"),
+                                                         seed=cfg.seed, tensorboard=os.path.join(out, "tensorboard", key)
+                                                         if tensorboard else None))
+    write_curve_csv(os.path.join(out, f"curve-{key}.csv"), result.history)
     model.eval()
     with torch.no_grad():
         _, val = ds.split(tc.val_fraction, cfg.seed)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["DynamicsDataset", "finite_difference_dataset"]
+__all__ = ["DynamicsDataset", "finite_difference_dataset", "check_trajectories"]
 
 
 @dataclass
@@ -76,6 +76,19 @@ class DynamicsDataset:
         return DynamicsDataset(*(torch.cat([getattr(p, k) for p in parts]) for k in ("z", "u", "zdot", "sigma")))
 
 
+def check_trajectories(z_meas: torch.Tensor, z_radius: torch.Tensor, u: torch.Tensor) -> tuple[int, int, int]:
+    """Check a measured record ``z_meas, z_radius [T+1, N, d]``, ``u [T, N, m]``; returns ``(T+1, N, d)``."""
+    for name, t in (("z_meas", z_meas), ("z_radius", z_radius), ("u", u)):
+        if not (torch.is_tensor(t) and t.is_floating_point() and t.dim() == 3):
+            raise ValueError(f"{name}: expected a floating-point tensor of rank 3, got {getattr(t, 'shape', t)}")
+    T1, N, d = z_meas.shape
+    if z_radius.shape != z_meas.shape:
+        raise ValueError(f"z_radius: expected shape {tuple(z_meas.shape)}, got {tuple(z_radius.shape)}")
+    if u.shape[:2] != (T1 - 1, N):
+        raise ValueError(f"u: expected shape [{T1 - 1}, {N}, m], got {tuple(u.shape)}")
+    return T1, N, d
+
+
 def finite_difference_dataset(z_meas: torch.Tensor, z_radius: torch.Tensor, u: torch.Tensor, dt: float,
                               window: int = 1, min_variance: float = 1e-12) -> DynamicsDataset:
     """Derivative targets from measured trajectories by differences over ``window`` steps.
@@ -99,14 +112,7 @@ def finite_difference_dataset(z_meas: torch.Tensor, z_radius: torch.Tensor, u: t
     Samples with NaN or inf anywhere (state, control, radius, target) are dropped. Rows are
     ordered time-major: sample ``t·N + n`` (before dropping).
     """
-    for name, t in (("z_meas", z_meas), ("z_radius", z_radius), ("u", u)):
-        if not (torch.is_tensor(t) and t.is_floating_point() and t.dim() == 3):
-            raise ValueError(f"{name}: expected a floating-point tensor of rank 3, got {getattr(t, 'shape', t)}")
-    T1, N, d = z_meas.shape
-    if z_radius.shape != z_meas.shape:
-        raise ValueError(f"z_radius: expected shape {tuple(z_meas.shape)}, got {tuple(z_radius.shape)}")
-    if u.shape[:2] != (T1 - 1, N):
-        raise ValueError(f"u: expected shape [{T1 - 1}, {N}, m], got {tuple(u.shape)}")
+    T1, N, d = check_trajectories(z_meas, z_radius, u)
     window = int(window)
     if not 1 <= window <= T1 - 1:
         raise ValueError(f"window: expected an int in [1, {T1 - 1}] (number of steps), got {window}")

@@ -11,12 +11,14 @@ know the published constants only; what they fit is what the learner cannot read
 Priors (:data:`GREYBOX_PRIORS`, by scene name):
 
 * ``quadrotor``: the closed loop of the onboard controller with perfect attitude tracking,
-  ``ż = [v, (g_lat a_xy, g_T (a_z + g₀)) − g e₃ − c v]`` with the thrust gain ``g_T = (k_f/k_f0)
+  ``ż = [v, (g_lat a_xy, g_T (a_z + g₀)) − g₀ e₃ − c v]`` with the thrust gain ``g_T = (k_f/k_f0)
   (m₀/m)`` (the firmware computes the rotor speeds for ``m₀ (a_cmd + g₀ e₃)`` with its nominal
   k_f0, m₀, g₀; only the ratio k_f/m acts on the translation, so k_f and m are not separately
-  identifiable from a trajectory), gravity ``g``, drag per mass ``c = c_d/m`` (1/s) and an
-  effective lateral gain ``g_lat`` (the thrust gain seen through the ~30 ms attitude lag: no
-  single true value). The attitude lag and the gusts are the residual.
+  identifiable from a trajectory), drag per mass ``c = c_d/m`` (1/s) and an effective lateral
+  gain ``g_lat`` (the thrust gain seen through the ~30 ms attitude lag: no single true value).
+  Gravity stays at the nominal g₀ = 9.81 m/s² (the worlds' 9.71–9.91 is 1 %): with it free, g and
+  g_T trade off along the hover offset ``g_T g₀ − g`` (the data's ±1.5 m/s² of a_z do not
+  separate them; measured: g fitted 8.9 m/s²). The attitude lag and the gusts are the residual.
 * ``reactor``: the balances of :mod:`bundlewarp.scenes.reactor` with learnable rate constant
   ``k0``, jacket ``UA``, reaction heat ``−ΔH``, feed temperature and feed concentration (E_a/R,
   V, ρc_p fixed at their published values).
@@ -104,7 +106,7 @@ def identify(prior: PhysicalPrior, data: DynamicsDataset | RolloutWindows, dt: f
 def _quadrotor_fn(g0: float):
     def fn(z, u, p):
         v = z[:, 3:6]
-        acc = torch.cat([p["lateral_gain"] * u[:, 0:2], p["thrust_gain"] * (u[:, 2:3] + g0) - p["gravity"]], 1)
+        acc = torch.cat([p["lateral_gain"] * u[:, 0:2], p["thrust_gain"] * (u[:, 2:3] + g0) - g0], 1)
         return torch.cat([v, acc - p["drag_per_mass"] * v], 1)
     return fn
 
@@ -112,8 +114,8 @@ def _quadrotor_fn(g0: float):
 def quadrotor_prior(worlds: int = 1) -> PhysicalPrior:
     """The quadrotor's translational closed loop (module docstring); ``z = [p, v]``, ``u = a_cmd``."""
     from ..scenes.quadrotor import GRAVITY
-    return PhysicalPrior(_quadrotor_fn(GRAVITY), {"thrust_gain": 1.0, "lateral_gain": 1.0, "gravity": GRAVITY,
-                                                  "drag_per_mass": 0.2}, worlds)
+    return PhysicalPrior(_quadrotor_fn(GRAVITY), {"thrust_gain": 1.0, "lateral_gain": 1.0, "drag_per_mass": 0.2},
+                         worlds)
 
 
 def _reactor_fn(n: dict, kelvin: float):
@@ -151,8 +153,7 @@ def true_parameters(scene: str, params: dict[str, torch.Tensor]) -> dict[str, to
     if scene == "quadrotor":
         from ..scenes.quadrotor import K_F, MASS
         m = params["mass"]
-        return {"thrust_gain": params["k_f"] / K_F * MASS / m, "gravity": params["gravity"],
-                "drag_per_mass": params["drag"] / m}
+        return {"thrust_gain": params["k_f"] / K_F * MASS / m, "drag_per_mass": params["drag"] / m}
     if scene == "reactor":
         return {"k0": params["k0"], "UA": params["UA"], "heat": -params["dH"], "T_feed": params["T_feed"],
                 "C_A0": params["C_A0"]}

@@ -170,13 +170,16 @@ def input_matrix_error(model: nn.Module, tape: TapeJacobians, rows: slice | None
 
 def train_jacobian(model: nn.Module, ds: DynamicsDataset, tape: TapeJacobians, config: FitConfig | None = None,
                    jacobian_weight: float = 1.0, seed: int = 0, method: str = "rk4",
-                   progress: bool | int = False) -> FitResult:
+                   progress: bool | int = False, jacobian_batch: int = 64) -> FitResult:
     """Fit ``model`` to the bundle-weighted derivative loss on ``ds`` plus ``jacobian_weight × L_J``
-    on ``tape`` (a batch of derivative samples ``idx`` is paired with tape samples ``idx mod
-    len(tape)``). Scales: ``w`` the mean of ``ds.sigma``, ``s`` the standard deviations of
-    ``ds.u`` and ``ds.z``. ``jacobian_weight = 0`` is the plain derivative fit."""
+    on ``tape``: a batch of derivative samples ``idx`` is paired with the tape samples
+    ``idx[:jacobian_batch] mod len(tape)`` (the model's K-step Jacobians cost about K times a
+    derivative sample each). Scales: ``w`` the mean of ``ds.sigma``, ``s`` the standard deviations
+    of ``ds.u`` and ``ds.z``. ``jacobian_weight = 0`` is the plain derivative fit."""
     if not jacobian_weight >= 0:
         raise ValueError(f"jacobian_weight: got {jacobian_weight}; accepted: >= 0")
+    if int(jacobian_batch) < 1:
+        raise ValueError(f"jacobian_batch: got {jacobian_batch}; accepted: an int >= 1")
     if len(tape) == 0:
         raise ValueError("tape: empty")
     dev = ds.z.device
@@ -188,6 +191,7 @@ def train_jacobian(model: nn.Module, ds: DynamicsDataset, tape: TapeJacobians, c
         fit = bundle_weighted_loss(m(ds.z[idx], ds.u[idx]), ds.zdot[idx], ds.sigma[idx])
         if jacobian_weight == 0:
             return fit
-        return fit + jacobian_weight * jacobian_loss(m, tape.subset(idx % len(tape)), weight, us, zs, method)
+        return fit + jacobian_weight * jacobian_loss(m, tape.subset(idx[:jacobian_batch] % len(tape)), weight, us, zs,
+                                                        method)
 
     return fit_objective(model, objective, len(ds), config, seed=seed, progress=progress)

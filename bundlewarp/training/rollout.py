@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 from ..dynamics import INTEGRATORS
+from .data import check_trajectories
 from .fit import FitConfig, FitResult, fit_objective
 
 __all__ = ["RolloutWindows", "rollout_windows", "model_rollout", "rollout_loss", "curriculum_steps",
@@ -61,14 +62,7 @@ def rollout_windows(z_meas: torch.Tensor, z_radius: torch.Tensor, u: torch.Tenso
     start at ``t = 0, stride, … ≤ T − steps``; windows with NaN or inf anywhere are dropped.
     Variances are ``δ²/3`` floored at ``min_variance``. Rows are ordered start-major (start, world).
     """
-    for name, t in (("z_meas", z_meas), ("z_radius", z_radius), ("u", u)):
-        if not (torch.is_tensor(t) and t.is_floating_point() and t.dim() == 3):
-            raise ValueError(f"{name}: expected a floating-point tensor of rank 3, got {getattr(t, 'shape', t)}")
-    T1, N, d = z_meas.shape
-    if z_radius.shape != z_meas.shape:
-        raise ValueError(f"z_radius: expected shape {tuple(z_meas.shape)}, got {tuple(z_radius.shape)}")
-    if u.shape[:2] != (T1 - 1, N):
-        raise ValueError(f"u: expected shape [{T1 - 1}, {N}, m], got {tuple(u.shape)}")
+    T1, N, d = check_trajectories(z_meas, z_radius, u)
     steps, stride = int(steps), int(stride)
     if not 1 <= steps <= T1 - 1:
         raise ValueError(f"steps: got {steps}; accepted: an int in [1, {T1 - 1}] (the trajectory's steps)")
