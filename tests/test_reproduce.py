@@ -159,3 +159,26 @@ def test_report_tables_hold_each_methods_seed_interval(tmp_path):
         assert os.path.isfile(tmp_path / f"main-{sc}.csv") and os.path.isfile(tmp_path / f"noise-{sc}.csv")
     assert os.path.isfile(tmp_path / "main.png") and os.path.isfile(tmp_path / "noise.png")
     assert "bundlewarp run grid --scale quick" in text and "simple connection" in text
+
+
+def test_finished_runs_are_found_whatever_code_made_them(tmp_path):
+    """A report-only sweep finds a run folder by its config (code digest aside), skips one that
+    lacks an asked method, and takes the newest of two."""
+    import json
+
+    plan = rp.Plan(scenes=("reactor",), seeds=2, methods=("none", "mcbf"))
+    configs = rp.plan_runs(rp.experiments(["main"]), plan)
+
+    def folder(name, cfg, methods, stamp):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "config.json").write_text(json.dumps({**dataclasses.asdict(cfg), "code": name, "model_folder": "m"}))
+        (d / "metrics.json").write_text(json.dumps({m: {"SR": {"mean": stamp, "std": 0, "n": 1}} for m in methods}))
+        os.utime(d / "metrics.json", (stamp, stamp))
+
+    folder("old", configs[0], ("none", "mcbf"), 1000.0)
+    folder("new", configs[0], ("none", "mcbf"), 2000.0)
+    folder("partial", configs[1], ("none",), 3000.0)
+    found = rp.finished_runs(configs, str(tmp_path))
+    assert list(found) == [rp.run_key(configs[0])]
+    assert found[rp.run_key(configs[0])][0] == str(tmp_path / "new")

@@ -24,6 +24,8 @@ def add_arguments(p) -> None:
     p.add_argument("--address", default=None, help="Ray cluster to join (default: start a local one)")
     p.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray cluster (default: all)")
     p.add_argument("--runs", default=None, help="folder of the run folders (default: DIR/runs)")
+    p.add_argument("--report-only", action="store_true",
+                   help="run nothing: report the finished runs found in the runs folder (any code version), list the missing")
     p.add_argument("--out", required=True, help="report folder DIR")
 
 
@@ -36,7 +38,7 @@ def main(args) -> int:
     plan = Plan(scale=args.scale, scenes=names(args.scenes), seeds=SEEDS[args.scale] if args.seeds is None else args.seeds,
                 trials=args.trials, methods=names(args.methods))
     path = reproduce(plan, args.out, root=args.runs, backend=args.backend, address=args.address,
-                     names=names(args.experiments), num_cpus=args.num_cpus,
+                     names=names(args.experiments), num_cpus=args.num_cpus, report_only=args.report_only,
                      invocation=" ".join(["bundlewarp", *map(shlex.quote, sys.argv[1:])]))
     print(path)
     return 0

@@ -173,6 +173,32 @@ def _finished(folder: str, methods: Sequence[str]) -> Metrics | None:
     return metrics if all(m in metrics for m in methods) else None
 
 
+def finished_runs(configs: Sequence[RunConfig], root: str) -> Results:
+    """The finished run folders in ``root`` for ``configs`` whatever code made them: a folder whose
+    ``config.json`` is the config (methods and code aside) and whose ``metrics.json`` holds every
+    method asked; the newest such folder per config. For a report from what a cut-short sweep (or
+    an earlier code version) left; its own runs are found by :func:`execute`."""
+    wanted = {run_key(c): c for c in configs}
+    found: dict[str, tuple[float, str, Metrics]] = {}
+    for name in sorted(os.listdir(root)) if os.path.isdir(root) else []:
+        path = os.path.join(root, name, "config.json")
+        if not os.path.isfile(path):
+            continue
+        with open(path) as f:
+            saved = json.load(f)
+        fields = {k: saved[k] for k in saved if k in {f.name for f in dataclasses.fields(RunConfig)}}
+        try:
+            key = run_key(RunConfig(**{**fields, "methods": tuple(fields.get("methods", ())),
+                                       "faults": tuple(fields.get("faults", ()))}))
+        except TypeError:  # a folder of another code version with other fields
+            continue
+        done = _finished(os.path.join(root, name), wanted[key].methods) if key in wanted else None
+        stamp = os.path.getmtime(os.path.join(root, name, "metrics.json")) if done is not None else 0.0
+        if done is not None and stamp >= found.get(key, (-1.0,))[0]:
+            found[key] = (stamp, os.path.join(root, name), done)
+    return {k: (folder, m) for k, (_, folder, m) in found.items()}
+
+
 def run_task(cfg: RunConfig, root: str) -> tuple[str, Metrics]:
     """Run (or reuse) ``cfg`` in ``root`` with its output in ``<folder>/reproduce.log``; returns
     ``(folder, metrics)``. The unit of work of every backend."""
@@ -267,7 +293,8 @@ def execute(configs: Sequence[RunConfig], root: str, backend: str = "local", add
             task = ray.remote(num_cpus=1)(run_task)
             pending = {task.remote(c, os.path.abspath(root)): c for c in first}
             while pending:
-                bar.running_now("; ".join(_label(c) for c in pending.values()))
+                labels = [_label(c) for c in pending.values()]  # submitted: running or queued for a CPU
+                bar.running_now(f"{len(labels)} in flight: " + "; ".join(labels[:3]) + ("; …" if len(labels) > 3 else ""))
                 (done,), _ = ray.wait(list(pending), num_returns=1)
                 cfg = pending.pop(done)
                 results[run_key(cfg)] = ray.get(done)
@@ -588,15 +615,23 @@ def write_report(out: str, plan: Plan, sections: Sequence[tuple[Experiment, Sect
 
 def reproduce(plan: Plan, out: str, root: str | None = None, backend: str = "local", address: str | None = None,
               names: Sequence[str] | None = None, num_cpus: int | None = None, progress: bool = True,
-              invocation: str = "bundlewarp reproduce") -> str:
+              invocation: str = "bundlewarp reproduce", report_only: bool = False) -> str:
     """Run (or reuse) every run of the experiments ``names`` in ``root`` (default ``out/runs``) and
     write ``out/REPORT.md`` (and ``out/results.json``: every run's folder and metrics by
-    :func:`run_key`); returns the report's path."""
+    :func:`run_key`); returns the report's path. ``report_only``: run nothing, report the
+    finished runs found in ``root`` (:func:`finished_runs`) and list the missing ones."""
     t0 = time.time()
     root = os.path.join(out, "runs") if root is None else root
     chosen = experiments(names)
     configs = plan_runs(chosen, plan)
-    done = execute(configs, root, backend=backend, address=address, num_cpus=num_cpus, progress=progress)
+    if report_only:
+        done = finished_runs(configs, root)
+        missing = [run_command(c, root) for c in configs if run_key(c) not in done]
+        if missing:
+            print(f"[reproduce] report from {len(done)} of {len(configs)} runs; missing:\n  " + "\n  ".join(missing),
+                  file=sys.stderr, flush=True)
+    else:
+        done = execute(configs, root, backend=backend, address=address, num_cpus=num_cpus, progress=progress)
     report.write_json_atomic(os.path.join(out, "results.json"), {k: {"folder": f, "metrics": m} for k, (f, m) in done.items()})
     return reproduce_report(plan, chosen, done, out, time.time() - t0, invocation, root)
 
@@ -604,12 +639,14 @@ def reproduce(plan: Plan, out: str, root: str | None = None, backend: str = "loc
 def reproduce_report(plan: Plan, chosen: Sequence[Experiment], results: Results, out: str, wall_seconds: float,
                      invocation: str, root: str = "runs") -> str:
     """Build every section of ``chosen`` from ``results`` and write ``out/REPORT.md`` (each
-    section's commands name the runs in ``root``); returns its path."""
+    section's commands name the runs in ``root``, a run missing from ``results`` marked so);
+    returns its path."""
     merged = {run_key(c): c for c in plan_runs(chosen, plan)}
     sections, commands = [], {}
     for exp in chosen:
         keys = list(dict.fromkeys(run_key(c) for c in exp.runs(plan)))
-        commands[exp.name] = [run_command(merged[k], root) for k in keys]
+        commands[exp.name] = [run_command(merged[k], root) + ("" if k in results else "   # not run (missing)")
+                              for k in keys]
         try:
             sec = exp.build(plan, results, out)
         except Exception as err:  # one section's failure must not lose the others (the runs are done)

@@ -146,26 +146,28 @@ def build(plan, results, out: str):
     for ax, sc in zip(axes, scenes):
         methods = plan.methods_for(sc, METHODS)
         for m in methods:
-            ks, ns = [], []
+            levels, ks, ns = [], [], []
             for v in NOISE_SCALES:
                 got = [met[m] for _, met in seed_results(results, plan, sc, methods, min_trials=MIN_TRIALS,
                                                                  noise_scale=v) if m in met]
-                ks.append(int(round(sum(g["violating_trials"]["mean"] for g in got))))
-                ns.append(int(sum(g["violating_trials"]["n"] for g in got)))
-            if min(ns) == 0:
+                if got:  # a level with no finished run is left out
+                    levels.append(v)
+                    ks.append(int(round(sum(g["violating_trials"]["mean"] for g in got))))
+                    ns.append(int(sum(g["violating_trials"]["n"] for g in got)))
+            if not levels:
                 continue
-            for v, k, n in zip(NOISE_SCALES, ks, ns):
+            for v, k, n in zip(levels, ks, ns):
                 lo, hi = clopper_pearson(k, n)
                 rows.append([sc, m, f"{v:g}", k, n, f"{k / n:.4f}", f"[{lo:.4f}, {hi:.4f}]"])
-            fit = violation_constant(NOISE_SCALES, ks, ns)
+            fit = violation_constant(levels, ks, ns)
             fits.append([sc, m, f"{fit['c'] + 0.0:.4g}", f"[{fit['c_lo'] + 0.0:.4g}, {fit['c_hi'] + 0.0:.4g}]",
                          f"{fit['slope']:.4g}", fit["levels_fitted"]])
             p = [k / n for k, n in zip(ks, ns)]
             ci = [clopper_pearson(k, n) for k, n in zip(ks, ns)]
-            ax.errorbar(NOISE_SCALES, p, yerr=[[pi - c[0] for pi, c in zip(p, ci)], [c[1] - pi for pi, c in zip(p, ci)]],
+            ax.errorbar(levels, p, yerr=[[pi - c[0] for pi, c in zip(p, ci)], [c[1] - pi for pi, c in zip(p, ci)]],
                         marker="o", capsize=2, label=f"{m} (measured)")
             if math.isfinite(fit["c"]) and m == "mcbf":
-                xs = [NOISE_SCALES[0] * (NOISE_SCALES[-1] / NOISE_SCALES[0]) ** (i / 40) for i in range(41)]
+                xs = [levels[0] * (levels[-1] / levels[0]) ** (i / 40) for i in range(41)]
                 ax.plot(xs, [math.exp(-fit["c"] / x ** 2) for x in xs], "--", label="exp(−ĉ/δ²), mcbf")
             verdicts.append(_verdict(sc, m, p, fit))
         ax.set_xlabel("δ_v (nominal fiber radii)")
