@@ -98,6 +98,13 @@ def test_train_policy_rejects_a_bad_seed_and_device(tmp_path, capsys):
     assert not (tmp_path / "p").exists()
 
 
+def test_train_policy_names_an_unreadable_model_run(tmp_path, capsys):
+    (tmp_path / "config.json").write_text("{ truncated")
+    assert main(["train-policy", "quadrotor", "--model-run", str(tmp_path), "--out", str(tmp_path / "p")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "model-run" in err and "config.json is unreadable" in err and len(err.splitlines()) == 1
+
+
 def test_ctrl_c_says_how_to_resume_and_exits_130(monkeypatch, capsys):
     from bundlewarp.commands import list as list_command
 

@@ -69,7 +69,12 @@ def main(args) -> int:
         raise ValueError(f"model-run: {args.model_run!r} is not a folder (a `bundlewarp run` result)")
     run_config = os.path.join(model_dir, "config.json")
     if args.model_run is not None and os.path.isfile(run_config):  # a run folder: its shared model folder
-        model_dir = json.load(open(run_config)).get("model_folder", model_dir)
+        try:
+            with open(run_config) as f:
+                model_dir = json.load(f).get("model_folder", model_dir)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"model-run: {run_config} is unreadable ({err}); rerun that `bundlewarp run` "
+                             "command") from None
     os.makedirs(model_dir, exist_ok=True)
     scene = make(args.scene, config.num_worlds, args.device, seed=args.seed, **run_cfg.sizes()["scene_params"])
     model, process_var, model_error = learned_model(run_cfg, model_dir, scene, method.loss,
