@@ -38,10 +38,11 @@ def _obstacle_rows(view: TrialView) -> list[int]:
 
 
 def _margin_groups(view: TrialView) -> list[tuple[str, list[int]]]:
-    """Process scenes: constraints grouped by name without ``_min``/``_max`` (one band each)."""
+    """Process scenes: constraints grouped by name without ``_min``/``_max`` (one band each),
+    labelled with their unit."""
     groups: dict[str, list[int]] = {}
-    for i, n in enumerate(view.constraint_names):
-        groups.setdefault(n.removesuffix("_min").removesuffix("_max"), []).append(i)
+    for i, (n, unit) in enumerate(zip(view.constraint_names, view.constraint_units)):
+        groups.setdefault(f"{n.removesuffix('_min').removesuffix('_max')} ({unit})", []).append(i)
     return list(groups.items())
 
 
@@ -171,7 +172,7 @@ class _MarginPanel:
             ax.plot(self.steps, m, color="0.8", lw=1)
             ax.axhline(0.0, color="k", lw=0.8)
             ax.set_xlim(0, self.steps[-1])
-            ax.set_ylabel(f"{name} margin", fontsize=8)
+            ax.set_ylabel(f"margin {name}", fontsize=8)
             if i == 0:
                 ax.set_title(track.method)
             line, = ax.plot([], [], color=TRUE, lw=1.2)

@@ -60,7 +60,7 @@ class Track:
 @dataclass
 class TrialView:
     """A trial of a run: ``scene`` name, ``trial`` index, ``dt`` s per control step, the
-    constraint names, ``spatial`` (robot scene with obstacles), ``goal [3]`` m, ``obstacles [K, 4]``
+    constraint names and units, ``spatial`` (robot scene with obstacles), ``goal [3]`` m, ``obstacles [K, 4]``
     (centre m, then the radius of a sphere or the half side of a cube, ``obstacle_shape``),
     ``safety_distance`` m (kept from an obstacle's surface), and one :class:`Track` per method."""
 
@@ -68,6 +68,7 @@ class TrialView:
     trial: int
     dt: float
     constraint_names: tuple[str, ...]
+    constraint_units: tuple[str, ...]
     spatial: bool
     goal: np.ndarray | None
     obstacles: np.ndarray | None
@@ -130,9 +131,10 @@ def trial_view(scene: Scene, tracks: list[Track], trial: int, goal, obstacles) -
     spatial = _is_spatial(scene)
     obstacles = None if not spatial else np.asarray(obstacles, dtype=float).reshape(-1, 4)
     return TrialView(scene=scene.spec.name, trial=trial, dt=float(scene.spec.dt),
-                     constraint_names=tuple(scene.spec.constraint_names), spatial=spatial,
+                     constraint_names=tuple(scene.spec.constraint_names),
+                     constraint_units=tuple(scene.constraint_units()), spatial=spatial,
                      goal=np.asarray(goal, dtype=float)[:3] if spatial else None, obstacles=obstacles,
-                     obstacle_shape="cube" if hasattr(scene, "kin") else "sphere",
+                     obstacle_shape="cube" if type(scene).obstacle_boxes is not Scene.obstacle_boxes else "sphere",
                      safety_distance=float(getattr(scene, "d_safe", getattr(scene, "safety_margin", 0.0))),
                      tracks=tracks)
 
