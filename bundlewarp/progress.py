@@ -40,6 +40,11 @@ def set_quiet(quiet: bool = True) -> None:
     wp.config.log_level = wp.LOG_WARNING if quiet else wp.LOG_INFO
 
 
+def is_quiet() -> bool:
+    """Whether :func:`set_quiet` silenced bars and announcements."""
+    return _quiet
+
+
 class _StderrLogger:
     """A Warp logger that writes debug and info lines to stderr and hands warnings and errors to
     the logger it replaced (Warp's default one sends those to stderr already)."""
@@ -65,11 +70,6 @@ def warp_to_stderr() -> None:
 
     if not isinstance(wp.get_logger(), _StderrLogger):
         wp.set_logger(_StderrLogger(wp.get_logger()))
-
-
-def is_quiet() -> bool:
-    """Whether :func:`set_quiet` silenced bars and announcements."""
-    return _quiet
 
 
 def say(message: str) -> None:
