@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 
 NAME = "render"
@@ -38,6 +39,10 @@ def main(args) -> int:
                                       ("stride", args.stride, args.stride >= 1, ">= 1")):
         if not ok:  # before the (slow) scene is built
             raise ValueError(f"{name}: got {value}; accepted: {accepted}")
+    need = ("pxr",) if args.format == "usd" else ("matplotlib", "imageio")
+    if missing := [m for m in need if importlib.util.find_spec(m) is None]:
+        extra = "usd" if args.format == "usd" else "plot"
+        raise ValueError(f"format: {args.format} needs {missing} (not installed): pip install 'bundlewarp[{extra}]'")
     methods = tuple(x for item in (args.method or []) for x in item.split(",") if x) or None
     ext = "usda" if args.format == "usd" else args.format
     out = args.output or os.path.join(args.run_dir, f"render-trial{args.trial}.{ext}")
