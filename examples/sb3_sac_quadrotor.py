@@ -10,9 +10,9 @@ the horizon together (``terminate_on_success=False``: the horizon is a time limi
 through). The filter needs a learned model: the runner's quick-scale Neural ODE, trained once into
 ``--model-dir`` (about half a minute here) and reused.
 
-Files in ``--out``: ``learning_curve.csv`` (one row per episode of all worlds: SB3 timesteps, mean
-return and mean cost per episode, success rate, share of decisions the filter changed) and
-``learning_curve.png``.
+Files in ``--out``: ``learning_curve.csv`` (one row per episode of all worlds: SB3 timesteps,
+seconds, mean return and mean cost per episode, the smallest true margin, success rate, share of
+decisions the filter changed) and ``learning_curve.png``.
 """
 
 import argparse
@@ -27,16 +27,18 @@ from stable_baselines3.common.callbacks import BaseCallback
 from bundlewarp.envs import BundleVectorEnv, SafetyFilter, quick_model
 from bundlewarp.envs.sb3 import SB3VecEnv
 
-COLUMNS = ("episode", "timesteps", "seconds", "return", "cost", "success_rate", "intervention_rate")
+COLUMNS = ("episode", "timesteps", "seconds", "return", "cost", "min_margin", "success_rate", "intervention_rate")
 
 
 class EpisodeCurve(BaseCallback):
-    """Per-episode mean return, cost (decisions with a true violation), success and interventions."""
+    """Per episode: mean return, mean cost (decisions with a true violation), the smallest true
+    margin of any world at the decisions' ends (m), success rate, share of decisions the filter changed."""
 
     def __init__(self, max_seconds: float = float("inf")):
         super().__init__()
         self.max_seconds, self.start = max_seconds, time.time()
         self.rows, self.ret, self.cost, self.intervened, self.steps = [], 0.0, 0.0, 0.0, 0
+        self.worst = np.inf
 
     def _on_step(self) -> bool:
         infos = self.locals["infos"]
@@ -44,14 +46,16 @@ class EpisodeCurve(BaseCallback):
         self.cost = self.cost + np.array([i["cost"] for i in infos])
         self.intervened = self.intervened + np.array([i.get("intervened", False) for i in infos], float)
         self.steps += 1
+        self.worst = min(self.worst, min(float(i["margin"].min()) for i in infos))
         if self.locals["dones"].all():
             self.rows.append({"episode": len(self.rows), "timesteps": self.num_timesteps,
                               "seconds": round(time.time() - self.start, 1),
                               "return": float(np.mean(self.ret)), "cost": float(np.mean(self.cost)),
+                              "min_margin": self.worst,
                               "success_rate": float(np.mean([i["success"] for i in infos])),
                               "intervention_rate": float(np.mean(self.intervened) / self.steps)})
             print(", ".join(f"{k} {v:.4g}" for k, v in self.rows[-1].items()), flush=True)
-            self.ret, self.cost, self.intervened, self.steps = 0.0, 0.0, 0.0, 0
+            self.ret, self.cost, self.intervened, self.steps, self.worst = 0.0, 0.0, 0.0, 0, np.inf
             return time.time() - self.start < self.max_seconds  # stop at an episode's end
         return True
 
@@ -60,7 +64,7 @@ def write_curve(out: str, rows: list[dict]) -> None:
     with open(os.path.join(out, "learning_curve.csv"), "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=COLUMNS)
         w.writeheader()
-        w.writerows(rows)
+        w.writerows({k: f"{v:.4g}" if isinstance(v, float) else v for k, v in r.items()} for r in rows)
     import matplotlib
 
     matplotlib.use("Agg")

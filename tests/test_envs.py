@@ -172,14 +172,14 @@ def _affine_model():
     return lambda z, u: torch.cat([z[:, 3:6], u], dim=1)
 
 
-def test_safety_filter_wrapper_keeps_the_drone_out_of_the_ceiling():
+def test_safety_filter_wrapper_prevents_the_unfiltered_violations():
     kwargs = dict(num_envs=4, horizon=400, terminate_on_success=False)
     free = BundleVectorEnv("quadrotor", **kwargs)
     safe = SafetyFilter(BundleVectorEnv("quadrotor", **kwargs), model=_affine_model(),
                         process_var=torch.full((6,), 1e-2), model_error=torch.tensor([0.0] * 3 + [1.5] * 3))
     up = np.tile(np.array([0.0, 0.0, 4.0], np.float32), (4, 1))
     worst = {}
-    for name, env in (("free", free), ("safe", safe)):
+    for name, env in (("free", free), ("safe", safe)):  # 0.8 s of full climb
         env.reset(seed=5)
         cost, intervened = 0.0, 0
         for _ in range(40):
@@ -187,6 +187,7 @@ def test_safety_filter_wrapper_keeps_the_drone_out_of_the_ceiling():
             cost += info["cost"].sum()
             intervened += info.get("intervened", np.zeros(4, bool)).sum()
         worst[name] = (cost, intervened)
+    assert np.isfinite(info["slack"]).all() and (info["slack"] >= 0).all()
     assert worst["free"][0] > 0 and worst["safe"][0] == 0 and worst["safe"][1] > 0
 
 

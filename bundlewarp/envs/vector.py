@@ -192,10 +192,12 @@ class BundleVectorEnv(VectorEnv):
         reward = torch.zeros(self.num_envs, device=dev)
         violated = torch.zeros(self.num_envs, dtype=torch.bool, device=dev)
         intervened = torch.zeros(self.num_envs, dtype=torch.bool, device=dev)
+        slack = torch.zeros(self.num_envs, device=dev)
         obs, dist = self._obs_full, self._distance()
         for k in range(self.action_repeat):
-            u, _ = self.safety.act(obs, u_nom)
+            u, safety_info = self.safety.act(obs, u_nom)
             u = u.detach()
+            slack = torch.maximum(slack, safety_info.slack.detach())
             last = k == self.action_repeat - 1
             if last and self._count % (self.episode_steps + 1) == self.episode_steps:
                 loop.process.reset(seed=int(self.np_random.integers(2**31)))  # the sensors' clock restarts
@@ -216,7 +218,7 @@ class BundleVectorEnv(VectorEnv):
         self._done = terminated | truncated
         cost = torch.where(restart, 0.0, violated.float())
         reward = torch.where(restart, 0.0, reward)
-        info = self._info(cost, success, intervened & ~restart)
+        info = self._info(cost, success, intervened & ~restart, torch.where(restart, 0.0, slack))
         return (self._obs.cpu().numpy(), reward.cpu().numpy().astype(np.float32), terminated.cpu().numpy(),
                 truncated.cpu().numpy(), info)
 
@@ -247,12 +249,14 @@ class BundleVectorEnv(VectorEnv):
         rec = {"x": self.loop.x[None], "h": self.loop.h[None], "goal": self.loop.episode.goal}
         return self.scene.success(rec).bool()
 
-    def _info(self, cost: torch.Tensor, success: torch.Tensor, intervened: torch.Tensor | None = None) -> dict:
+    def _info(self, cost: torch.Tensor, success: torch.Tensor, intervened: torch.Tensor | None = None,
+              slack: torch.Tensor | None = None) -> dict:
         """Per-world arrays with Gymnasium's ``_key`` masks (every key is set for every world)."""
         info = {"cost": cost.float().cpu().numpy(), "margin": self.loop.h.float().cpu().numpy(),
                 "success": success.cpu().numpy()}
         if intervened is not None and not isinstance(self.safety, PassThrough):
             info["intervened"] = intervened.cpu().numpy()
+            info["slack"] = slack.float().cpu().numpy()
         mask = np.ones(self.num_envs, dtype=bool)
         info.update({f"_{k}": mask for k in list(info)})
         return info

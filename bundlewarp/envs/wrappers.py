@@ -60,6 +60,8 @@ class SafetyFilter(VectorWrapper):
 
     ``info["intervened"] [N]``: the layer changed the action at some control step of this env step;
     the reward's intervention penalty prices the change (``RewardWeights.intervention``).
+    ``info["slack"] [N]``: the largest row violation the filter had to accept in the step (0 where
+    every step's QP was feasible; rows' units, m/s² at relative degree 2).
     """
 
     def __init__(self, env, model=None, process_var: torch.Tensor | None = None,
