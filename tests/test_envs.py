@@ -210,3 +210,17 @@ def test_sb3_adapter_runs_sac_and_bridges_the_autoreset():
     model = sb3.SAC("MlpPolicy", venv, learning_starts=8, batch_size=16, seed=0, device="cpu")
     model.learn(total_timesteps=24)
     assert model.num_timesteps >= 24
+
+
+@pytest.mark.parametrize("env_id", ["bundlewarp/Franka-v0", "bundlewarp/Worm-v0", "bundlewarp/Building-v0"])
+def test_make_vec_builds_every_scene_and_steps_it_in_one_batch(env_id):
+    envs = gymnasium.make_vec(env_id, num_envs=2, horizon=4, scale="quick")
+    scene = envs.unwrapped.scene
+    assert scene.num_worlds == 2  # the two sub-environments are the scene's two worlds
+    obs, _ = envs.reset(seed=0)
+    assert obs in envs.observation_space
+    for _ in range(2):
+        obs, reward, term, trunc, info = envs.step(envs.action_space.sample())
+        assert obs in envs.observation_space and np.isfinite(reward).all()
+        assert info["margin"].shape == (2, len(scene.spec.constraint_names))
+        assert set(np.unique(info["cost"])) <= {0.0, 1.0}
