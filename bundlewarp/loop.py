@@ -40,8 +40,8 @@ class Observation:
     trusted ``[N, B]`` bool: per sensor block (``scene.sensors.blocks``), whether the fault monitor
         trusts it this step (all True without a monitor; ``None`` only in a hand-built observation,
         meaning all trusted).
-    degraded ``[N]`` bool: some sensor block is isolated, widened or late in that world, or a reading
-        was left out this step (all False without a monitor).
+    degraded ``[N]`` bool: a sensor block feeding the state is isolated in that world
+        (:attr:`~bundlewarp.monitor.FaultMonitor.degraded`; all False without a monitor).
     tube ``[N]``: the largest dead-reckoning radius in use in ``z_radius`` (state units; 0 when none).
     """
 
@@ -160,7 +160,7 @@ class ClosedLoop:
                 z_iso, r_iso = scene.state_measurement(y, read)
                 z_meas, z_radius, lost, self._tube = mon.dead_reckon(z_iso, r_iso, u)
                 self._est_radius = torch.where(lost, torch.full_like(z_radius, math.inf),
-                                               scene.estimator_radius(z_radius))
+                                               scene.estimator_radius(torch.minimum(z_radius, mon.noise_radius)))
                 self._trusted, self._degraded = ~iso, mon.degraded
             self._y, self._radius = y, radius
             self._z_meas, self._z_radius = z_meas, z_radius

@@ -200,10 +200,10 @@ class FaultMonitor:
         self.cause = zeros(torch.int8)
         self.isolated_steps, self.widened_steps = zeros(torch.long), zeros(torch.long)
         self.degraded_steps = torch.zeros(n, dtype=torch.long, device=dev)
-        self.degraded = torch.zeros(n, dtype=torch.bool, device=dev)
         self.dr_z, self.dr_e0 = z0.clone(), _finite_radius(r0).clone()
         self.dr_e0_nominal = self.dr_e0.clone()   # the same with every reading at its nominal radius
         self.age = torch.zeros(n, device=dev)
+        self.in_use = torch.zeros(n, d, dtype=torch.bool, device=dev)             # widened reading output
         self.innovations = torch.full((set_.noise_window, n, d), math.nan, device=dev)   # ring
         ring = set_.max_lag + 1
         self.past_z = torch.zeros(ring, n, d, device=dev)                        # outputs, by sample
@@ -331,7 +331,7 @@ class FaultMonitor:
             bad_wide = implicates((gap > wide + rp) & known)
             if self.env_blocks and env_prev is not None:
                 bad = bad | self._environment_inconsistent(y, radius, z_raw, env_prev, env_prev_radius)
-            self._candidate = (zc, wide, rc)
+            self._candidate = (zc, wide, rc, _finite_radius(r_raw))
         self.innov_run = torch.where(bad, self.innov_run + 1, torch.zeros_like(self.innov_run))
         innov = self.innov_run >= set_.innovation_count
         widen = innov & self.learned_blocks & ~self.isolated
@@ -389,20 +389,30 @@ class FaultMonitor:
         scene's, +inf where a channel lost its reading), each such channel taken from its widened
         or carried reading where that is usable and tighter than the dead reckoning, else
         dead-reckoned. Returns ``(z [N, d], z_radius [N, d], lost [N, d] bool, tube [N])``:
-        ``lost`` the dead-reckoned channels, ``tube`` their largest radius (0 where none)."""
+        ``lost`` the dead-reckoned channels, ``tube`` their largest radius (0 where none). After
+        it, ``noise_radius [N, d]`` is the radius the state estimator weighs each kept reading by:
+        the reading's own, as if it were trusted (+inf where dead-reckoned)."""
         r_iso = _finite_radius(r_iso)
         lost = ~torch.isfinite(r_iso)
         z_in, r_in, r_nominal = z_iso, r_iso, r_iso
+        self.noise_radius = r_iso
         if self._candidate is not None:
-            zc, wide, rc = self._candidate
+            zc, wide, rc, r_read = self._candidate
             widened = (self.widened.float() @ self.feeds.float()) > 0                      # [N, d]
             dropped = (self._left_out.float() @ self.feeds.float()) > 0
             r_cand = torch.where(widened, wide, rc)
             tube_next = self._tube(self.age + self.dt, self.dr_e0, self.model_error)
-            take = lost & ~dropped & torch.isfinite(r_cand) & (r_cand <= tube_next)   # ties: the reading
+            # the tighter one (ties: the reading); a widened reading that was in use last step in a
+            # world not dead-reckoning stays in use: the step from it is no surer than it is
+            keep = self.in_use & widened & (self.age == 0)[:, None]
+            take = lost & ~dropped & torch.isfinite(r_cand) & ((r_cand <= tube_next) | keep)
+            self.in_use = take & widened
             lost = lost & ~take
             z_in, r_in = torch.where(take, zc, z_iso), torch.where(take, r_cand, r_iso)
             r_nominal = torch.where(take, rc, r_iso)
+            # the estimator weighs a kept reading as before, by its own radius: what widens is the
+            # certified radius (a carried reading's tube is a model-error worst case, not noise)
+            self.noise_radius = torch.where(take, r_read, r_iso)
         degraded = lost.any(1)
         prop = self.dr_z if self._prop is None else self._prop
         self.age = torch.where(degraded, self.age + (0.0 if u is None else self.dt), torch.zeros_like(self.age))
@@ -414,9 +424,14 @@ class FaultMonitor:
         r = torch.where(lost, tube_r, r_in)
         ring = self.past_z.shape[0]
         self.past_z[self.t % ring], self.past_r[self.t % ring] = z, r
-        self.degraded = self.isolated.any(1) | (~torch.isfinite(r_iso)).any(1)   # not all read at face value
         self.t += 1
         return z, r, lost, torch.where(lost, tube_r, torch.zeros_like(tube_r)).amax(1)
+
+    @property
+    def degraded(self) -> torch.Tensor:
+        """``[N]`` bool: a block feeding the learned state is isolated (an isolated environment-only
+        block loses nothing the static fusion holds; a widened or late block is in use)."""
+        return (self.isolated & self.learned_blocks).any(1)
 
     def record(self) -> dict[str, torch.Tensor]:
         """Per-world record: ``first_detection [N, B]`` (step, −1 if never flagged), ``cause

@@ -480,6 +480,7 @@ def test_widened_radius_covers_a_noisy_sensor_and_keeps_it_in_use():
     total = n * steps
     assert sum(misses) <= alpha * total + 3 * math.sqrt(alpha * total)
     assert loop.monitor.widened[:, 0].all() and (rec["isolated_steps"][:, 0] <= 0.05 * steps).all()
+    assert not obs.degraded.any()                                    # a widened block is in use
     # the rest: a step dead-reckoned from the last widened reading where the estimate rose
     assert sum(in_use) / len(in_use) > 0.7
     r = torch.cat(ratio)
@@ -505,7 +506,7 @@ def test_late_reading_is_carried_with_the_tube_over_its_lag():
     e0 = torch.tensor([[0.002] * 3 + [0.01] * 3]).expand(16, 6)
     tube = channel_tube(torch.full((16,), 0.05), e0, m.lipschitz, RHO, m.growth)
     torch.testing.assert_close(obs.z_radius, tube)
-    assert (obs.tube == 0).all() and not m.isolated.any() and obs.degraded.all()
+    assert (obs.tube == 0).all() and not m.isolated.any() and not obs.degraded.any()   # in use
     assert all(carried < 0.5 * raw for carried, raw in errs)
     assert (rec["cause"] == 4).all()                                  # still reported: stale
 
