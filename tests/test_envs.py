@@ -224,3 +224,23 @@ def test_make_vec_builds_every_scene_and_steps_it_in_one_batch(env_id):
         assert obs in envs.observation_space and np.isfinite(reward).all()
         assert info["margin"].shape == (2, len(scene.spec.constraint_names))
         assert set(np.unique(info["cost"])) <= {0.0, 1.0}
+
+
+def test_fault_clock_restarts_with_the_episode_period():
+    env = MeasurementFaults(BundleVectorEnv("quadrotor", num_envs=2, horizon=30, terminate_on_success=False),
+                            ["drift:20"])  # the offset reaches 20 nominal scales at the horizon
+    base = env.unwrapped
+    d = base.scene.spec.learn_dim
+
+    def excess():  # reading error beyond the certified radius, worst channel (m or m/s)
+        err = np.abs(base._obs[:, :d].numpy() - base.scene.learn_state(base.loop.x).numpy())
+        return float((err - base._obs[:, d:2 * d].numpy()).max())
+
+    env.reset(seed=0)
+    first = excess()
+    a = np.zeros((2, 3), np.float32)
+    for _ in range(base.episode_steps):
+        env.step(a)
+    last = excess()
+    env.step(a)  # autoreset: the next trial, and the sensors' clock starts again
+    assert first <= 0 < last and excess() <= 0
