@@ -6,10 +6,11 @@ same collected data and the same model form, so only the fit differs.
 * ``rollout``: the multi-step rollout loss (``training.rollout``), windows of ``4 × window`` steps
   from every step of the data, the curriculum growing K over the first third of the epochs.
 * ``jacobian``: the derivative loss plus the tape's Jacobians (``training.jacobian``) replayed
-  along the collected rollouts, one linearisation every ``window`` steps, ``u`` held over
-  ``window`` steps (the span each derivative target measures); the state Jacobian too where the
-  learned state is the full state. Reads the simulator's true states and derivatives: not
-  available from a robot's log.
+  along the collected rollouts, one linearisation every ``window`` steps. Where the learned state
+  is the full state (the Franka) over one step, with the state Jacobian; for a reduced state (the
+  quadrotor's hidden attitude, the worm's body) ``u`` held over ``window`` steps, the span each
+  derivative target measures. Reads the simulator's true states and derivatives: not available
+  from a robot's log.
 * ``greybox``: the scene's physical prior (``training.greybox``; quadrotor, reactor) identified on
   the derivative data first, then frozen, and the network fitted to the residual by ``fd``.
 """
@@ -73,7 +74,10 @@ def fit_learned(learning: str, model, ds: DynamicsDataset, data: dict, sizes: di
         scene = data_scene()
         x0 = scene.reset(data_seed).x0
         full = scene.spec.learn_dim == scene.spec.state_dim and torch.equal(scene.learn_state(x0), x0)
-        tape = replay_tape_jacobians(scene, data_seed, data["u"], every=window, steps=window, state_jacobian=full,
+        # a full state has no hidden dynamics: one step's sensitivities are exact and cheapest; a
+        # reduced state (hidden attitude, body) is matched over the derivative window's span
+        tape = replay_tape_jacobians(scene, data_seed, data["u"], every=window, steps=1 if full else window,
+                                     state_jacobian=full,
                                      z_meas=data["z_meas"], z_radius=data["z_radius"])
         return train_jacobian(model, ds, tape, config, seed=seed)
     raise ValueError(f"learning: got {learning!r}; accepted: {list(LEARNING)}")
