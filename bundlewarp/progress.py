@@ -53,7 +53,7 @@ class _StderrLogger:
         self._previous = previous
 
     def debug(self, message: str) -> None:
-        sys.stderr.write(message + "\n")
+        _write(message)
 
     info = debug
 
@@ -75,7 +75,15 @@ def warp_to_stderr() -> None:
 def say(message: str) -> None:
     """A one-line stage announcement on stderr (kept in logs; silent after ``set_quiet()``)."""
     if not _quiet:
-        print(message, file=sys.stderr, flush=True)
+        _write(message)
+
+
+def _write(line: str) -> None:
+    """One line on stderr, above any bar being drawn (the bar is redrawn below it)."""
+    from tqdm import tqdm
+
+    tqdm.write(line, file=sys.stderr)
+    sys.stderr.flush()
 
 
 class Bar:
