@@ -65,8 +65,10 @@ def write_curve(out: str, rows: list[dict]) -> None:
         w = csv.DictWriter(f, fieldnames=COLUMNS)
         w.writeheader()
         w.writerows({k: f"{v:.4g}" if isinstance(v, float) else v for k, v in r.items()} for r in rows)
-    import matplotlib
-
+    try:
+        import matplotlib
+    except ImportError:  # the plot extra is not installed: the CSV has the same numbers
+        return
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
