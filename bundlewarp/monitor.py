@@ -314,31 +314,15 @@ class FaultMonitor:
         bad, bad_wide = torch.zeros_like(same), torch.zeros_like(same)
         self._prop = self._candidate = None
         if u is not None:
-            # one propagation serves both: the dead-reckoned state equals the last output in every
-            # world with no lost channel (and its tube over age + dt the output's one-step tube);
-            # a degraded world is predicted from its dead-reckoned ball (valid, a little looser)
-            zp = self._prop = self.step_fn(self.model, self.dr_z, u, self.dt)
-            rp = self._tube(self.age + self.dt, self.dr_e0, self.innovation_error)
-            rp_nominal = self._tube(self.age + self.dt, self.dr_e0_nominal, self.innovation_error)
-            zc, rc = self._readings_now(z_raw, _finite_radius(r_raw), torch.where(too_late, 0, lag))
-            gap, known = (zc - zp).abs(), torch.isfinite(rc)
-            count = (~torch.isnan(self.innovations)).sum(0)                            # [N, d]
-            scale = torch.nan_to_num(self.innovations, nan=0.0).square().sum(0) / count.clamp_min(1)
-            wide = torch.where(count >= 2, rc + self.quantile[count] * scale.sqrt(), math.inf)
-            self.innovations[self.t % set_.noise_window] = torch.where(known, zc - zp, math.nan)
-            implicates = lambda viol: (viol.float() @ self.feeds.float().T) > 0         # [N, d] -> [N, B]
-            bad = implicates((gap > rc + rp_nominal) & known)
-            bad_wide = implicates((gap > wide + rp) & known)
-            if self.env_blocks and env_prev is not None:
-                bad = bad | self._environment_inconsistent(y, radius, z_raw, env_prev, env_prev_radius)
-            self._candidate = (zc, wide, rc, _finite_radius(r_raw))
+            bad, bad_wide = self._innovation(y, radius, z_raw, r_raw, u, torch.where(too_late, 0, lag),
+                                             env_prev, env_prev_radius)
         self.innov_run = torch.where(bad, self.innov_run + 1, torch.zeros_like(self.innov_run))
         innov = self.innov_run >= set_.innovation_count
         widen = innov & self.learned_blocks & ~self.isolated
         widened = self.widened | widen
         # a block just widened estimates its noise from its own samples since (the window's older
         # ones predate the fault and would understate it)
-        fresh = ((widen & ~self.widened).float() @ self.feeds.float()) > 0                # [N, d]
+        fresh = self._fed(widen & ~self.widened)
         self.innovations[:, fresh] = math.nan
         self.wide_run = torch.where(bad_wide & widened, self.wide_run + 1, torch.zeros_like(self.wide_run))
         isolate = stuck | out | too_late | (innov & ~self.learned_blocks) | \
@@ -364,6 +348,37 @@ class FaultMonitor:
         # read through the candidate (dead_reckon); the rest not trusted and on time are dropped
         self._left_out = self.isolated | torch.where(self.widened, bad_wide, bad)
         return self._left_out | self.widened | late
+
+    def _innovation(self, y, radius, z_raw, r_raw, u, lag, env_prev, env_prev_radius):
+        """``(bad, bad_wide) [N, B]``: blocks whose reading (carried to now where ``lag [N, B]``
+        samples late) misses the one-step prediction at its nominal radius, and at its widened
+        one; keeps the candidate readings for :meth:`dead_reckon` and updates the innovation window."""
+        # one propagation serves both: the dead-reckoned state equals the last output in every
+        # world with no lost channel (and its tube over age + dt the output's one-step tube);
+        # a degraded world is predicted from its dead-reckoned ball (valid, a little looser)
+        zp = self._prop = self.step_fn(self.model, self.dr_z, u, self.dt)
+        rp = self._tube(self.age + self.dt, self.dr_e0, self.innovation_error)
+        rp_nominal = self._tube(self.age + self.dt, self.dr_e0_nominal, self.innovation_error)
+        zc, rc = self._readings_now(z_raw, _finite_radius(r_raw), lag)
+        gap, known = (zc - zp).abs(), torch.isfinite(rc)
+        count = (~torch.isnan(self.innovations)).sum(0)                                # [N, d]
+        scale = torch.nan_to_num(self.innovations, nan=0.0).square().sum(0) / count.clamp_min(1)
+        wide = torch.where(count >= 2, rc + self.quantile[count] * scale.sqrt(), math.inf)
+        self.innovations[self.t % self.settings.noise_window] = torch.where(known, zc - zp, math.nan)
+        bad = self._implicated((gap > rc + rp_nominal) & known)
+        bad_wide = self._implicated((gap > wide + rp) & known)
+        if self.env_blocks and env_prev is not None:
+            bad = bad | self._environment_inconsistent(y, radius, z_raw, env_prev, env_prev_radius)
+        self._candidate = (zc, wide, rc, _finite_radius(r_raw))
+        return bad, bad_wide
+
+    def _implicated(self, channels: torch.Tensor) -> torch.Tensor:
+        """``[N, d]`` bool per learned channel -> ``[N, B]``: the blocks feeding a True channel."""
+        return (channels.float() @ self.feeds.float().T) > 0
+
+    def _fed(self, blocks: torch.Tensor) -> torch.Tensor:
+        """``[N, B]`` bool per block -> ``[N, d]``: the learned channels a True block feeds."""
+        return (blocks.float() @ self.feeds.float()) > 0
 
     def _environment_inconsistent(self, y, radius, z, env_prev, env_prev_radius) -> torch.Tensor:
         """``[N, B]``: an environment sensor whose own estimate's ball misses the fused one."""
@@ -398,8 +413,8 @@ class FaultMonitor:
         self.noise_radius = r_iso
         if self._candidate is not None:
             zc, wide, rc, r_read = self._candidate
-            widened = (self.widened.float() @ self.feeds.float()) > 0                      # [N, d]
-            dropped = (self._left_out.float() @ self.feeds.float()) > 0
+            widened = self._fed(self.widened)
+            dropped = self._fed(self._left_out)
             r_cand = torch.where(widened, wide, rc)
             tube_next = self._tube(self.age + self.dt, self.dr_e0, self.model_error)
             # the tighter one (ties: the reading); a widened reading that was in use last step in a
