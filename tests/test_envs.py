@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
-from gymnasium.wrappers.vector import RecordEpisodeStatistics
+from gymnasium.wrappers.vector import DictInfoToList, RecordEpisodeStatistics
 
 import bundlewarp.envs  # noqa: F401 (registers the ids)
 from bundlewarp.envs import ENV_IDS, BundleEnv, BundleVectorEnv, MeasurementFaults, SafetyFilter
@@ -139,6 +139,9 @@ def test_gymnasium_vector_wrappers_accept_the_env(quad):
     for _ in range(quad.unwrapped.episode_steps):
         _, _, _, trunc, info = env.step(a)
     assert trunc.all() and "episode" in info and info["episode"]["l"].tolist() == [quad.unwrapped.episode_steps] * 3
+    listed = DictInfoToList(quad)  # reads the "_key" masks: one dict per world
+    _, infos = listed.reset(seed=0)
+    assert len(infos) == 3 and all(set(i) >= {"cost", "margin", "success"} for i in infos)
 
 
 def test_bad_input_names_the_parameter(quad):
