@@ -42,7 +42,8 @@ class Observation:
         meaning all trusted).
     degraded ``[N]`` bool: a sensor block feeding the state is isolated in that world
         (:attr:`~bundlewarp.monitor.FaultMonitor.degraded`; all False without a monitor).
-    tube ``[N]``: the largest dead-reckoning radius in use in ``z_radius`` (state units; 0 when none).
+    tube ``[N]``: the largest dead-reckoning radius in use in ``z_radius``, a late reading's radius
+        carried over its lag included (state units; 0 when none).
     """
 
     t: int

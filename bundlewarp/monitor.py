@@ -404,12 +404,14 @@ class FaultMonitor:
         scene's, +inf where a channel lost its reading), each such channel taken from its widened
         or carried reading where that is usable and tighter than the dead reckoning, else
         dead-reckoned. Returns ``(z [N, d], z_radius [N, d], lost [N, d] bool, tube [N])``:
-        ``lost`` the dead-reckoned channels, ``tube`` their largest radius (0 where none). After
+        ``lost`` the dead-reckoned channels, ``tube`` the largest radius of those and of the late
+        readings carried over their lag (model-propagated too; 0 where none). After
         it, ``noise_radius [N, d]`` is the radius the state estimator weighs each kept reading by:
         the reading's own, as if it were trusted (+inf where dead-reckoned)."""
         r_iso = _finite_radius(r_iso)
         lost = ~torch.isfinite(r_iso)
         z_in, r_in, r_nominal = z_iso, r_iso, r_iso
+        self.carried = torch.zeros_like(lost)
         self.noise_radius = r_iso
         if self._candidate is not None:
             zc, wide, rc, r_read = self._candidate
@@ -422,6 +424,7 @@ class FaultMonitor:
             keep = self.in_use & widened & (self.age == 0)[:, None]
             take = lost & ~dropped & torch.isfinite(r_cand) & ((r_cand <= tube_next) | keep)
             self.in_use = take & widened
+            self.carried = take & ~widened & (rc > r_read)      # a late reading, carried over its lag
             lost = lost & ~take
             z_in, r_in = torch.where(take, zc, z_iso), torch.where(take, r_cand, r_iso)
             r_nominal = torch.where(take, rc, r_iso)
@@ -440,7 +443,7 @@ class FaultMonitor:
         ring = self.past_z.shape[0]
         self.past_z[self.t % ring], self.past_r[self.t % ring] = z, r
         self.t += 1
-        return z, r, lost, torch.where(lost, tube_r, torch.zeros_like(tube_r)).amax(1)
+        return z, r, lost, torch.where(lost | self.carried, r, torch.zeros_like(r)).amax(1)
 
     @property
     def degraded(self) -> torch.Tensor:

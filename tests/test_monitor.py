@@ -490,8 +490,9 @@ def test_widened_radius_covers_a_noisy_sensor_and_keeps_it_in_use():
 def test_late_reading_is_carried_with_the_tube_over_its_lag():
     """A 50-ms delay (5 samples at dt 10 ms) on the point scene: after the first frames, the state
     reading is the late reading carried over 5 samples with the true model and the inputs, its
-    radius exactly the tube over 50 ms from the nominal radii; the truth is inside at every step
-    and the carried reading is closer to it than the late one; nothing is isolated."""
+    radius exactly the tube over 50 ms from the nominal radii (reported in ``obs.tube``: it is
+    dead reckoning over the lag); the truth is inside at every step and the carried reading is
+    closer to it than the late one; nothing is isolated."""
     errs = []
 
     def check(loop, obs, episode):
@@ -506,7 +507,8 @@ def test_late_reading_is_carried_with_the_tube_over_its_lag():
     e0 = torch.tensor([[0.002] * 3 + [0.01] * 3]).expand(16, 6)
     tube = channel_tube(torch.full((16,), 0.05), e0, m.lipschitz, RHO, m.growth)
     torch.testing.assert_close(obs.z_radius, tube)
-    assert (obs.tube == 0).all() and not m.isolated.any() and not obs.degraded.any()   # in use
+    assert not m.isolated.any() and not obs.degraded.any()                # in use ...
+    torch.testing.assert_close(obs.tube, tube.amax(1))                  # ... reported as a tube
     assert all(carried < 0.5 * raw for carried, raw in errs)
     assert (rec["cause"] == 4).all()                                  # still reported: stale
 
