@@ -366,6 +366,7 @@ def save_figure(fig, path: str) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
     FigureCanvasAgg(fig)
+    fig.tight_layout()
     report.write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=110), binary=True)
 
 

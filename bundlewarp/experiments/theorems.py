@@ -3,7 +3,7 @@
 **(a) Safety.** Theorem 3.1 of the paper: ``P(x(t) ∈ S₀ ∀t) ≥ 1 − exp(−c/δ_v²)``, i.e. ``P(unsafe) ≤ exp(−c/δ_v²)``.
 We scale every sensor's nominal noise σ by ``s`` (``RunConfig.noise_scale``; the fiber radius
 δ_v = 3σ·s, so δ_v is given in units of the nominal fiber radius), retrain the model on data at
-that noise and run the filter's trials. A trial is unsafe when a true margin is negative at some
+that noise and run the filter's trials (at least 100 per run, whatever the plan's). A trial is unsafe when a true margin is negative at some
 step. With ``k`` unsafe of ``n`` trials at each level (seeds pooled), the bound holds at level i
 for every ``c ≤ −δ_i² ln P_i``; the largest constant the data allow is
 ``ĉ = min_i −δ_i² ln P̂_i`` (∞ where no trial was unsafe), and its 95 % interval takes, per level,
