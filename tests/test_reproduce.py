@@ -28,10 +28,10 @@ def test_plan_merges_runs_that_differ_only_in_methods():
 
 def test_run_command_parses_back_to_the_same_run():
     cfg = RunConfig(scene="reactor", methods=("none", "mcbf"), trials=7, seed=3, scale="quick",
-                    faults=("delay:0.1",), horizon=12, noise_scale=2.0)
+                    faults=("delay:0.1",), horizon=12, noise_scale=2.0, learning="rollout")
     args = _parser()[0].parse_args(rp.run_command(cfg, "some/root").split()[1:])
-    assert (args.scene, args.trials, args.seed, args.scale, args.fault, args.horizon, args.noise_scale, args.out) == \
-        ("reactor", 7, 3, "quick", ["delay:0.1"], 12, 2.0, "some/root")
+    assert (args.scene, args.trials, args.seed, args.scale, args.fault, args.horizon, args.noise_scale, args.learning,
+            args.out) == ("reactor", 7, 3, "quick", ["delay:0.1"], 12, 2.0, "rollout", "some/root")
     assert args.method == ["none,mcbf"]
 
 

@@ -157,6 +157,8 @@ def run_command(cfg: RunConfig, root: str) -> str:
         parts.append(f"--horizon {cfg.horizon}")
     if cfg.noise_scale != 1.0:
         parts.append(f"--noise-scale {cfg.noise_scale:g}")
+    if cfg.learning != "fd":
+        parts.append(f"--learning {cfg.learning}")
     unsupported = {k: v for k, v in (("alpha1", cfg.alpha1), ("alpha2", cfg.alpha2), ("nominal", cfg.nominal),
                                      ("policy_checkpoint", cfg.policy_checkpoint)) if v is not None}
     if unsupported or cfg.scene_params or not cfg.control_affine or cfg.device != "cpu":
