@@ -94,5 +94,5 @@ def test_training_on_the_rollout_loss_recovers_a_linear_plant():
     assert float((model.A.detach() - A_TRUE).norm() / A_TRUE.norm()) < 0.03
     # a model with the true A, B scores the measurement noise only: E[r²/σ] ≈ 1 per component per
     # step on targets, plus the start's noise carried along the window
-    true = LinearPrior(2, 1, A=A_TRUE, B=B_TRUE).double()
+    true = LinearPrior(2, 1, A=A_TRUE, B=B_TRUE, learnable=False).double()
     assert 1.0 < float(rollout_loss(true, w, DT)) < 10.0
