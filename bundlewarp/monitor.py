@@ -29,8 +29,9 @@ reading dropped). Hard faults isolate: stuck, out of range, or later than ``max_
 A sensor that is alive but worse is widened instead:
 
 - **noise**: a block feeding learned channels whose innovation test fails ``innovation_count``
-  times in a row is widened: each channel's radius becomes ``r + t_m · σ̂``, ``σ̂² `` the mean
-  squared innovation over the last ``noise_window`` samples (``m`` of them) and ``t_m`` the
+  times in a row is widened: each channel's radius becomes ``r + t_m · σ̂``, ``σ̂²`` the mean
+  squared innovation over the last ``noise_window`` samples since it was widened (``m`` of
+  them; the older ones predate the fault) and ``t_m`` the
   Student-t quantile at ``1 − α/(2d)``: for zero-mean Gaussian excess noise independent over
   time, ``g / σ̂ ~ t_m`` exactly, so the next reading's error is covered with probability
   ``≥ 1 − α/d`` per channel (``≥ 1 − α`` per world and sample). The innovation also carries the
@@ -45,9 +46,11 @@ A sensor that is alive but worse is widened instead:
   detection (cause ``stale``).
 
 Per learned channel the loop gets the tighter of the widened or carried reading and the dead
-reckoning: a channel whose blocks are isolated, or whose widened radius is not below its
-dead-reckoning tube, is **dead-reckoned** with ``f̂`` from the last output at which the world had
-every channel, with radius :func:`channel_tube` (the estimator stops fusing it). A reading that
+reckoning: a channel whose blocks are isolated, or whose widened radius is above its
+dead-reckoning tube (a widened reading already in use stays in use while the world is not
+dead-reckoning), is **dead-reckoned** with ``f̂`` from the last output at which the world had
+every channel, with radius :func:`channel_tube` (the estimator stops fusing it). The estimator
+weighs a kept reading by its own radius (:attr:`FaultMonitor.noise_radius`). A reading that
 fails its test is left out for that step even before the count flags its block. A block
 consistent (every test passed at its nominal radius) for ``reentry_window`` samples returns to
 trusted.
