@@ -182,3 +182,22 @@ def test_finished_runs_are_found_whatever_code_made_them(tmp_path):
     found = rp.finished_runs(configs, str(tmp_path))
     assert list(found) == [rp.run_key(configs[0])]
     assert found[rp.run_key(configs[0])][0] == str(tmp_path / "new")
+
+
+def test_sweep_progress_is_silenced_by_quiet(capsys):
+    from bundlewarp.progress import set_quiet
+
+    with rp._Progress(2, True) as bar:  # stderr is not a terminal here: one line per finished run
+        bar.running_now("grid seed 0 nominal")
+        bar.done()
+    assert "[reproduce]" in capsys.readouterr().err
+    set_quiet(True)
+    try:
+        with rp._Progress(2, True) as bar:
+            bar.running_now("grid seed 0 nominal")
+            bar.done()
+    finally:
+        set_quiet(False)
+    assert capsys.readouterr().err == ""
+    args = _parser()[0].parse_args(["reproduce", "--out", "x", "--quiet"])
+    assert args.quiet

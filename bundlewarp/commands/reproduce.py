@@ -6,6 +6,8 @@ from __future__ import annotations
 import shlex
 import sys
 
+from . import add_output_arguments
+
 NAME = "reproduce"
 ORDER = 30
 HELP = "run (or reuse) every experiment of the paper and write DIR/REPORT.md with tables and figures"
@@ -27,6 +29,7 @@ def add_arguments(p) -> None:
     p.add_argument("--report-only", action="store_true",
                    help="run nothing: report the finished runs found in the runs folder (any code version), list the missing")
     p.add_argument("--out", required=True, help="report folder DIR")
+    add_output_arguments(p, tensorboard=False)
 
 
 def main(args) -> int:

@@ -233,12 +233,15 @@ def _schedule(configs: Sequence[RunConfig]) -> tuple[list[RunConfig], dict[str, 
 
 class _Progress:
     """Runs done/total, the runs in progress and the time left: a tqdm bar on a terminal, one line
-    per finished run otherwise (a log file gets no carriage returns); nothing with ``show=False``."""
+    per finished run otherwise (a log file gets no carriage returns); nothing with ``show=False`` or
+    after :func:`bundlewarp.progress.set_quiet` (``--quiet``)."""
 
     def __init__(self, total: int, show: bool):
         from tqdm import tqdm
 
-        self.show, self.tty = show, sys.stderr.isatty()
+        from ..progress import is_quiet
+
+        self.show, self.tty = show and not is_quiet(), sys.stderr.isatty()
         self.bar = tqdm(total=total, desc="reproduce", unit="run", disable=not (show and self.tty), dynamic_ncols=True)
         self.t0, self.running, self.count, self.total = time.time(), "", 0, total
 
