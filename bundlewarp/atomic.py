@@ -9,9 +9,10 @@ import io
 import os
 import sys
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
-__all__ = ["write_atomic", "write_torch_atomic", "read_or_discard", "check_writable_folder"]
+__all__ = ["write_atomic", "atomic_path", "write_torch_atomic", "read_or_discard", "check_writable_folder"]
 
 
 def write_atomic(path: str | os.PathLike, write: Callable[[io.IOBase], None], binary: bool = False) -> None:
@@ -32,6 +33,22 @@ def write_atomic(path: str | os.PathLike, write: Callable[[io.IOBase], None], bi
         if os.path.exists(tmp):
             os.remove(tmp)
         raise
+
+
+@contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[str]:
+    """A temporary path beside ``path`` with the same extension (for writers that take a file name
+    and pick the format by extension: imageio, USD), moved onto ``path`` when the block ends
+    without an error and removed otherwise."""
+    path = os.fspath(path)
+    stem, ext = os.path.splitext(path)
+    tmp = f"{stem}.tmp{ext}"
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 def write_torch_atomic(path: str | os.PathLike, obj) -> None:

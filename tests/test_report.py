@@ -293,3 +293,19 @@ def test_margin_plot_has_one_panel_per_unit_and_never_mixes_units():
     assert "joint1_limit, joint2_limit" in rad_panel.get_title() and "table" in fig.axes[1].get_title()
     with pytest.raises(ValueError, match="units"):
         report.plot_margins(os.devnull, {"cbf": h}, dt=0.1, units=("rad", "m"))
+
+
+def test_atomic_path_replaces_on_success_and_leaves_nothing_on_failure(tmp_path):
+    from bundlewarp.atomic import atomic_path
+
+    target = tmp_path / "clip.gif"
+    target.write_text("old")
+    with pytest.raises(RuntimeError):
+        with atomic_path(target) as tmp:
+            assert tmp.endswith(".gif") and tmp != str(target)
+            open(tmp, "w").write("half")
+            raise RuntimeError("writer failed")
+    assert target.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["clip.gif"]
+    with atomic_path(target) as tmp:
+        open(tmp, "w").write("new")
+    assert target.read_text() == "new" and sorted(p.name for p in tmp_path.iterdir()) == ["clip.gif"]

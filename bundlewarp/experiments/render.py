@@ -13,11 +13,11 @@ intervention marks, is animated instead.
 
 from __future__ import annotations
 
-import os
 import shutil
 
 import numpy as np
 
+from ..atomic import atomic_path
 from .trial_view import Track, TrialView
 
 __all__ = ["FORMATS", "frame_steps", "planes", "render_animation"]
@@ -254,19 +254,15 @@ def render_animation(view: TrialView, path: str, fmt: str = "gif", frames: int =
         raise ValueError(f"fps, dpi: got {fps}, {dpi}; accepted: fps > 0, dpi >= 10")
     fig, panels = _figure(view, dpi)
     steps = frame_steps(len(view.tracks[0].h) - 1, frames)
-    tmp = f"{path}.tmp.{fmt}"
     try:
-        with _writer(tmp, fmt, fps) as out:
+        with atomic_path(path) as tmp, _writer(tmp, fmt, fps) as out:
             for t in steps:
                 for p in panels:
                     p.draw(int(t))
                 fig.canvas.draw()
                 out.append_data(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
-        os.replace(tmp, path)
     finally:
         import matplotlib.pyplot as plt
 
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.remove(tmp)
     return path

@@ -17,11 +17,11 @@ samples every ``stride`` steps (and the last). Z up, metres. Per method, an ``Xf
 
 from __future__ import annotations
 
-import os
 import re
 
 import numpy as np
 
+from ..atomic import atomic_path
 from .trial_view import Track, TrialView
 
 __all__ = ["write_usd"]
@@ -118,13 +118,8 @@ def write_usd(view: TrialView, path: str, stride: int = 5) -> str:
         raise ValueError(f"stride: got {stride!r}; accepted: an int >= 1")
     steps = len(view.tracks[0].pos) - 1
     times = np.unique(np.r_[np.arange(0, steps + 1, stride), steps])
-    tmp = f"{path}.tmp{os.path.splitext(path)[1]}"
-    try:
+    with atomic_path(path) as tmp:
         _write(view, tmp, times)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
     return path
 
 
