@@ -14,7 +14,7 @@ from bundlewarp.experiments.runner import RunConfig
 ARGS = ["run", "quadrotor", "--scale", "quick", "--trials", "3", "--horizon", "40", "--seed", "5"]
 
 
-def test_run_writes_results_and_resumes(tmp_path, capsys):
+def test_run_writes_results_and_resumes(tmp_path, capsys, monkeypatch):
     out = str(tmp_path / "runs")
     assert main(ARGS + ["--out", out]) == 0
     table = capsys.readouterr().out
@@ -49,6 +49,16 @@ def test_run_writes_results_and_resumes(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "[data] reusing" in err and "[train:bundle] reusing" in err
     assert len([d for d in os.listdir(out) if d != "models"]) == 2 and len(os.listdir(os.path.join(out, "models"))) == 1
+    # after a code change, --models evaluates against the existing model folder instead of retraining
+    from bundlewarp.experiments import runner
+    monkeypatch.setattr(runner, "code_digest", lambda: "another version")
+    assert main(ARGS + ["--method", "mcbf", "--models", model_dir, "--out", out]) == 0
+    err = capsys.readouterr().err
+    assert "[data] reusing" in err and "[train:bundle] reusing" in err
+    assert len(os.listdir(os.path.join(out, "models"))) == 1 and stamps == {f: os.path.getmtime(f) for f in stamps}
+    assert main(["run", "quadrotor", "--scale", "quick", "--seed", "6", "--models", model_dir, "--out", out]) == 2
+    assert "models" in capsys.readouterr().err  # another seed's folder is refused
+    monkeypatch.undo()
     # the same command from scratch, after other work moved the global random stream: the same
     # model and the same numbers (deterministic under the seed)
     torch.rand(1000)
@@ -70,6 +80,8 @@ def test_bad_input_is_named(capsys):
     assert "fault" in capsys.readouterr().err
     assert main(["run", "building", "--obstacles", "3"]) == 2  # a scene without spatial obstacles
     assert "scene_params" in capsys.readouterr().err
+    assert main(["run", "quadrotor", "--models", "/nonexistent/models/x"]) == 2
+    assert "models" in capsys.readouterr().err
     with pytest.raises(ValueError, match="trials"):
         RunConfig(scene="quadrotor", trials=0).validate()
     with pytest.raises(ValueError, match="scale"):

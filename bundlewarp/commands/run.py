@@ -57,6 +57,11 @@ def add_arguments(r) -> None:
     r.add_argument("--out", default="runs",
                    help="parent folder: results in OUT/<scene>-<scale>-seed<S>-n<N>-<digest>/, data and models "
                         "in OUT/models/")
+    r.add_argument("--models", default=None, metavar="FOLDER",
+                   help="use the data and learned models in this existing model folder (OUT/models/<id>/ of an "
+                        "earlier run of the same scene, scale, seed and --learning) instead of the one keyed by "
+                        "this config and source code: evaluate new methods or code against a fixed model; its "
+                        "files are reused as they are, and missing models are trained into it")
     add_output_arguments(r)
 
 
@@ -68,6 +73,6 @@ def main(args) -> int:
                     device=args.device, faults=tuple(args.fault), horizon=args.horizon,
                     control_affine=args.model == "affine", nominal=args.nominal, policy_checkpoint=args.policy,
                     scene_params={} if args.obstacles is None else {"obstacles": args.obstacles},
-                    noise_scale=args.noise_scale, learning=args.learning)
+                    noise_scale=args.noise_scale, learning=args.learning, models=args.models)
     run(cfg, root=args.out, tensorboard=not args.no_tensorboard)
     return 0

@@ -96,6 +96,7 @@ class RunConfig:
     policy_checkpoint: str | None = None
     noise_scale: float = 1.0  # the sensors' nominal noise σ times this (data and trials; variants.scale_noise)
     learning: str = "fd"  # how the bundle-loss models are fitted (training.learning.LEARNING)
+    models: str | None = None  # an existing model folder to use instead of the keyed one (check_models)
 
     def validate(self) -> None:
         if self.scale not in SCALES:
@@ -125,9 +126,30 @@ class RunConfig:
         if not (math.isfinite(self.noise_scale) and self.noise_scale > 0):
             raise ValueError(f"noise_scale: got {self.noise_scale}; accepted: a finite factor > 0")
         check_learning(self.learning, self.scene)
+        self.check_models()
         check_device(self.device)
         if not (isinstance(self.seed, int) and 0 <= self.seed < 2**32):
             raise ValueError(f"seed: got {self.seed!r}; accepted: an int with 0 <= seed < 2**32")
+
+    def check_models(self) -> None:
+        """``models`` (when given) must be a model folder of this scene, scale, seed and learning
+        recipe holding its ``data.pt``: its name is ``model_id()`` up to the digest. The digest (scene
+        parameters, model form, noise scale, source code) is not checked: reusing a folder across code
+        versions is the point, and the caller vouches that the rest matches."""
+        if self.models is None:
+            return
+        stem = self.model_id().rsplit("-", 1)[0]
+        name = os.path.basename(os.path.normpath(self.models))
+        if not os.path.isfile(os.path.join(self.models, "data.pt")):
+            raise ValueError(f"models: {self.models!r} is not a model folder (no data.pt in it); accepted: a folder "
+                             f"under <out>/models/ named {stem}-<digest>")
+        if name.rsplit("-", 1)[0] != stem:
+            raise ValueError(f"models: {self.models!r} belongs to another scene, scale, seed or learning recipe; "
+                             f"accepted: a folder named {stem}-<digest>")
+
+    def model_folder(self, root: str) -> str:
+        """Where the run's data and models live: ``models`` when given, else ``root/models/<model_id>``."""
+        return self.models if self.models is not None else os.path.join(root, "models", self.model_id())
 
     def nominal_policy(self) -> str:
         """The nominal policy's name: the config's own, else the scene's ``DEFAULT_NOMINAL``."""
@@ -405,7 +427,7 @@ def run(cfg: RunConfig, root: str = "runs", tensorboard: bool = True) -> dict:
                         cfg.noise_scale)
     episode = scene.reset(cfg.seed)
     out = os.path.join(root, cfg.run_id())
-    model_out = os.path.join(root, "models", cfg.model_id())
+    model_out = cfg.model_folder(root)
     os.makedirs(out, exist_ok=True)
     os.makedirs(model_out, exist_ok=True)
     report.write_json_atomic(os.path.join(out, "config.json"), {**dataclasses.asdict(cfg), "code": code_digest(),
