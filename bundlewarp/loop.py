@@ -130,12 +130,29 @@ class ClosedLoop:
         self.z_hat = self._z_meas.clone()
         return self.observation()
 
-    def step(self, u: torch.Tensor) -> Observation:
-        """Apply ``u [N, m]`` to the true plant for one control step; the new observation."""
+    def step(self, u: torch.Tensor, restart: torch.Tensor | None = None,
+             episode: Episode | None = None) -> Observation:
+        """Apply ``u [N, m]`` to the true plant for one control step; the new observation.
+
+        ``restart [N]`` (bool, with ``episode``): those worlds then start ``episode`` (already
+        installed in the scene; elsewhere equal to the running one, see
+        ``bundlewarp.envs.loop.splice_episode``) from ``episode.x0`` instead, in the same batched
+        step (a vector environment's autoreset): their estimates start from this reading and their
+        fused environment estimates from this step's reading alone, as :meth:`reset` does."""
+        restarting = restart is not None and bool(restart.any())
+        if restarting and episode is None:
+            raise ValueError("episode: restart needs the episode the restarting worlds start")
         with torch.no_grad():
-            self.x = self.scene.step(self.x, u)
+            x = self.scene.step(self.x, u)
+            if restarting:
+                self.episode = episode
+                x = torch.where(restart[:, None], episode.x0, x)
+                self._env_radius = torch.where(restart[:, None], torch.full_like(self._env_radius, math.inf),
+                                               self._env_radius)
+            self.x = x
             self._measure(u)
-            self.z_hat = self.estimator.update(self.z_hat, u, self._z_meas, self._est_radius)
+            z_hat = self.estimator.update(self.z_hat, u, self._z_meas, self._est_radius)
+            self.z_hat = torch.where(restart[:, None], self._z_meas, z_hat) if restarting else z_hat
         self.t += 1
         return self.observation()
 

@@ -51,12 +51,12 @@ import torch
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 
-from ..loop import Observation
+from ..loop import ClosedLoop, Observation
 from ..safety.base import PassThrough, SafetyLayer
 from ..scenes import make, scene_class
 from ..sensors import Fault, parse_fault
 from ..training.policy import RewardWeights, decision_reward, default_action_repeat
-from .loop import RestartLoop, splice_episode
+from .loop import splice_episode
 
 __all__ = ["BundleVectorEnv", "TERMINATING_SCENES", "observation_vector"]
 
@@ -226,7 +226,7 @@ class BundleVectorEnv(VectorEnv):
     def _start(self, trial_seed: int, noise_seed: int) -> None:
         """A fresh trial in every world (full reset of the loop and the safety layer)."""
         episode = self.scene.reset(trial_seed)
-        self.loop = RestartLoop(self.scene, self.model, self.process_var, seed=noise_seed, faults=self.faults,
+        self.loop = ClosedLoop(self.scene, self.model, self.process_var, seed=noise_seed, faults=self.faults,
                                 steps=self.episode_steps * self.action_repeat)
         self.safety.reset(episode)
         self._obs_full = self.loop.reset(episode)
