@@ -47,11 +47,13 @@ def fault_onset(loop: ClosedLoop) -> torch.Tensor:
 
 
 def safety_layer(scene: Scene, method: Method, model, settings: FilterSettings,
-                 model_error: torch.Tensor | None, region: OperatingRegion | None = None) -> SafetyLayer:
+                 model_error: torch.Tensor | None, region: OperatingRegion | None = None,
+                 data: dict | None = None) -> SafetyLayer:
     """The safety layer of ``method`` (its ``safety``: a name in ``bundlewarp.safety.registry.LAYERS``
     or a factory), built on ``model`` with the filter ``settings``, the model-error bound and the
-    operating ``region`` (the training data; needed by the fixed-bound baselines)."""
-    return make_layer(method.safety, scene, model, SafetyContext(settings, model_error, region))
+    operating ``region`` (the training data; needed by the fixed-bound baselines) and the training
+    trajectories ``data`` (needed by the layers that learn from earlier episodes)."""
+    return make_layer(method.safety, scene, model, SafetyContext(settings, model_error, region, data))
 
 
 def run_episode(scene: Scene, episode: Episode, method: Method, model, process_var: torch.Tensor,
@@ -59,7 +61,7 @@ def run_episode(scene: Scene, episode: Episode, method: Method, model, process_v
                 steps: int | None = None, progress: bool = True,
                 model_error: torch.Tensor | None = None, policy: Policy | None = None,
                 region: OperatingRegion | None = None,
-                innovation_error: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                innovation_error: torch.Tensor | None = None, data: dict | None = None) -> dict[str, torch.Tensor]:
     """Run ``method`` on every world of ``episode`` for ``steps`` (default the protocol horizon).
 
     Args:
@@ -73,6 +75,7 @@ def run_episode(scene: Scene, episode: Episode, method: Method, model, process_v
         region: the operating region (training data) for layers with fixed bounds (robust-cbf, mr-cbf).
         innovation_error: ``[d]`` pointwise error bound for the monitor's innovation test
             (default ``model_error``; see :class:`~bundlewarp.monitor.FaultMonitor`).
+        data: the run's training trajectories, for layers that learn from them (struct-cbf, adapt-safe).
 
     With ``method.monitor`` the loop runs a :class:`~bundlewarp.monitor.FaultMonitor` (on
     ``model`` and ``model_error``, zero if ``None``) and the layer is wrapped in
@@ -97,7 +100,7 @@ def run_episode(scene: Scene, episode: Episode, method: Method, model, process_v
         radius = scene.estimator_radius(SafetyContext(region=region).need_region(method.name).max_radius()[None])[0]
         loop.estimator = constant_connection(model, scene.spec.dt, process_var, radius)
     policy = StraightPolicy(scene, episode) if policy is None else policy
-    layer = safety_layer(scene, method, model, settings, model_error, region)
+    layer = safety_layer(scene, method, model, settings, model_error, region, data)
     if method.monitor:
         layer = FallbackLayer(layer, scene)
     layer.reset(episode)

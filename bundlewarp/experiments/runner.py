@@ -326,7 +326,8 @@ def learned_model(cfg: RunConfig, out: str, scene, loss: str = "bundle", tensorb
 
 
 def _stage_eval(cfg: RunConfig, out: str, method_name: str, model, process_var, model_error, scene, episode, faults,
-                region: OperatingRegion | None = None, innovation_error: torch.Tensor | None = None):
+                region: OperatingRegion | None = None, innovation_error: torch.Tensor | None = None,
+                data: dict | None = None):
     nominal = get_method(method_name).policy or cfg.nominal_policy()
     rec_path = os.path.join(out, f"eval-{nominal}-{method_name}.pt")
     rec = read_or_discard(rec_path, torch.load)
@@ -340,7 +341,8 @@ def _stage_eval(cfg: RunConfig, out: str, method_name: str, model, process_var, 
     rec = run_episode(scene, episode, method, model, process_var, seed=cfg.seed + 2000,
                       faults=[parse_fault(f) for f in faults],
                       settings=FilterSettings(*cfg.gains()), steps=cfg.sizes()["horizon"],
-                      model_error=model_error, policy=policy, region=region, innovation_error=innovation_error)
+                      model_error=model_error, policy=policy, region=region, innovation_error=innovation_error,
+                      data=data)
     rec["success"] = scene.success(rec)
     # keep what the metrics and plots read, not the full true state (a soft body's particles)
     x = rec.pop("x")
@@ -443,7 +445,7 @@ def run(cfg: RunConfig, root: str = "runs", tensorboard: bool = True) -> dict:
             models[method.model] = _stage_model(cfg, model_out, data, method.model, scene, tensorboard)
         model, process_var, model_error, innovation_error = models[method.model]
         rec = _stage_eval(cfg, out, name, model, process_var, model_error, scene, episode, cfg.faults,
-                          region=region, innovation_error=innovation_error)
+                          region=region, innovation_error=innovation_error, data=data)
         mrec = metric_record(scene, episode, rec)
         per_trial[name] = metrics_mod.compute(mrec)
         summaries[name] = metrics_mod.summarize(per_trial[name])

@@ -26,16 +26,24 @@ __all__ = ["SafetyContext", "LAYERS", "make_layer"]
 @dataclass(frozen=True)
 class SafetyContext:
     """What a layer factory gets besides scene and model. ``model_error [d]``: bound on the model's
-    error per learned-state channel; ``region``: the operating region (training data)."""
+    error per learned-state channel; ``region``: the operating region (training data); ``data``: the
+    run's training trajectories (``collect_transitions``: ``z_meas``, ``z_radius [T+1, N, d]``,
+    ``u [T, N, m]``, ``dt``), for layers that learn from earlier episodes."""
 
     settings: FilterSettings = FilterSettings()
     model_error: torch.Tensor | None = None
     region: OperatingRegion | None = None
+    data: dict | None = None
 
     def need_region(self, layer: str) -> OperatingRegion:
         if self.region is None:
             raise ValueError(f"region: layer {layer!r} needs the operating region (the run's training data); got None")
         return self.region
+
+    def need_data(self, layer: str) -> dict:
+        if self.data is None:
+            raise ValueError(f"data: layer {layer!r} needs the run's training trajectories; got None")
+        return self.data
 
 
 Factory = Callable[[Scene, object, SafetyContext], SafetyLayer]
