@@ -14,6 +14,7 @@ from typing import Callable
 import torch
 
 from ..scenes.base import Scene
+from .adaptive import AdaptiveCBFLayer, parameter_set
 from .base import PassThrough, SafetyLayer
 from .cbf import CBFLayer, FilterSettings
 from .mrcbf import MRCBFLayer
@@ -56,6 +57,8 @@ LAYERS: dict[str, Factory] = {
     "robust-cbf": lambda scene, model, ctx: RobustCBFLayer(scene, model, ctx.need_region("robust-cbf"),
                                                            ctx.settings, model_error=ctx.model_error),
     "mr-cbf": lambda scene, model, ctx: MRCBFLayer(scene, model, ctx.need_region("mr-cbf"), ctx.settings),
+    "adapt-safe": lambda scene, model, ctx: AdaptiveCBFLayer(
+        scene, model, parameter_set(ctx.need_data("adapt-safe"), model, scene), ctx.settings),
 }
 
 

@@ -1,0 +1,137 @@
+"""adapt-safe (Taylor & Ames 2020): on a double integrator with an unknown input gain, the adaptive
+CBF keeps the true state safe where the nominal-parameter CBF does not, θ̂ follows the update law,
+the parameter set is recovered from data with known constants, and the Lie rows equal
+``barrier_rows``'s blind rows."""
+
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+from bundlewarp.loop import Observation
+from bundlewarp.mcbf import barrier_rows, sphere_barrier
+from bundlewarp.safety.adaptive import AdaptiveCBFLayer, ParameterSet, parameter_set
+from bundlewarp.safety.cbf import CBFLayer, FilterSettings
+from bundlewarp.safety.lie import lie_rows
+from bundlewarp.scenes.base import SceneSpec
+
+
+@pytest.fixture(autouse=True)
+def float64_default():
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(previous)
+
+
+def line_scene():
+    """ẍ = θ u on a line, wall at x = 1 (b0 = 1 − x), |u| ≤ 3; the model's θ is 1."""
+    spec = SceneSpec("line", 2, 1, 2, 2, 1, dt=0.01, horizon=300, control_min=(-3.0,), control_max=(3.0,),
+                     constraint_names=("wall",), goal_tolerance=0.1, relative_degree=2)
+    return SimpleNamespace(spec=spec, device=torch.device("cpu"), barrier=lambda z, env: 1.0 - z[:, :1])
+
+
+def model(z, u):
+    return torch.cat([z[:, 1:], u], 1)
+
+
+model.control_affine = True
+
+
+def obs_at(z, env=None):
+    n = z.shape[0]
+    env = torch.zeros(n, 1) if env is None else env
+    r = torch.zeros(n, 1)
+    return Observation(t=0, z_hat=z, z_meas=z, z_radius=z * 0, env=env, env_radius=r, env_now=env,
+                       env_now_radius=r, goal=torch.zeros(n, 2), y=z, radius=z * 0)
+
+
+def run(layer, theta, steps=300):
+    """Push at the wall with u_nom = 3 from rest at x = 0; returns (min true margin per world, θ̂ trace)."""
+    layer.reset(None)
+    z = torch.zeros(len(theta), 2)
+    hmin = torch.full((len(theta),), torch.inf)
+    trace = []
+    for _ in range(steps):
+        u, info = layer.act(obs_at(z), torch.full((len(theta), 1), 3.0))
+        assert (info.status == 0).all()
+        z = torch.cat([z[:, :1] + 0.01 * z[:, 1:], z[:, 1:] + 0.01 * theta[:, None] * u], 1)
+        hmin = torch.minimum(hmin, 1 - z[:, 0])
+        trace.append(getattr(layer, "theta", None))
+    return hmin, trace
+
+
+def test_adaptive_cbf_is_safe_where_the_nominal_cbf_violates():
+    scene, s = line_scene(), FilterSettings(2.0, 2.0)
+    theta = torch.tensor([0.35, 0.5, 0.8, 1.0])                       # true gains; Θ holds θ − 1
+    params = ParameterSet(torch.tensor([-0.7, -0.2, -0.2]), torch.tensor([0.2, 0.2, 0.2]))
+    h_cbf, _ = run(CBFLayer(scene, model, s, measurement_aware=False), theta)
+    assert h_cbf[0] < -0.05 and h_cbf[1] < -0.02                       # weak actuators overshoot the wall
+    h_tight, _ = run(AdaptiveCBFLayer(scene, model, params, s, relaxed=False), theta)
+    assert (h_tight >= 0).all()                                         # Taylor & Ames: Ḣ ≥ 0
+    # the relaxed condition keeps ψ1 ≥ c = ρ·ψ1(0) = 1 m/s: the point stops by x ≤ 1 − c/α1 = 0.5
+    h_ad, trace = run(AdaptiveCBFLayer(scene, model, params, s), theta)
+    assert (h_ad > 0.4).all() and (h_ad < 0.6).all()
+    # the gain estimate moves toward the true deviation θ − 1 where it is identifiable (weak gains)
+    assert trace[-1][0, 0, 0] < -0.5 and trace[-1][1, 0, 0] < -0.35
+
+
+def test_theta_hat_follows_the_update_law():
+    scene, s = line_scene(), FilterSettings(2.0, 2.0)
+    params = ParameterSet(torch.tensor([-0.7, -0.2, -0.2]), torch.tensor([0.2, 0.2, 0.2]))
+    layer = AdaptiveCBFLayer(scene, model, params, s, budget=0.5)
+    layer.reset(None)
+    z = torch.tensor([[0.2, 0.3], [0.5, -0.1]])
+    u, _ = layer.act(obs_at(z), torch.full((2, 1), 1.0))
+    # ψ1 = −v + α1(1 − x): ∂ψ1/∂x = (−α1, −1); Y = [[0, 0, 0], [u, 1, v]] -> ∂ψ1/∂x·Y = −[u, 1, v]
+    psi0 = -z[:, 1] + 2.0 * (1 - z[:, 0])
+    kappa = 3 / (2 * 0.5 * psi0)
+    gamma = kappa[:, None] * (params.hi - params.lo) ** 2
+    want = torch.clamp(0.01 * gamma * torch.stack([u[:, 0], torch.ones(2), z[:, 1]], 1), params.lo, params.hi)
+    assert torch.allclose(layer.theta[:, 0], want, atol=1e-12)
+    assert torch.allclose(layer.offset[:, 0], 3 / (2 * kappa))          # c = p / (2κ) = ρ ψ1(x0)
+    theta1 = layer.theta.clone()
+    u2, _ = layer.act(obs_at(z), torch.full((2, 1), -1.0))
+    want2 = torch.clamp(theta1[:, 0] + 0.01 * gamma * torch.stack([u2[:, 0], torch.ones(2), z[:, 1]], 1),
+                        params.lo, params.hi)
+    assert torch.allclose(layer.theta[:, 0], want2, atol=1e-12)
+
+
+def test_parameter_set_recovers_known_constants_from_data():
+    # four worlds: ẍ = g_w u + β_w − d_w v; their deviations from the model ẍ = u are (g_w − 1, β_w, −d_w)
+    g = torch.Generator().manual_seed(0)
+    gains, biases, damps = torch.tensor([0.8, 1.0, 1.1, 1.2]), torch.tensor([0.1, -0.2, 0.0, 0.3]), \
+        torch.tensor([0.0, 0.2, 0.4, 0.1])
+    dt, steps = 0.01, 400
+    z = torch.zeros(4, 2)
+    zs, us = [z], []
+    for _ in range(steps):
+        u = torch.randn(4, 1, generator=g).clamp(-3, 3) - 0.5 * z[:, :1]
+        acc = gains[:, None] * u + biases[:, None] - damps[:, None] * z[:, 1:]
+        z = torch.cat([z[:, :1] + dt * z[:, 1:] + 0.5 * dt ** 2 * acc, z[:, 1:] + dt * acc], 1)
+        zs.append(z)
+        us.append(u)
+    data = {"z_meas": torch.stack(zs), "z_radius": torch.full((steps + 1, 4, 2), 1e-6), "u": torch.stack(us),
+            "dt": torch.tensor(dt)}
+    ps = parameter_set(data, model, line_scene(), widen=0.0, window=1)
+    truth = torch.stack([gains - 1, biases, -damps], 1)
+    assert torch.allclose(ps.lo, truth.amin(0).clamp_max(0), atol=0.02)
+    assert torch.allclose(ps.hi, truth.amax(0).clamp_min(0), atol=0.02)
+    wide = parameter_set(data, model, line_scene(), widen=0.5, window=1)
+    assert (wide.lo < ps.lo - 0.05).all() and (wide.hi > ps.hi + 0.05).all()
+    with pytest.raises(ValueError, match="lo <= 0 <= hi"):
+        ParameterSet(torch.tensor([0.1]), torch.tensor([0.2]))
+
+
+def test_lie_rows_equal_the_blind_hocbf_rows():
+    # a 3-D point mass with drag around a sphere: A u >= l from lie_rows is barrier_rows's blind row
+    spec = SceneSpec("pt", 6, 3, 6, 6, 3, dt=0.01, horizon=10, control_min=(-3.0,) * 3, control_max=(3.0,) * 3,
+                     constraint_names=("obs",), goal_tolerance=0.1)
+    scene = SimpleNamespace(spec=spec, device=torch.device("cpu"),
+                            barrier=lambda z, env: sphere_barrier(z[:, :3], env, 0.2)[:, None])
+    m = lambda z, u: torch.cat([z[:, 3:], u - 0.5 * z[:, 3:] + 0.1 * z[:, :3] ** 2], 1)  # noqa: E731
+    g = torch.Generator().manual_seed(2)
+    z, env, u = torch.randn(5, 6, generator=g), torch.randn(5, 3, generator=g), torch.randn(5, 3, generator=g)
+    lr = lie_rows(scene, m, z, env, u, 1.5, 2.5)
+    ref = barrier_rows(scene.barrier, m, z, env, u, 3, 2, alpha1=1.5, alpha2=2.5, stacked=False)
+    assert torch.allclose(lr.A, ref.A, atol=1e-10) and torch.allclose(lr.bound(torch.zeros(5, 1)), ref.l, atol=1e-10)
