@@ -3,17 +3,20 @@ CBF keeps the true state safe where the nominal-parameter CBF does not, θ̂ fol
 the parameter set is recovered from data with known constants, and the Lie rows equal
 ``barrier_rows``'s blind rows."""
 
+import sys
 from types import SimpleNamespace
 
 import pytest
 import torch
 
-from bundlewarp.loop import Observation
 from bundlewarp.mcbf import barrier_rows, sphere_barrier
 from bundlewarp.safety.adaptive import AdaptiveCBFLayer, ParameterSet, parameter_set
 from bundlewarp.safety.cbf import CBFLayer, FilterSettings
 from bundlewarp.safety.lie import lie_rows
 from bundlewarp.scenes.base import SceneSpec
+
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from line_scene import line_scene, model, obs_at, push_at_wall  # noqa: E402
 
 
 @pytest.fixture(autouse=True)
@@ -24,53 +27,16 @@ def float64_default():
     torch.set_default_dtype(previous)
 
 
-def line_scene():
-    """ẍ = θ u on a line, wall at x = 1 (b0 = 1 − x), |u| ≤ 3; the model's θ is 1."""
-    spec = SceneSpec("line", 2, 1, 2, 2, 1, dt=0.01, horizon=300, control_min=(-3.0,), control_max=(3.0,),
-                     constraint_names=("wall",), goal_tolerance=0.1, relative_degree=2)
-    return SimpleNamespace(spec=spec, device=torch.device("cpu"), barrier=lambda z, env: 1.0 - z[:, :1])
-
-
-def model(z, u):
-    return torch.cat([z[:, 1:], u], 1)
-
-
-model.control_affine = True
-
-
-def obs_at(z, env=None):
-    n = z.shape[0]
-    env = torch.zeros(n, 1) if env is None else env
-    r = torch.zeros(n, 1)
-    return Observation(t=0, z_hat=z, z_meas=z, z_radius=z * 0, env=env, env_radius=r, env_now=env,
-                       env_now_radius=r, goal=torch.zeros(n, 2), y=z, radius=z * 0)
-
-
-def run(layer, theta, steps=300):
-    """Push at the wall with u_nom = 3 from rest at x = 0; returns (min true margin per world, θ̂ trace)."""
-    layer.reset(None)
-    z = torch.zeros(len(theta), 2)
-    hmin = torch.full((len(theta),), torch.inf)
-    trace = []
-    for _ in range(steps):
-        u, info = layer.act(obs_at(z), torch.full((len(theta), 1), 3.0))
-        assert (info.status == 0).all()
-        z = torch.cat([z[:, :1] + 0.01 * z[:, 1:], z[:, 1:] + 0.01 * theta[:, None] * u], 1)
-        hmin = torch.minimum(hmin, 1 - z[:, 0])
-        trace.append(getattr(layer, "theta", None))
-    return hmin, trace
-
-
 def test_adaptive_cbf_is_safe_where_the_nominal_cbf_violates():
     scene, s = line_scene(), FilterSettings(2.0, 2.0)
     theta = torch.tensor([0.35, 0.5, 0.8, 1.0])                       # true gains; Θ holds θ − 1
     params = ParameterSet(torch.tensor([-0.7, -0.2, -0.2]), torch.tensor([0.2, 0.2, 0.2]))
-    h_cbf, _ = run(CBFLayer(scene, model, s, measurement_aware=False), theta)
+    h_cbf, _ = push_at_wall(CBFLayer(scene, model, s, measurement_aware=False), theta)
     assert h_cbf[0] < -0.05 and h_cbf[1] < -0.02                       # weak actuators overshoot the wall
-    h_tight, _ = run(AdaptiveCBFLayer(scene, model, params, s, relaxed=False), theta)
+    h_tight, _ = push_at_wall(AdaptiveCBFLayer(scene, model, params, s, relaxed=False), theta)
     assert (h_tight >= 0).all()                                         # Taylor & Ames: Ḣ ≥ 0
     # the relaxed condition keeps ψ1 ≥ c = ρ·ψ1(0) = 1 m/s: the point stops by x ≤ 1 − c/α1 = 0.5
-    h_ad, trace = run(AdaptiveCBFLayer(scene, model, params, s), theta)
+    h_ad, trace = push_at_wall(AdaptiveCBFLayer(scene, model, params, s), theta)
     assert (h_ad > 0.4).all() and (h_ad < 0.6).all()
     # the gain estimate moves toward the true deviation θ − 1 where it is identifiable (weak gains)
     assert trace[-1][0, 0, 0] < -0.5 and trace[-1][1, 0, 0] < -0.35

@@ -94,6 +94,8 @@ METHODS: dict[str, Method] = {
                description="measurement-robust CBF (Dean et al. 2020): (a + b|u|) eps tightening, SOCP"),
         Method("adapt-safe", "adapt-safe", scenes=("quadrotor", "franka", "building", "reactor", "grid"),
                description="adaptive CBF (Taylor & Ames 2020): input gains, biases, damping adapted online"),
+        Method("struct-cbf", "struct-cbf",
+               description="learned CBF-derivative residual a(x) + b(x)u (Taylor et al. 2020), episodic"),
         dataclasses.replace(_mcbf, name="mcbf-nomon", monitor=False,
                             description="ablation w/o monitor: mcbf trusting every reading (no isolation, no fallback)"),
         dataclasses.replace(_mcbf, name="mcbf-mse", model=ModelVariant(loss="mse"),

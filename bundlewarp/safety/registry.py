@@ -20,6 +20,7 @@ from .cbf import CBFLayer, FilterSettings
 from .mrcbf import MRCBFLayer
 from .region import OperatingRegion
 from .robust import RobustCBFLayer
+from .structured import StructuredCBFLayer
 
 __all__ = ["SafetyContext", "LAYERS", "make_layer"]
 
@@ -59,6 +60,8 @@ LAYERS: dict[str, Factory] = {
     "mr-cbf": lambda scene, model, ctx: MRCBFLayer(scene, model, ctx.need_region("mr-cbf"), ctx.settings),
     "adapt-safe": lambda scene, model, ctx: AdaptiveCBFLayer(
         scene, model, parameter_set(ctx.need_data("adapt-safe"), model, scene), ctx.settings),
+    "struct-cbf": lambda scene, model, ctx: StructuredCBFLayer(scene, model, ctx.need_data("struct-cbf"),
+                                                               ctx.settings),
 }
 
 
