@@ -265,8 +265,11 @@ def main(argv=None):
     print(table(rows))
     for r in rows:
         if r["method"] == "ours:auto" and r["n"] == 7 and r["c"] == 4 and r["N"] in (1, 4096):
+            same = {x["method"]: x for x in rows if (x["N"], x["n"], x["c"]) == (r["N"], 7, 4)}
+            loop, c_time = same["daqp.solve loop (reference)"], same["daqp C solve_time"]
             print(f"target N={r['N']} n=7 c=4 default: {r['us_per_qp']:.2f} us/QP wall ({r['cpu_us_per_qp']:.2f} CPU), "
-                  f"{r['batch_ms'] * 1e3:.1f} us per call, max err {r['max_err']:.1e}")
+                  f"{r['batch_ms'] * 1e3:.1f} us per call, max err {r['max_err']:.1e} | DAQP loop "
+                  f"{loop['us_per_qp']:.2f} wall ({loop['cpu_us_per_qp']:.2f} CPU), DAQP's C solve {c_time['us_per_qp']:.2f}")
     notes = [
         "reference: direct daqp.solve loop on the raw problem (its own error is 0 by definition)",
         f"Clarabel timed on the first {sample} problems when N > {sample}, scaled to N",

@@ -48,6 +48,7 @@ active-set formula does not reproduce its solution, get a zero gradient and Fals
 
 from __future__ import annotations
 
+import ctypes
 import math
 import os
 from dataclasses import dataclass
@@ -137,19 +138,28 @@ class _Workspace:
             "d": torch.zeros(N, K, **f64), "z": torch.zeros(N, K, **f64), "r": torch.zeros(N, K, **f64),
             "info": torch.zeros(N, 4, dtype=torch.int32, device=device), "v": torch.zeros(N, K, **f64),
             "prestatus": torch.zeros(N, dtype=torch.int32, device=device),
-            "pre": torch.zeros(N, dtype=torch.int32, device=device), "u_out": torch.zeros(N, n, **f64),
-            "status": torch.zeros(N, dtype=torch.int8, device=device),
-            "solved": torch.zeros(N, dtype=torch.bool, device=device),
-            "infeasible": torch.zeros(N, dtype=torch.bool, device=device), "slack": torch.zeros(N, **f64),
-            "iterations": torch.zeros(N, dtype=torch.int32, device=device),
+            "pre": torch.zeros(N, dtype=torch.int32, device=device),
             "bad": torch.zeros(1, dtype=torch.int32, device=device), "redo": torch.zeros(1, dtype=torch.int32, device=device),
         }
+        # the outputs packed in three buffers (u_out | slack, status | solved | infeasible, iterations)
+        self.fout = torch.zeros(N * n + N, **f64)
+        self.bout = torch.zeros(3 * N, dtype=torch.int8, device=device)
+        t["iterations"] = torch.zeros(N, dtype=torch.int32, device=device)
+        t["u_out"], t["slack"] = self.fout[: N * n].view(N, n), self.fout[N * n:]
+        t["status"] = self.bout[:N]
+        t["solved"], t["infeasible"] = self.bout[N: 2 * N].view(torch.bool), self.bout[2 * N:].view(torch.bool)
         w = {k: wp.from_torch(v) for k, v in t.items()}
         t["no_fallback"] = torch.zeros(N, dtype=torch.bool, device=device)
         self.w = w  # keeps the Warp arrays alive for the recorded launches
         dev = str(device)
-        self.counters = t["bad"].numpy() if device.type == "cpu" else None
-        self.redo_count = t["redo"].numpy() if device.type == "cpu" else None
+        cpu = device.type == "cpu"
+        self.counters = t["bad"].numpy() if cpu else None
+        self.redo_count = t["redo"].numpy() if cpu else None
+        # CPU: raw pointers and sizes of the float64 inputs, for one memmove per contiguous input
+        self.dst = {k: (t[k].data_ptr(), t[k].numel(), 8 * t[k].numel())
+                    for k in ("u_nom", "A", "l", "u_min", "u_max", "scale")} if cpu else None
+        self.host = (self.fout.numpy(), self.bout.numpy(), t["iterations"].numpy(),
+                     t["no_fallback"].numpy()) if cpu else None
         batch = qpk.Batch()
         for k, arr in w.items():
             setattr(batch, k, arr)
@@ -157,9 +167,10 @@ class _Workspace:
                                inputs=[n, c, 1.0, 0, 10 * (2 * c + 2 * n) + 20, batch])
         self.rescale = wp.launch(qpk.rescale_kernel, dim=N, device=dev, record_cmd=True, inputs=[n, c, 0, batch])
         self.finish = wp.launch(qpk.finish_kernel, dim=N, device=dev, record_cmd=True, inputs=[n, c, 0, batch])
+        self.run_solve = qpk.cpu_invoker(self.solve)
         self.params = (1.0, 0)  # (rho, out_f32) the recorded launches hold
         self.scaled_input = False  # whether "scale" holds a caller's scale (else ones)
-        self.n, self.c = n, c
+        self.n, self.c, self.N = n, c, N
         self.raw = ()
 
     def set_params(self, rho: float, out_f32: int):
@@ -168,16 +179,26 @@ class _Workspace:
             self.solve.set_param_at_index(3, out_f32)
             self.finish.set_param_at_index(2, out_f32)
             self.rescale.set_param_at_index(2, out_f32)
+            self.run_solve = qpk.cpu_invoker(self.solve)
             self.params = (rho, out_f32)
 
     def load(self, u_nom, A, l, u_min, u_max, scale):
-        """Copy one batch in (float64, boxes broadcast to [N,n]) and zero the counters."""
+        """Copy one batch in (float64, boxes broadcast to [N,n]) and zero the counters: on CPU one
+        memmove per contiguous float64 input of the workspace's size, else a (broadcasting,
+        converting) copy."""
         self.raw = (u_nom, A, l, u_min, u_max, scale)
-        t = self.t
-        for name, x in (("u_nom", u_nom), ("A", A), ("l", l), ("u_min", u_min), ("u_max", u_max)):
+        t, dst = self.t, self.dst
+        inputs = (("u_nom", u_nom), ("A", A), ("l", l), ("u_min", u_min), ("u_max", u_max))
+        if scale is not None:
+            inputs += (("scale", scale),)
+        for name, x in inputs:
+            if dst is not None and x.dtype is torch.float64 and x.is_contiguous():
+                ptr, numel, nbytes = dst[name]
+                if x.numel() == numel:
+                    ctypes.memmove(ptr, x.data_ptr(), nbytes)
+                    continue
             t[name].copy_(x.detach() if x.requires_grad else x)
         if scale is not None:
-            t["scale"].copy_(scale.detach() if scale.requires_grad else scale)
             self.scaled_input = True
         elif self.scaled_input:
             t["scale"].fill_(1.0)
@@ -209,6 +230,33 @@ class _Workspace:
         self.rescale.launch()
         self.check_input()
         return self.scaled()
+
+    def outputs(self, dtype: torch.dtype, fallback: torch.Tensor | None) -> tuple[torch.Tensor, "FilterInfo"]:
+        """Fresh copies of the outputs: u [N,n] and a FilterInfo (float32 outputs were rounded in
+        the kernel); fallback [N] bool, or None for no world re-solved. On CPU the packed buffers
+        are copied by numpy and wrapped (a torch clone per field costs twice as much at N = 1)."""
+        N, n = self.N, self.n
+        if self.host is not None:
+            fout, bout, iterations, no_fallback = (a.copy() for a in self.host)
+            u, slack = fout[: N * n].reshape(N, n), fout[N * n:]
+            if dtype is not torch.float64:
+                u, slack = u.astype(np.float32), slack.astype(np.float32)
+            flags = bout[N:].view(np.bool_)
+            info = FilterInfo(
+                status=torch.from_numpy(bout[:N]), solved=torch.from_numpy(flags[:N]),
+                infeasible=torch.from_numpy(flags[N:]), slack=torch.from_numpy(slack),
+                iterations=torch.from_numpy(iterations),
+                exact_fallback=torch.from_numpy(no_fallback) if fallback is None else fallback)
+            return torch.from_numpy(u), info
+        fout, bout = self.fout.clone(), self.bout.clone()
+        u, slack = fout[: N * n].view(N, n), fout[N * n:]
+        if dtype is not torch.float64:
+            u, slack = u.to(dtype), slack.to(dtype)
+        flags = bout[N:].view(torch.bool)
+        info = FilterInfo(status=bout[:N], solved=flags[:N], infeasible=flags[N:], slack=slack,
+                          iterations=self.t["iterations"].clone(),
+                          exact_fallback=self.t["no_fallback"].clone() if fallback is None else fallback)
+        return u, info
 
     def store(self, v, status, iterations):
         """A backend's rescaled solution v [N,n], status [N] and iterations into the outputs."""
@@ -454,7 +502,7 @@ def _solve_kernel(filt: "SafetyFilter", ws: _Workspace):
     if not _kernel_fits(ws):
         raise ValueError(f"A: backend 'qp_kernel' accepts n <= {qpk.MAX_CONTROLS} controls and c <= {qpk.MAX_ROWS} "
                          f"rows; got n={ws.n}, c={ws.c}; use backend 'auto' or 'proxsuite'")
-    ws.solve.launch()
+    ws.run_solve()
     ws.check_input()
 
 
@@ -625,16 +673,8 @@ class SafetyFilter:
         ws.set_params(self.slack_penalty, int(dtype == torch.float32))
         BACKENDS[self.backend](self, ws)
         t = ws.t
-        fallback = ws.redo_by_daqp(self) if ws.counts()[1] else t["no_fallback"].clone()
-        # fresh outputs (clone is the cheapest copy; float32 outputs were rounded in the kernel)
-        if dtype is torch.float64:
-            u, slack = t["u_out"].clone(), t["slack"].clone()
-        else:
-            u, slack = t["u_out"].to(dtype), t["slack"].to(dtype)
-        info = FilterInfo(
-            status=t["status"].clone(), solved=t["solved"].clone(), infeasible=t["infeasible"].clone(),
-            slack=slack, iterations=t["iterations"].clone(), exact_fallback=fallback,
-        )
+        fallback = ws.redo_by_daqp(self) if ws.counts()[1] else None
+        u, info = ws.outputs(dtype, fallback)
         if differentiable:  # the active set from the float64 solution before any cast
             v = t["v"][:, :n]
             u_ref = (t["scale"] * (t["center"] + t["sigma"][:, None] * v)).clamp(t["u_min"], t["u_max"])

@@ -12,6 +12,7 @@ import torch
 from scipy.optimize import linprog, nnls
 
 from bundlewarp.filter import BACKENDS, FAILED, SLACK, SOLVED, FilterInfo, SafetyFilter
+from bundlewarp.kernels import qp as qpk
 
 F64 = torch.float64
 
@@ -177,9 +178,30 @@ def test_kernel_worlds_without_a_certificate_are_resolved_by_daqp():
     f.solve(*args)
     ws = next(iter(f._workspaces.values()))
     ws.solve.set_param_at_index(4, 0)  # no active-set iterations: only worlds optimal at the start certify
+    ws.run_solve = qpk.cpu_invoker(ws.solve)
     u, info = f.solve(*args)
     assert info.exact_fallback.any() and info.solved.all()
     assert (u - SafetyFilter("daqp").solve(*args)[0]).abs().max() < 1e-12
+
+
+def test_cpu_invoker_runs_the_recorded_launch():
+    """The cached-struct CPU invoker writes exactly what Warp's own launch writes, and follows a
+    rebuilt parameter."""
+    f = SafetyFilter("qp_kernel")
+    args = feasible_batch(32, 7, 4, seed=9)
+    u_fast, info_fast = f.solve(*args)
+    ws = next(iter(f._workspaces.values()))
+    assert ws.run_solve != ws.solve.launch  # the fast path is in use on CPU
+    ws.load(*args, None)
+    ws.solve.launch()
+    u_warp, info_warp = ws.outputs(torch.float64, None)
+    assert torch.equal(u_fast, u_warp) and torch.equal(info_fast.iterations, info_warp.iterations)
+    assert torch.equal(info_fast.status, info_warp.status)
+    ws.solve.set_param_at_index(4, 0)
+    ws.run_solve = qpk.cpu_invoker(ws.solve)
+    ws.load(*args, None)
+    ws.run_solve()
+    assert ws.counts()[1] > 0  # no iterations allowed: uncertified worlds counted
 
 
 def test_kernel_rejects_sizes_beyond_its_range():

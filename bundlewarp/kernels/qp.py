@@ -25,6 +25,9 @@ CUDA alike, tested on CPU.
 Shapes: N worlds, n controls, c rows, K = n + c (the slack problem's dimension); see :class:`Batch`.
 """
 
+import ctypes
+from typing import Callable
+
 import warp as wp
 
 MAX_CONTROLS = 16  # n the kernel accepts (beyond: the filter's general backend)
@@ -626,3 +629,24 @@ def finish_kernel(n: int, c: int, out_f32: int, b: Batch):
     b.slack[i] = wp.float64(0.0)
     _finish(i, n, c, out_f32, b.prestatus[i], b.v, b.A, b.l, b.u_min, b.u_max, b.scale, b.center, b.sigma,
             b.ah, b.lh, b.u_out, b.status, b.solved, b.infeasible, b.slack, b.z, b.redo)
+
+
+def cpu_invoker(cmd) -> Callable[[], None]:
+    """A zero-argument callable that runs the recorded launch ``cmd`` (``wp.launch(..., record_cmd=True)``)
+    as ``cmd.launch()`` does, with its ctypes argument struct built once: on CPU Warp's ``invoke``
+    rebuilds that struct field by field on every call, about half of a one-world launch's 8 µs.
+    Rebuild the invoker after ``cmd.set_param_at_index``. Where the launch is not a plain CPU
+    forward launch (CUDA, adjoint, tiled), or Warp's recorded-launch internals differ, it is
+    ``cmd.launch`` itself."""
+    try:
+        if not cmd.device.is_cpu or cmd.adjoint or cmd.block_dim > 1:
+            return cmd.launch
+        params = cmd.params
+        fields = [(arg.label, type(value)) for arg, value in zip(cmd.kernel.adj.args, params[1:], strict=True)]
+        args = type("Args", (ctypes.Structure,), {"_fields_": fields})(*params[1:])
+        forward, bounds, ref = cmd.hooks.forward, ctypes.byref(params[0]), ctypes.byref(args)
+    except (AttributeError, TypeError, ValueError):
+        return cmd.launch
+    if forward is None:
+        return cmd.launch
+    return lambda: forward(bounds, ref)
