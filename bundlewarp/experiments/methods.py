@@ -96,6 +96,9 @@ METHODS: dict[str, Method] = {
                description="adaptive CBF (Taylor & Ames 2020): input gains, biases, damping adapted online"),
         Method("struct-cbf", "struct-cbf",
                description="learned CBF-derivative residual a(x) + b(x)u (Taylor et al. 2020), episodic"),
+        Method("data-filter", "data-filter",
+               description="predictive safety filter (Wabersich et al. 2023): horizon MPC on the learned model, "
+                           "model-error tightening, safe terminal set"),
         dataclasses.replace(_mcbf, name="mcbf-nomon", monitor=False,
                             description="ablation w/o monitor: mcbf trusting every reading (no isolation, no fallback)"),
         dataclasses.replace(_mcbf, name="mcbf-mse", model=ModelVariant(loss="mse"),

@@ -18,6 +18,7 @@ from .adaptive import AdaptiveCBFLayer, parameter_set
 from .base import PassThrough, SafetyLayer
 from .cbf import CBFLayer, FilterSettings
 from .mrcbf import MRCBFLayer
+from .predictive import ModelErrorTightening, PredictiveFilter
 from .region import OperatingRegion
 from .robust import RobustCBFLayer
 from .structured import StructuredCBFLayer
@@ -62,6 +63,8 @@ LAYERS: dict[str, Factory] = {
         scene, model, parameter_set(ctx.need_data("adapt-safe"), model, scene), ctx.settings),
     "struct-cbf": lambda scene, model, ctx: StructuredCBFLayer(scene, model, ctx.need_data("struct-cbf"),
                                                                ctx.settings),
+    "data-filter": lambda scene, model, ctx: PredictiveFilter(scene, model, ctx.settings,
+                                                              tightening=ModelErrorTightening(ctx.model_error)),
 }
 
 
