@@ -87,7 +87,9 @@ def test_scale_noise_scales_the_fiber_and_refuses_scenes_without_a_sigma():
 
 
 def _tables(out):
-    return {f: open(os.path.join(out, f)).read() for f in sorted(os.listdir(out)) if f.endswith(".csv")}
+    """Every result table's CSV (the runs' cost aside: timings differ)."""
+    return {f: open(os.path.join(out, f)).read() for f in sorted(os.listdir(out))
+            if f.endswith(".csv") and f != "cost.csv"}
 
 
 def test_ray_sweep_matches_the_local_one_and_resumes(tmp_path):
@@ -185,19 +187,45 @@ def test_finished_runs_are_found_whatever_code_made_them(tmp_path):
 
 
 def test_sweep_progress_is_silenced_by_quiet(capsys):
-    from bundlewarp.progress import set_quiet
+    """Off a terminal the sweep says one line per finished run (done/total, time left); after
+    set_quiet nothing; the command line takes --quiet and --jobs."""
+    from bundlewarp.experiments import sweep
+    from bundlewarp.progress import progress, set_quiet
 
-    with rp._Progress(2, True) as bar:  # stderr is not a terminal here: one line per finished run
-        bar.running_now("grid seed 0 nominal")
-        bar.done()
-    assert "[reproduce]" in capsys.readouterr().err
+    cfg = RunConfig(scene="grid")
+    with progress(2, "reproduce") as bar:  # stderr is not a terminal here: no bar drawn
+        tally = sweep._Tally(bar, 2, lines=True)
+        tally.running([cfg])
+        tally.done(cfg)
+    assert "[reproduce] 1/2 runs done" in capsys.readouterr().err
     set_quiet(True)
     try:
-        with rp._Progress(2, True) as bar:
-            bar.running_now("grid seed 0 nominal")
-            bar.done()
+        with progress(2, "reproduce") as bar:
+            tally = sweep._Tally(bar, 2, lines=True)
+            tally.running([cfg])
+            tally.done(cfg)
     finally:
         set_quiet(False)
     assert capsys.readouterr().err == ""
-    args = _parser()[0].parse_args(["reproduce", "--out", "x", "--quiet"])
-    assert args.quiet
+    args = _parser()[0].parse_args(["reproduce", "--out", "x", "--quiet", "--jobs", "2"])
+    assert args.quiet and args.jobs == 2
+    with pytest.raises(ValueError, match="jobs"):
+        sweep.execute([], "x", backend="ray", jobs=2)
+
+
+def test_two_jobs_make_the_same_report_and_record_native_output_and_cost(tmp_path):
+    """A two-run sweep in two worker processes gives the tables of the in-process sweep; each run
+    folder's log holds Warp's start-up lines (written below Python, to the file descriptors) and
+    its cost file the task's wall and CPU seconds; the report's cost table counts both runs."""
+    plan = rp.Plan(scale="quick", scenes=("reactor",), seeds=2, trials=2, horizon=4, methods=("none",))
+    rp.reproduce(plan, str(tmp_path / "one"), names=["main"], progress=False)
+    report = rp.reproduce(plan, str(tmp_path / "two"), names=["main"], progress=False, jobs=2)
+    assert _tables(tmp_path / "two") == _tables(tmp_path / "one")
+    runs = tmp_path / "two" / "runs"
+    folders = [runs / d for d in os.listdir(runs) if d != "models"]
+    assert len(folders) == 2
+    for f in folders:
+        cost = rp.run_cost(str(f))
+        assert 0 < cost["cpu_s"] and 0 < cost["wall_s"]
+        assert "Warp" in (f / "reproduce.log").read_text()
+    assert "| reactor | nominal | 2 |" in open(report).read()

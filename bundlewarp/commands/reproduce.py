@@ -22,7 +22,10 @@ def add_arguments(p) -> None:
     p.add_argument("--methods", default=None, help="comma-separated subset of the registry (default: all)")
     p.add_argument("--experiments", default=None,
                    help="comma-separated subset of main,noise,patterns,variants,convergence,theorems (default: all)")
-    p.add_argument("--backend", default="local", choices=("local", "ray"), help="local: in process, one run at a time")
+    p.add_argument("--backend", default="local", choices=("local", "ray"),
+                   help="local: on this machine, --jobs runs at a time; ray: one Ray task per run")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="runs at a time with the local backend (1: in this process; more: worker processes)")
     p.add_argument("--address", default=None, help="Ray cluster to join (default: start a local one)")
     p.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray cluster (default: all)")
     p.add_argument("--runs", default=None, help="folder of the run folders (default: DIR/runs)")
@@ -41,7 +44,7 @@ def main(args) -> int:
     plan = Plan(scale=args.scale, scenes=names(args.scenes), seeds=SEEDS[args.scale] if args.seeds is None else args.seeds,
                 trials=args.trials, methods=names(args.methods))
     path = reproduce(plan, args.out, root=args.runs, backend=args.backend, address=args.address,
-                     names=names(args.experiments), num_cpus=args.num_cpus, report_only=args.report_only,
+                     names=names(args.experiments), num_cpus=args.num_cpus, report_only=args.report_only, jobs=args.jobs,
                      invocation=" ".join(["bundlewarp", *map(shlex.quote, sys.argv[1:])]))
     print(path)
     return 0

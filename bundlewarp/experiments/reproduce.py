@@ -1,11 +1,11 @@
 """The paper's experiments as data: which runs each needs and how its tables and figures are built
-from their folders; a backend that executes the runs (``local``: one after another in this
-process; ``ray``: as Ray tasks); ``REPORT.md`` with every table (also CSV) and figure (PNG).
+from their folders; ``REPORT.md`` with every table (also CSV) and figure (PNG), and what each
+run cost.
 
-Every run is an ordinary :func:`bundlewarp.experiments.runner.run` in ``root``: a finished run
-folder (its ``metrics.json`` holding every method asked) is reused, an interrupted one resumes, and
-runs sharing data and models (same ``model_id``) train them once: the first run of each model
-goes first, the others wait for it.
+Every run is an ordinary :func:`bundlewarp.experiments.runner.run` in ``root``, executed by
+:func:`bundlewarp.experiments.sweep.execute` (``local``: in this process or ``jobs`` worker
+processes; ``ray``: as Ray tasks): a finished run folder is reused, an interrupted one resumes, and
+runs sharing data and models train them once.
 
 An :class:`Experiment` names its runs for a :class:`Plan` (scale, scenes, seeds, trials) and
 builds a :class:`Section` (markdown, tables, figures) from ``{run: metrics}``. Intervals are 95 %
@@ -14,7 +14,6 @@ Student-t over seeds (:func:`bundlewarp.experiments.compare.seed_interval`).
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import math
@@ -27,7 +26,8 @@ from typing import Callable, Sequence
 from . import report
 from .compare import seed_interval
 from .methods import METHODS
-from .runner import RunConfig, run
+from .runner import RunConfig
+from .sweep import Metrics, Results, execute, finished, run_cost, run_key
 
 __all__ = ["Plan", "Section", "Experiment", "EXPERIMENTS", "TRIALS", "plan_runs", "execute", "run_command",
            "write_report", "reproduce", "reproduce_report"]
@@ -112,10 +112,6 @@ class Section:
     figures: list[tuple[str, str]] = field(default_factory=list)
 
 
-Metrics = dict  # {method: {metric: {"mean", "std", "n"}}} as in a run's metrics.json
-Results = dict  # {run_key(cfg): (run folder, Metrics)}: what execute() returns
-
-
 @dataclass(frozen=True)
 class Experiment:
     """A name, the runs it needs for a plan, and how its section is built from the finished runs
@@ -125,13 +121,6 @@ class Experiment:
     title: str
     runs: Callable[[Plan], list[RunConfig]]
     build: Callable[[Plan, "Results", str], Section]
-
-
-def run_key(cfg: RunConfig) -> str:
-    """A run's identity apart from its method list (runs with equal keys share one folder)."""
-    d = dataclasses.asdict(cfg)
-    d.pop("methods")
-    return json.dumps(d, sort_keys=True)
 
 
 def plan_runs(experiments: Sequence[Experiment], plan: Plan) -> list[RunConfig]:
@@ -166,15 +155,6 @@ def run_command(cfg: RunConfig, root: str) -> str:
     return " ".join(parts + [f"--out {root}"])
 
 
-def _finished(folder: str, methods: Sequence[str]) -> Metrics | None:
-    path = os.path.join(folder, "metrics.json")
-    if not os.path.isfile(path):
-        return None
-    with open(path) as f:
-        metrics = json.load(f)
-    return metrics if all(m in metrics for m in methods) else None
-
-
 def finished_runs(configs: Sequence[RunConfig], root: str) -> Results:
     """The finished run folders in ``root`` for ``configs`` whatever code made them: a folder whose
     ``config.json`` is the config (methods and code aside) and whose ``metrics.json`` holds every
@@ -194,122 +174,11 @@ def finished_runs(configs: Sequence[RunConfig], root: str) -> Results:
                                        "faults": tuple(fields.get("faults", ()))}))
         except TypeError:  # a folder of another code version with other fields
             continue
-        done = _finished(os.path.join(root, name), wanted[key].methods) if key in wanted else None
+        done = finished(os.path.join(root, name), wanted[key].methods) if key in wanted else None
         stamp = os.path.getmtime(os.path.join(root, name, "metrics.json")) if done is not None else 0.0
         if done is not None and stamp >= found.get(key, (-1.0,))[0]:
             found[key] = (stamp, os.path.join(root, name), done)
     return {k: (folder, m) for k, (_, folder, m) in found.items()}
-
-
-def run_task(cfg: RunConfig, root: str) -> tuple[str, Metrics]:
-    """Run (or reuse) ``cfg`` in ``root`` with its output in ``<folder>/reproduce.log``; returns
-    ``(folder, metrics)``. The unit of work of every backend."""
-    folder = os.path.join(root, cfg.run_id())
-    done = _finished(folder, cfg.methods)
-    if done is not None:
-        return folder, done
-    os.makedirs(folder, exist_ok=True)
-    with open(os.path.join(folder, "reproduce.log"), "a") as log, \
-            contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
-        run(cfg, root)
-    done = _finished(folder, cfg.methods)
-    if done is None:  # the package's source changed while it ran: its digest names another folder
-        raise RuntimeError(f"run {folder}: no metrics.json after the run (was the code edited meanwhile? rerun resumes)")
-    return folder, done
-
-
-def _schedule(configs: Sequence[RunConfig]) -> tuple[list[RunConfig], dict[str, list[RunConfig]]]:
-    """``(first run of each model, {model_id: the runs that wait for it})``."""
-    first, waiting = [], {}
-    for cfg in configs:
-        mid = cfg.model_id()
-        if mid in waiting:
-            waiting[mid].append(cfg)
-        else:
-            waiting[mid] = []
-            first.append(cfg)
-    return first, waiting
-
-
-class _Progress:
-    """Runs done/total, the runs in progress and the time left: a tqdm bar on a terminal, one line
-    per finished run otherwise (a log file gets no carriage returns); nothing with ``show=False`` or
-    after :func:`bundlewarp.progress.set_quiet` (``--quiet``)."""
-
-    def __init__(self, total: int, show: bool):
-        from tqdm import tqdm
-
-        from ..progress import is_quiet
-
-        self.show, self.tty = show and not is_quiet(), sys.stderr.isatty()
-        self.bar = tqdm(total=total, desc="reproduce", unit="run", disable=not (show and self.tty), dynamic_ncols=True)
-        self.t0, self.running, self.count, self.total = time.time(), "", 0, total
-
-    def running_now(self, text: str) -> None:
-        self.running = text
-        self.bar.set_postfix_str(text)
-
-    def done(self) -> None:
-        self.bar.update()
-        self.count += 1
-        if self.show and not self.tty:
-            print("[reproduce] " + self.bar.format_meter(self.count, self.total, time.time() - self.t0, unit="run")
-                  + f" ({self.running})", file=sys.stderr, flush=True)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.bar.close()
-
-
-def _label(cfg: RunConfig) -> str:
-    extra = [*cfg.faults] + ([f"noise x{cfg.noise_scale:g}"] if cfg.noise_scale != 1.0 else [])
-    return f"{cfg.scene} seed {cfg.seed} {','.join(extra) or 'nominal'}"
-
-
-def execute(configs: Sequence[RunConfig], root: str, backend: str = "local", address: str | None = None,
-            num_cpus: int | None = None, progress: bool = True) -> Results:
-    """Run every config in ``root``; ``{run_key: (folder, metrics)}``. ``backend``: ``local``
-    (sequential, in process) or ``ray`` (one task per run, ``num_cpus`` CPUs for a cluster it
-    starts; ``address`` joins a running cluster). A tqdm bar shows runs done/total, the runs in
-    progress and the time left."""
-    if backend not in ("local", "ray"):
-        raise ValueError(f"backend: got {backend!r}; accepted: 'local', 'ray'")
-    if address is not None and backend != "ray":
-        raise ValueError(f"address: given {address!r} with backend {backend!r}; accepted only with backend 'ray'")
-    os.makedirs(root, exist_ok=True)
-    first, waiting = _schedule(configs)
-    results: Results = {}
-    with _Progress(len(configs), progress) as bar:
-        if backend == "local":
-            for cfg in [c for f in first for c in (f, *waiting[f.model_id()])]:
-                bar.running_now(_label(cfg))
-                results[run_key(cfg)] = run_task(cfg, root)
-                bar.done()
-            return results
-        import ray
-
-        started = not ray.is_initialized()
-        if started:
-            ray.init(address=address, num_cpus=num_cpus if address is None else None, include_dashboard=False,
-                     log_to_driver=False)
-        try:
-            task = ray.remote(num_cpus=1)(run_task)
-            pending = {task.remote(c, os.path.abspath(root)): c for c in first}
-            while pending:
-                labels = [_label(c) for c in pending.values()]  # submitted: running or queued for a CPU
-                bar.running_now(f"{len(labels)} in flight: " + "; ".join(labels[:3]) + ("; …" if len(labels) > 3 else ""))
-                (done,), _ = ray.wait(list(pending), num_returns=1)
-                cfg = pending.pop(done)
-                results[run_key(cfg)] = ray.get(done)
-                bar.done()
-                for nxt in waiting.pop(cfg.model_id(), []):
-                    pending[task.remote(nxt, os.path.abspath(root))] = nxt
-        finally:
-            if started:
-                ray.shutdown()
-    return results
 
 
 # -- table helpers -----------------------------------------------------------------------------
@@ -597,9 +466,10 @@ def experiments(names: Sequence[str] | None = None) -> list[Experiment]:
 
 # -- the report --------------------------------------------------------------------------------
 
-def write_report(out: str, plan: Plan, sections: Sequence[tuple[Experiment, Section]], commands: dict[str, list[str]],
-                 wall_seconds: float, invocation: str) -> str:
-    """``out/REPORT.md`` and one CSV per table; returns the report's path."""
+def write_report(out: str, plan: Plan, sections: Sequence[tuple[Experiment | None, Section]],
+                 commands: dict[str, list[str]], wall_seconds: float, invocation: str) -> str:
+    """``out/REPORT.md`` and one CSV per table (a section of no experiment lists no commands);
+    returns the report's path."""
     lines = ["# Reproducing the paper: our numbers", "",
              f"Produced by `{invocation}` in {wall_seconds / 60:.1f} min (scale {plan.scale}, seeds 0..{plan.seeds - 1}, "
              f"trials per run: {', '.join(f'{sc} {plan.trials or TRIALS[plan.scale][sc]}' for sc in plan.scenes)}). "
@@ -613,7 +483,8 @@ def write_report(out: str, plan: Plan, sections: Sequence[tuple[Experiment, Sect
             lines += [f"**{name}** ([csv]({name}.csv))", "", _markdown(header, rows), ""]
         for file, caption in sec.figures:
             lines += [f"![{caption}]({file})", "", f"*{caption}*", ""]
-        lines += ["<details><summary>commands</summary>", "", "```", *commands[exp.name], "```", "", "</details>", ""]
+        if exp is not None:
+            lines += ["<details><summary>commands</summary>", "", "```", *commands[exp.name], "```", "", "</details>", ""]
     path = os.path.join(out, "REPORT.md")
     report.write_atomic(path, lambda f: f.write("\n".join(lines)))
     return path
@@ -621,8 +492,9 @@ def write_report(out: str, plan: Plan, sections: Sequence[tuple[Experiment, Sect
 
 def reproduce(plan: Plan, out: str, root: str | None = None, backend: str = "local", address: str | None = None,
               names: Sequence[str] | None = None, num_cpus: int | None = None, progress: bool = True,
-              invocation: str = "bundlewarp reproduce", report_only: bool = False) -> str:
-    """Run (or reuse) every run of the experiments ``names`` in ``root`` (default ``out/runs``) and
+              invocation: str = "bundlewarp reproduce", report_only: bool = False, jobs: int = 1) -> str:
+    """Run (or reuse) every run of the experiments ``names`` in ``root`` (default ``out/runs``;
+    ``jobs`` at a time with the local backend) and
     write ``out/REPORT.md`` (and ``out/results.json``: every run's folder and metrics by
     :func:`run_key`); returns the report's path. ``report_only``: run nothing, report the
     finished runs found in ``root`` (:func:`finished_runs`) and list the missing ones."""
@@ -637,7 +509,8 @@ def reproduce(plan: Plan, out: str, root: str | None = None, backend: str = "loc
             print(f"[reproduce] report from {len(done)} of {len(configs)} runs; missing:\n  " + "\n  ".join(missing),
                   file=sys.stderr, flush=True)
     else:
-        done = execute(configs, root, backend=backend, address=address, num_cpus=num_cpus, progress=progress)
+        done = execute(configs, root, backend=backend, address=address, num_cpus=num_cpus, progress=progress,
+                       jobs=jobs)
     report.write_json_atomic(os.path.join(out, "results.json"), {k: {"folder": f, "metrics": m} for k, (f, m) in done.items()})
     return reproduce_report(plan, chosen, done, out, time.time() - t0, invocation, root)
 
@@ -660,4 +533,37 @@ def reproduce_report(plan: Plan, chosen: Sequence[Experiment], results: Results,
             sec = Section(exp.title, f"**Building this section failed**: `{type(err).__name__}: {err}` "
                                      f"(the runs are in `{root}`; `results.json` indexes them).\n")
         sections.append((exp, sec))
+    sections.append((None, cost_section(plan_runs(chosen, plan), results)))
     return write_report(out, plan, sections, commands, wall_seconds, invocation)
+
+
+def cost_section(configs: Sequence[RunConfig], results: Results) -> Section:
+    """What the runs cost (:func:`bundlewarp.experiments.sweep.run_cost`), per scene and kind of
+    run: wall and CPU seconds of the task that made each folder (a reused folder keeps its
+    maker's), with the load average seen. CPU seconds are the part of the cost the machine's
+    load does not inflate much (a busy machine stretches the wall time, not the work)."""
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for cfg in configs:
+        got = results.get(run_key(cfg))
+        cost = run_cost(got[0]) if got is not None else None
+        if cost is not None:
+            kind = "nominal" if not cfg.faults and cfg.noise_scale == 1.0 else \
+                ("noise scale" if cfg.noise_scale != 1.0 else cfg.faults[0].split(":")[0])
+            groups.setdefault((cfg.scene, kind), []).append(cost)
+    rows = [[sc, kind, len(cs), f"{sum(c['wall_s'] for c in cs) / len(cs) / 60:.1f}",
+             f"{sum(c['cpu_s'] for c in cs) / len(cs) / 60:.1f}", f"{sum(c['cpu_s'] for c in cs) / 60:.1f}",
+             f"{min(c['load_start'] for c in cs):.1f}–{max(max(c['load_start'], c['load_end']) for c in cs):.1f}"]
+            for (sc, kind), cs in sorted(groups.items())]
+    every = [c for cs in groups.values() for c in cs]
+    text = ("Per scene and kind of run (nominal sensors; a fault family; the theorem's noise scales): the runs "
+            "made by this sweep's code with their mean wall and CPU minutes (the task's process, data, training "
+            "and every method's trials), total CPU minutes and the 1-minute load average at their starts and ends "
+            "(a 2-core machine is saturated at 2). ")
+    if every:
+        text += (f"In all {len(every)} runs took {sum(c['cpu_s'] for c in every) / 60:.1f} CPU minutes: on an "
+                 "otherwise idle machine the sweep takes about that divided by the runs made at once (`--jobs`, "
+                 "one core each); wall time beyond it was spent waiting for a core.\n")
+    sec = Section("Cost of the runs", text)
+    sec.tables["cost"] = (["scene", "runs of", "runs", "mean wall (min)", "mean CPU (min)", "total CPU (min)",
+                           "load average"], rows)
+    return sec

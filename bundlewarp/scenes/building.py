@@ -63,6 +63,7 @@ occupied step in every zone (true state).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -101,11 +102,16 @@ def _bands(t: torch.Tensor, t_on: torch.Tensor, t_off: torch.Tensor, smooth: boo
     else:
         w = ((t >= t_on) & (t < t_off)).to(t.dtype)
     w = w[:, None]
-    lo_occ = torch.tensor([COMFORT[0][0]] * 3 + [COMFORT[1][0]] * 3, device=t.device)
-    hi_occ = torch.tensor([COMFORT[0][1]] * 3 + [COMFORT[1][1]] * 3, device=t.device)
-    lo_un = torch.tensor([PROTECTION[0][0]] * 3 + [PROTECTION[1][0]] * 3, device=t.device)
-    hi_un = torch.tensor([PROTECTION[0][1]] * 3 + [PROTECTION[1][1]] * 3, device=t.device)
+    lo_occ, hi_occ, lo_un, hi_un = _band_limits(t.device)
     return lo_un + (lo_occ - lo_un) * w, hi_un + (hi_occ - hi_un) * w
+
+
+@functools.lru_cache(maxsize=None)
+def _band_limits(device: torch.device) -> tuple[torch.Tensor, ...]:
+    """``(lo_occupied, hi_occupied, lo_unoccupied, hi_unoccupied)``, each ``[6]`` (T1..3 °C,
+    H1..3 % RH) on ``device``: made once per device (the barrier reads them every step)."""
+    return tuple(torch.tensor([band[0][k]] * 3 + [band[1][k]] * 3, device=device)
+                 for band, k in ((COMFORT, 0), (COMFORT, 1), (PROTECTION, 0), (PROTECTION, 1)))
 
 
 #: Physical range of each sensor (°C, % RH, s): room and outdoor thermo-hygrometers read
