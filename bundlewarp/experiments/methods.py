@@ -96,6 +96,9 @@ METHODS: dict[str, Method] = {
                description="adaptive CBF (Taylor & Ames 2020): input gains, biases, damping adapted online"),
         Method("struct-cbf", "struct-cbf",
                description="learned CBF-derivative residual a(x) + b(x)u (Taylor et al. 2020), episodic"),
+        Method("neural-cbf", "neural-cbf", scenes=("quadrotor", "reactor"),
+               description="learned barrier (MLP 128-64-32, tanh), grid-certified with its Lipschitz bound, "
+                           "HOCBF rows where uncertified"),
         Method("data-filter", "data-filter",
                description="predictive safety filter (Wabersich et al. 2023): horizon MPC on the learned model, "
                            "model-error tightening, safe terminal set"),

@@ -18,6 +18,7 @@ from .adaptive import AdaptiveCBFLayer, parameter_set
 from .base import PassThrough, SafetyLayer
 from .cbf import CBFLayer, FilterSettings
 from .mrcbf import MRCBFLayer
+from .neural_cbf import NeuralCBFLayer
 from .predictive import ModelErrorTightening, PredictiveFilter
 from .region import OperatingRegion
 from .robust import RobustCBFLayer
@@ -63,6 +64,7 @@ LAYERS: dict[str, Factory] = {
         scene, model, parameter_set(ctx.need_data("adapt-safe"), model, scene), ctx.settings),
     "struct-cbf": lambda scene, model, ctx: StructuredCBFLayer(scene, model, ctx.need_data("struct-cbf"),
                                                                ctx.settings),
+    "neural-cbf": lambda scene, model, ctx: NeuralCBFLayer(scene, model, ctx.need_region("neural-cbf"), ctx.settings),
     "data-filter": lambda scene, model, ctx: PredictiveFilter(scene, model, ctx.settings,
                                                               tightening=ModelErrorTightening(ctx.model_error)),
 }
