@@ -8,8 +8,8 @@ import torch
 from bundlewarp.dynamics import LinearPrior, NeuralODE
 from bundlewarp.training.data import finite_difference_dataset
 from bundlewarp.training.fit import FitConfig, fit_objective
-from bundlewarp.training.jacobian import (TapeJacobians, input_matrix_error, jacobian_loss, model_jacobians,
-                                          tape_jacobians, train_jacobian)
+from bundlewarp.training.jacobian import (TapeJacobians, central_jacobians, input_matrix_error, jacobian_loss,
+                                          model_jacobians, tape_jacobians, train_jacobian)
 
 A_TRUE = torch.tensor([[0.0, 1.0], [-4.0, -0.6]], dtype=torch.float64)
 B_TRUE = torch.tensor([[0.0], [2.5]], dtype=torch.float64)
@@ -100,3 +100,29 @@ def test_the_jacobian_term_corrects_a_biased_derivative_fit():
     # under the strong feedback the derivative fit alone misses B by more than 10 %; with the
     # tape's sensitivities it is within 1 %
     assert errs[0.0] > 0.10 and errs[1.0] < 0.01
+
+
+def _quadratic_step(x, u):
+    """A plant nonlinear in ``u`` (so a central difference has an O(h²) error only) that refuses a
+    control outside ``[-1, 1]``: the probes must stay inside the bounds."""
+    if bool((u.abs() > 1.0 + 1e-12).any()):
+        raise AssertionError("a probe left the control bounds")
+    return x + DT * torch.cat([u[:, :1] + 0.5 * u[:, 1:] ** 2, x[:, :1] * u[:, 1:]], 1)
+
+
+def test_central_jacobians_match_the_exact_sensitivity_and_stay_inside_the_bounds():
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(5, 2, generator=g, dtype=torch.float64)
+    u = torch.tensor([[0.2, -0.4], [1.0, 1.0], [-1.0, 0.3], [0.0, -1.0], [0.99, 0.5]], dtype=torch.float64)
+    lo, hi = -torch.ones(2, dtype=torch.float64), torch.ones(2, dtype=torch.float64)
+    z, Ju, uc = central_jacobians(_quadratic_step, lambda xx: xx, x, u, lo, hi, steps=2, eps=0.05)
+    assert torch.equal(z, x)
+    # the centre moved inside by the probe (0.05 of the half range) only where u was nearer a bound
+    assert torch.allclose(uc, u.clamp(-0.95, 0.95))
+    _, Ju_exact, _ = tape_jacobians(_quadratic_step, lambda xx: xx, x, uc, steps=2)
+    # over two steps the plant is cubic in u (the x·u term): the difference error h²/6 · f''' is
+    # ~5e-7 at h = 0.05, f''' = 3·DT²; the entries are ~1e-2
+    assert torch.allclose(Ju, Ju_exact, atol=2e-6)
+    assert not torch.allclose(Ju, Ju_exact, atol=1e-12)  # a difference, not the autograd answer
+    with pytest.raises(ValueError, match="eps"):
+        central_jacobians(_quadratic_step, lambda xx: xx, x, u, lo, hi, eps=0.0)

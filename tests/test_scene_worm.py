@@ -10,6 +10,7 @@ from bundlewarp.scenes import make
 from bundlewarp.scenes.base import Episode
 from bundlewarp.scenes.worm import GOAL_BOX, GOAL_DISTANCE, MPM_DT, OBSTACLE_AHEAD, WormScene, muscle_groups, worm_body
 from bundlewarp.sensors import MeasurementProcess
+from bundlewarp.training.jacobian import central_jacobians, tape_jacobians
 
 
 @pytest.fixture(scope="module")
@@ -249,3 +250,23 @@ def test_k_obstacles_placed_clear_and_each_estimated():
     for bad in (0, 6, True, 2.0):
         with pytest.raises(ValueError, match="obstacles"):
             WormScene(1, obstacles=bad)
+
+
+def test_central_sensitivities_match_the_tape_while_crawling():
+    """The jacobian recipe's linearisations (``JACOBIAN_REPLAY``: central differences of the MPM
+    forward) agree with the reverse tape on the forward speed's response to drive and steer (one
+    reverse pass)."""
+    s = make("worm", 1, "cpu", seed=3, resolution="quick")
+    assert s.JACOBIAN_REPLAY["sensitivity"] == "central"
+    x = s.episode.x0
+    with torch.no_grad():
+        for _ in range(2):
+            x = s.step(x, torch.tensor([[0.9, 0.4]]))
+    u = torch.tensor([[0.8, 0.3]])
+    heading = x[:, 1:2]
+    forward = lambda xx: (s.learn_state(xx)[:, 3:5] * torch.cat([heading.cos(), heading.sin()], 1)).sum(1, True)  # noqa: E731
+    lo, hi = torch.tensor(s.spec.control_min), torch.tensor(s.spec.control_max)
+    _, Jc, uc = central_jacobians(s.step, forward, x, u, lo, hi)
+    _, Jt, _ = tape_jacobians(s.step, forward, x, uc)
+    assert float(Jt.norm()) > 1e-3                                   # the crawl answers the controls
+    assert float((Jc - Jt).norm() / Jt.norm()) < 0.1

@@ -110,6 +110,11 @@ class Scene:
     #: a world with no fault also falls back where the filter cannot certify its step.
     FALLBACK_TUBE: float = 1e6
     FALLBACK_ON_INFEASIBLE: bool = False
+    #: The ``jacobian`` recipe's linearisations along the data (``bundlewarp.training.learning``):
+    #: ``sensitivity`` (``"tape"``, reverse passes, default; ``"central"``, forward differences of
+    #: the simulator where its reverse pass is costly) and ``every`` (steps between them; default
+    #: the derivative window).
+    JACOBIAN_REPLAY: dict = {}
     num_worlds: int
     device: torch.device
 

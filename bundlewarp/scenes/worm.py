@@ -430,6 +430,12 @@ class WormScene(Scene):
     # (2, 2.5) 69 % and two violations (a larger α1 raises the velocity terms' margins)
     CBF_GAINS = {"alpha1": 1.0, "alpha2": 2.5}
 
+    # the jacobian recipe: its MPM reverse pass costs ~10 forwards per output channel (6), so the
+    # sensitivities to the 2 controls are central differences of the forward (4 rollouts; measured
+    # against the tape at probe 0.05: within 1-4 %, the yaw rate's drive column 7-15 % lower),
+    # every 4 cycles of the data
+    JACOBIAN_REPLAY = {"sensitivity": "central", "every": 4}
+
     DEFAULT_NOMINAL = "straight"
     #: where the filter cannot certify a step the worm stops (:meth:`fallback_action`) instead of
     #: crawling on the slack solution (which crawled into the sphere, README)

@@ -33,8 +33,8 @@ from .data import DynamicsDataset
 from .fit import FitConfig, FitResult, fit_objective
 from .rollout import model_rollout
 
-__all__ = ["TapeJacobians", "tape_jacobians", "replay_tape_jacobians", "model_jacobians", "jacobian_loss",
-           "input_matrix_error", "train_jacobian"]
+__all__ = ["TapeJacobians", "tape_jacobians", "central_jacobians", "SENSITIVITIES", "replay_tape_jacobians",
+           "model_jacobians", "jacobian_loss", "input_matrix_error", "train_jacobian"]
 
 Step = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -97,18 +97,66 @@ def tape_jacobians(step: Step, learn_state: Callable[[torch.Tensor], torch.Tenso
     return z, Ju, Jz
 
 
+@torch.no_grad()
+def central_jacobians(step: Step, learn_state: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor,
+                      u: torch.Tensor, u_min: torch.Tensor, u_max: torch.Tensor, steps: int = 1,
+                      eps: float = 0.05) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(z [N, d], Ju [N, d, m], u_c [N, m])``: central differences of the simulator's forward,
+    ``Ju[:, :, j] = (z(K; u_c + ε h_j e_j) − z(K; u_c − ε h_j e_j)) / (2 ε h_j)`` with ``h_j`` the
+    half range of control ``j`` (``u_min, u_max [m]``) and ``u`` held over ``K = steps`` steps; the
+    centre ``u_c`` is ``u`` moved inside ``[u_min + ε h, u_max − ε h]`` so that no probe is clipped
+    (the Jacobian belongs to ``u_c``, returned). ``2m`` forward rollouts instead of ``d`` reverse
+    passes: for a plant with few controls whose reverse pass costs many forwards (the worm's MPM:
+    6 reverse passes ~10x a forward each, against 4 forwards). ``eps`` in (0, 0.5]: the probe as a
+    share of the half range."""
+    if int(steps) < 1:
+        raise ValueError(f"steps: got {steps}; accepted: an int >= 1")
+    if not 0.0 < float(eps) <= 0.5:
+        raise ValueError(f"eps: got {eps}; accepted: in (0, 0.5] (a share of each control's half range)")
+    lo, hi = u_min.to(u), u_max.to(u)
+    h = float(eps) * 0.5 * (hi - lo)
+    if not bool((h > 0).all()):
+        raise ValueError(f"u_min, u_max: need u_min < u_max per control; got {u_min.tolist()}, {u_max.tolist()}")
+    uc = torch.maximum(torch.minimum(u, hi - h), lo + h)
+
+    def final(uu):
+        xk = x
+        for _ in range(int(steps)):
+            xk = step(xk, uu)
+        return learn_state(xk)
+
+    cols = []
+    for j in range(u.shape[1]):
+        e = torch.zeros_like(uc)
+        e[:, j] = h[j]
+        cols.append((final(uc + e) - final(uc - e)) / (2.0 * h[j]))
+    return learn_state(x), torch.stack(cols, -1), uc
+
+
+#: Where the linearisations come from (:func:`replay_tape_jacobians`).
+SENSITIVITIES = ("tape", "central")
+
+
 def replay_tape_jacobians(scene, seed: int, u: torch.Tensor, every: int = 10, steps: int = 1,
                           state_jacobian: bool = False, z_meas: torch.Tensor | None = None,
-                          z_radius: torch.Tensor | None = None) -> TapeJacobians:
+                          z_radius: torch.Tensor | None = None, sensitivity: str = "tape",
+                          eps: float = 0.05) -> TapeJacobians:
     """Tape Jacobians along a collected rollout: ``scene.reset(seed)`` (the collection's seed),
     the recorded controls ``u [T, N, m]`` replayed from the true start, one linearisation every
     ``every`` steps (``t + steps ≤ T``). With ``z_meas, z_radius [T+1, N, d]`` (the record) the
     replay is checked against the measurements (``|learn_state(x) − z_meas| ≤ z_radius``), so a
-    replay that does not reproduce the collected rollout raises instead of teaching wrong slopes."""
+    replay that does not reproduce the collected rollout raises instead of teaching wrong slopes.
+    ``sensitivity``: ``"tape"`` (reverse passes, :func:`tape_jacobians`) or ``"central"``
+    (:func:`central_jacobians` of the simulator's forward with probe ``eps``; no state Jacobian)."""
     if int(every) < 1:
         raise ValueError(f"every: got {every}; accepted: an int >= 1")
+    if sensitivity not in SENSITIVITIES:
+        raise ValueError(f"sensitivity: got {sensitivity!r}; accepted: {list(SENSITIVITIES)}")
+    if sensitivity == "central" and state_jacobian:
+        raise ValueError("state_jacobian: accepted only with sensitivity='tape'")
     T = u.shape[0]
     dev = scene.device
+    bounds = [torch.tensor(b, dtype=torch.float32, device=dev) for b in (scene.spec.control_min, scene.spec.control_max)]
     x = scene.reset(seed).x0
     parts = []
     for t in range(T + 1):
@@ -118,8 +166,12 @@ def replay_tape_jacobians(scene, seed: int, u: torch.Tensor, every: int = 10, st
                 raise ValueError(f"u: the replay leaves the recorded measurements at step {t} (by "
                                  f"{float(err.max()):.3g}); accepted: the controls of a collection with seed {seed}")
         if t % int(every) == 0 and t + int(steps) <= T:
-            z, Ju, Jz = tape_jacobians(scene.step, scene.learn_state, x, u[t].to(dev), steps, state_jacobian)
-            parts.append(TapeJacobians(z.cpu(), u[t].cpu(), Ju.cpu(), None if Jz is None else Jz.cpu(),
+            ut, Jz = u[t].to(dev), None
+            if sensitivity == "tape":
+                z, Ju, Jz = tape_jacobians(scene.step, scene.learn_state, x, ut, steps, state_jacobian)
+            else:
+                z, Ju, ut = central_jacobians(scene.step, scene.learn_state, x, ut, bounds[0], bounds[1], steps, eps)
+            parts.append(TapeJacobians(z.cpu(), ut.cpu(), Ju.cpu(), None if Jz is None else Jz.cpu(),
                                        int(steps), float(scene.spec.dt)))
         if t < T:
             with torch.no_grad():

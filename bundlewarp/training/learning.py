@@ -10,7 +10,9 @@ same collected data and the same model form, so only the fit differs.
   is the full state (the Franka) over one step, with the state Jacobian; for a reduced state (the
   quadrotor's hidden attitude, the worm's body) ``u`` held over ``window`` steps, the span each
   derivative target measures. Reads the simulator's true states and derivatives: not available
-  from a robot's log.
+  from a robot's log. A scene's ``JACOBIAN_REPLAY`` may space the linearisations further apart
+  and take them by central differences of the simulator's forward (the worm: its MPM reverse pass
+  costs ~10 forwards per output channel).
 * ``greybox``: the scene's physical prior (``training.greybox``; quadrotor, reactor) identified on
   the derivative data first, then frozen, and the network fitted to the residual by ``fd``.
 """
@@ -76,8 +78,10 @@ def fit_learned(learning: str, model, ds: DynamicsDataset, data: dict, sizes: di
         full = scene.spec.learn_dim == scene.spec.state_dim and torch.equal(scene.learn_state(x0), x0)
         # a full state has no hidden dynamics: one step's sensitivities are exact and cheapest; a
         # reduced state (hidden attitude, body) is matched over the derivative window's span
-        tape = replay_tape_jacobians(scene, data_seed, data["u"], every=window, steps=1 if full else window,
-                                     state_jacobian=full,
-                                     z_meas=data["z_meas"], z_radius=data["z_radius"])
+        replay = scene.JACOBIAN_REPLAY
+        sensitivity = replay.get("sensitivity", "tape")
+        tape = replay_tape_jacobians(scene, data_seed, data["u"], every=replay.get("every", window),
+                                     steps=1 if full else window, state_jacobian=full and sensitivity == "tape",
+                                     z_meas=data["z_meas"], z_radius=data["z_radius"], sensitivity=sensitivity)
         return train_jacobian(model, ds, tape, config, seed=seed)
     raise ValueError(f"learning: got {learning!r}; accepted: {list(LEARNING)}")
