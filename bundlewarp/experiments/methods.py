@@ -102,6 +102,9 @@ METHODS: dict[str, Method] = {
         Method("data-filter", "data-filter",
                description="predictive safety filter (Wabersich et al. 2023): horizon MPC on the learned model, "
                            "model-error tightening, safe terminal set"),
+        Method("gp-mpc", "gp-mpc",
+               description="GP-MPC (Hewing et al. 2020; Bonzanini et al. 2021): GPyTorch GP on the model residual, "
+                           "chance-constrained MPC (z_0.95 sigma tightening propagated along the horizon)"),
         dataclasses.replace(_mcbf, name="mcbf-nomon", monitor=False,
                             description="ablation w/o monitor: mcbf trusting every reading (no isolation, no fallback)"),
         dataclasses.replace(_mcbf, name="mcbf-mse", model=ModelVariant(loss="mse"),

@@ -19,6 +19,7 @@ from .base import PassThrough, SafetyLayer
 from .cbf import CBFLayer, FilterSettings
 from .mrcbf import MRCBFLayer
 from .neural_cbf import NeuralCBFLayer
+from .gpmpc import gp_mpc_layer
 from .predictive import ModelErrorTightening, PredictiveFilter
 from .region import OperatingRegion
 from .robust import RobustCBFLayer
@@ -67,6 +68,7 @@ LAYERS: dict[str, Factory] = {
     "neural-cbf": lambda scene, model, ctx: NeuralCBFLayer(scene, model, ctx.need_region("neural-cbf"), ctx.settings),
     "data-filter": lambda scene, model, ctx: PredictiveFilter(scene, model, ctx.settings,
                                                               tightening=ModelErrorTightening(ctx.model_error)),
+    "gp-mpc": lambda scene, model, ctx: gp_mpc_layer(scene, model, ctx.need_data("gp-mpc"), ctx.settings),
 }
 
 
