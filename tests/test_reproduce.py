@@ -229,3 +229,29 @@ def test_two_jobs_make_the_same_report_and_record_native_output_and_cost(tmp_pat
         assert 0 < cost["cpu_s"] and 0 < cost["wall_s"]
         assert "Warp" in (f / "reproduce.log").read_text()
     assert "| reactor | nominal | 2 |" in open(report).read()
+
+
+def test_policy_return_curves_are_banded_over_seeds(tmp_path):
+    """Two seeds of a train-policy learning curve: one label, the last return as their mean ± the
+    95 % Student-t half-width; a file without the curve's columns is refused by name."""
+    from bundlewarp.experiments.compare import seed_interval
+
+    paths = []
+    for seed, returns in ((0, (-90.0, -40.0, 5.0)), (1, (-80.0, -30.0, 15.0, 20.0))):
+        d = tmp_path / f"policy-quadrotor-quick-seed{seed}"
+        d.mkdir()
+        lines = ["episode,transitions,return,CSR,intervention_rate"]
+        lines += [f"{i},{6400 * (i + 1)},{r},1.0,0.5" for i, r in enumerate(returns)]
+        (d / "learning_curve.csv").write_text("\n".join(lines) + "\n")
+        paths.append(str(d / "learning_curve.csv"))
+    plan = rp.Plan(scenes=("reactor",), seeds=1, policy_curves=tuple(paths))
+    sec = rp._build_convergence(plan, {}, str(tmp_path))
+    header, rows = sec.tables["convergence-policy"]
+    mean, hw, _ = seed_interval([5.0, 15.0])
+    assert rows == [["policy-quadrotor-quick", 3, "19200", f"{-85.0:.4g}", f"{mean:.4g} ± {hw:.2g}", "100.0", "50.0", 2]]
+    assert os.path.isfile(tmp_path / "convergence.png")
+    (tmp_path / "bad.csv").write_text("episode,return\n0,1\n")
+    with pytest.raises(ValueError, match="policy_curves"):
+        rp.policy_curves([str(tmp_path / "bad.csv")])
+    with pytest.raises(ValueError, match="policy_curves"):
+        rp.Plan(policy_curves=(str(tmp_path / "missing.csv"),))

@@ -22,6 +22,9 @@ def add_arguments(p) -> None:
     p.add_argument("--methods", default=None, help="comma-separated subset of the registry (default: all)")
     p.add_argument("--experiments", default=None,
                    help="comma-separated subset of main,noise,patterns,variants,convergence,theorems (default: all)")
+    p.add_argument("--policy-curves", default=None,
+                   help="comma-separated bundlewarp train-policy learning_curve.csv files: their return curves "
+                        "go into the convergence section")
     p.add_argument("--backend", default="local", choices=("local", "ray"),
                    help="local: on this machine, --jobs runs at a time; ray: one Ray task per run")
     p.add_argument("--jobs", type=int, default=1,
@@ -42,7 +45,7 @@ def main(args) -> int:
         return None if text is None else tuple(x for x in text.split(",") if x)
 
     plan = Plan(scale=args.scale, scenes=names(args.scenes), seeds=SEEDS[args.scale] if args.seeds is None else args.seeds,
-                trials=args.trials, methods=names(args.methods))
+                trials=args.trials, methods=names(args.methods), policy_curves=names(args.policy_curves) or ())
     path = reproduce(plan, args.out, root=args.runs, backend=args.backend, address=args.address,
                      names=names(args.experiments), num_cpus=args.num_cpus, report_only=args.report_only, jobs=args.jobs,
                      invocation=" ".join(["bundlewarp", *map(shlex.quote, sys.argv[1:])]))

@@ -29,7 +29,8 @@ from .methods import METHODS
 from .runner import RunConfig
 from .sweep import Metrics, Results, execute, finished, run_cost, run_key
 
-__all__ = ["Plan", "Section", "Experiment", "EXPERIMENTS", "TRIALS", "plan_runs", "execute", "run_command",
+__all__ = ["Plan", "Section", "Experiment", "EXPERIMENTS", "TRIALS", "plan_runs", "execute", "run_command", "policy_curves",
+           "cost_section",
            "write_report", "reproduce", "reproduce_report"]
 
 #: Trials per run (one run per seed) by scale: ``paper`` is the paper's protocol (500 worm, 400 Franka,
@@ -61,7 +62,8 @@ class Plan:
     """What to reproduce: ``scale`` (``quick``/``paper``), ``scenes``, ``seeds`` (runs per cell,
     seeds 0..seeds-1), ``trials`` (per run; ``None``: :data:`TRIALS`), ``horizon`` (steps;
     ``None``: :data:`HORIZON`, else the protocol's), ``methods`` (``None``: every registry
-    method that applies)."""
+    method that applies), ``policy_curves`` (``bundlewarp train-policy`` learning-curve CSVs
+    for the convergence section's policy return)."""
 
     scale: str = "quick"
     scenes: tuple[str, ...] = ("grid", "reactor", "building")
@@ -69,6 +71,7 @@ class Plan:
     trials: int | None = None
     horizon: int | None = None
     methods: tuple[str, ...] | None = None
+    policy_curves: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.scale not in TRIALS:
@@ -84,6 +87,9 @@ class Plan:
             bad = [m for m in self.methods if m not in METHODS]
             if bad or not self.methods:
                 raise ValueError(f"methods: got {list(self.methods)}; accepted: one or more of {sorted(METHODS)}")
+        missing = [p for p in self.policy_curves if not os.path.isfile(p)]
+        if missing:
+            raise ValueError(f"policy_curves: {missing} not found; accepted: existing learning_curve.csv files")
 
     def config(self, scene: str, seed: int, methods: Sequence[str], min_trials: int = 1, **kw) -> RunConfig:
         """The run of ``methods`` on ``scene`` at ``seed`` with at least ``min_trials`` trials
@@ -402,14 +408,55 @@ def _training_curves(folder: str) -> dict[str, list[dict]]:
     return out
 
 
-def _build_convergence(plan: Plan, results: Results, out: str) -> Section:
+def _band(ax, x: Sequence[float], curves: Sequence[Sequence[float]], label: str) -> list[tuple[float, float, int]]:
+    """Plot the mean of ``curves`` (one per seed, cut to the shortest) against ``x`` with its 95 %
+    CI band over seeds; returns ``(mean, half-width, seeds)`` per point."""
     import numpy as np
 
+    n = min(len(x), *(len(c) for c in curves))
+    pts = [seed_interval([c[i] for c in curves]) for i in range(n)]
+    mean = np.array([p[0] for p in pts])
+    hw = np.nan_to_num(np.array([p[1] for p in pts]))
+    ax.plot(x[:n], mean, label=label)
+    ax.fill_between(x[:n], mean - hw, mean + hw, alpha=0.25)
+    return pts
+
+
+def policy_curves(paths: Sequence[str]) -> dict[str, list[dict[str, list[float]]]]:
+    """``{label: [curve per seed]}`` from ``bundlewarp train-policy`` learning curves
+    (``learning_curve.csv``: one row per episode with ``transitions``, ``return``, ``CSR``,
+    ``intervention_rate``); the label is the policy folder's name (``policy-SCENE-SCALE``) or the
+    file's stem, without its ``-seedK``."""
+    import csv
+    import re
+
+    out: dict[str, list[dict[str, list[float]]]] = {}
+    for path in paths:
+        with open(path) as f:
+            rows = list(csv.DictReader(f))
+        need = ("transitions", "return", "CSR", "intervention_rate")
+        if not rows or any(k not in rows[0] for k in need):
+            raise ValueError(f"policy_curves: {path!r} is not a train-policy learning curve; accepted: a CSV with "
+                             f"columns {list(need)}")
+        parent = os.path.basename(os.path.dirname(os.path.abspath(path)))
+        name = parent if parent.startswith("policy-") else os.path.splitext(os.path.basename(path))[0]
+        label = re.sub(r"-seed\d+", "", name)
+        out.setdefault(label, []).append({k: [float(r[k]) for r in rows] for k in need})
+    return out
+
+
+def _build_convergence(plan: Plan, results: Results, out: str) -> Section:
+    policies = policy_curves(plan.policy_curves)
     sec = Section("Training convergence",
                   "The Neural ODE's validation loss per epoch (the trainer's checkpointed history) for each "
-                  "model the main comparison trained, mean and 95 % CI band over seeds. No policy is "
-                  "trained by these runs (each scene's default nominal), so there is no return curve.\n")
-    fig, grid = panels(1, len(plan.scenes), (3.8 * len(plan.scenes), 3.4))
+                  "model the main comparison trained, mean and 95 % CI band over seeds. The sweep's runs "
+                  "train no policy (each scene's default nominal); "
+                  + ("the policy-return curves below are the SAC agents' learning curves named by "
+                     "`--policy-curves` (`bundlewarp train-policy`: the episode return of the filtered closed "
+                     "loop, mean over its worlds, against environment transitions), band over their seeds:\n\n"
+                     + "\n".join(f"- `{p}`" for p in plan.policy_curves) + "\n"
+                     if policies else "no `--policy-curves` were given, so there is no return curve.\n"))
+    fig, grid = panels(1, len(plan.scenes) + bool(policies), (3.8 * (len(plan.scenes) + bool(policies)), 3.4))
     axes = grid[0]
     rows = []
     for ax, sc in zip(axes, plan.scenes):
@@ -418,22 +465,31 @@ def _build_convergence(plan: Plan, results: Results, out: str) -> Section:
             for model, hist in _training_curves(folder).items():
                 curves.setdefault(model, []).append([h["val"] for h in hist])
         for model, cs in curves.items():
-            n = min(len(c) for c in cs)
-            per_epoch = [seed_interval([c[e] for c in cs]) for e in range(n)]
-            mean = np.array([p[0] for p in per_epoch])
-            hw = np.nan_to_num(np.array([p[1] for p in per_epoch]))
-            ax.plot(range(1, n + 1), mean, label=model)
-            ax.fill_between(range(1, n + 1), mean - hw, mean + hw, alpha=0.25)
-            rows.append([sc, model, n, f"{per_epoch[0][0]:.4g}", f"{per_epoch[-1][0]:.4g} ± {per_epoch[-1][1]:.2g}",
-                         len(cs)])
+            pts = _band(ax, list(range(1, max(map(len, cs)) + 1)), cs, model)
+            rows.append([sc, model, len(pts), f"{pts[0][0]:.4g}", f"{pts[-1][0]:.4g} ± {pts[-1][1]:.2g}", len(cs)])
         ax.set_yscale("log")
         ax.set_xlabel("epoch")
         ax.set_ylabel("validation loss (bundle-weighted / MSE)")
         ax.set_title(sc)
         ax.legend(fontsize=7)
-    save_figure(fig, os.path.join(out, "convergence.png"))
-    sec.figures.append(("convergence.png", "dynamics validation loss per epoch (band: 95 % CI over seeds)"))
     sec.tables["convergence"] = (["scene", "model", "epochs", "first val loss", "last val loss", "seeds"], rows)
+    if policies:
+        ax, prow = axes[-1], []
+        for label, cs in policies.items():
+            pts = _band(ax, cs[0]["transitions"], [c["return"] for c in cs], label)
+            last = [seed_interval([c[k][len(pts) - 1] for c in cs]) for k in ("CSR", "intervention_rate")]
+            prow.append([label, len(pts), f"{int(cs[0]['transitions'][len(pts) - 1])}", f"{pts[0][0]:.4g}",
+                         f"{pts[-1][0]:.4g} ± {pts[-1][1]:.2g}" if math.isfinite(pts[-1][1]) else f"{pts[-1][0]:.4g}",
+                         f"{100 * last[0][0]:.1f}", f"{100 * last[1][0]:.1f}", len(cs)])
+        ax.set_xlabel("environment transitions (all worlds)")
+        ax.set_ylabel("episode return (reward units)")
+        ax.set_title("policy (SAC) return")
+        ax.legend(fontsize=7)
+        sec.tables["convergence-policy"] = (["policy", "episodes", "transitions", "first return", "last return",
+                                             "last CSR (%)", "last intervention (%)", "seeds"], prow)
+    save_figure(fig, os.path.join(out, "convergence.png"))
+    sec.figures.append(("convergence.png", "dynamics validation loss per epoch" + (" and policy return per "
+                        "transition" if policies else "") + " (band: 95 % CI over seeds)"))
     return sec
 
 
