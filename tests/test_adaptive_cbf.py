@@ -18,13 +18,7 @@ from bundlewarp.scenes.base import SceneSpec
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from line_scene import line_scene, model, obs_at, push_at_wall  # noqa: E402
 
-
-@pytest.fixture(autouse=True)
-def float64_default():
-    previous = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(previous)
+pytestmark = pytest.mark.usefixtures("float64_default")
 
 
 def test_adaptive_cbf_is_safe_where_the_nominal_cbf_violates():

@@ -15,13 +15,7 @@ from line_scene import line_scene, model, push_at_wall, step  # noqa: E402
 
 GAIN, PUSH = 0.6, 0.5  # the truth: ẍ = 0.6 u + 0.5; the model: ẍ = u -> residual a = 0.5, b = −0.4
 
-
-@pytest.fixture(autouse=True)
-def float64_default():
-    previous = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(previous)
+pytestmark = pytest.mark.usefixtures("float64_default")
 
 
 def episodes_data(push, worlds=8, steps=300, seed=0):
