@@ -8,7 +8,8 @@ the screw-Jacobian FK; 14-D state) and the quadrotor (one row per obstacle + the
 runs use (``NeuralODE`` control-affine with the scene's symmetry, prior and input mask; float32,
 untrained weights: the cost does not depend on the weights), at N = 1, 64, 256 worlds. Each path is
 timed on the same inputs (median of repeats after one warm-up call); it prints ms per call and
-µs per world-step side by side, the speed-up, and the largest difference between the two paths'
+µs per world-step side by side, the speed-up (wall, and thread CPU time: on a shared machine what
+a call costs on a core of its own), and the largest difference between the two paths'
 rows (float32 here; the tests check 1e-10 in float64), and writes JSON atomically.
 """
 
@@ -73,14 +74,17 @@ def learned_model(scene) -> NeuralODE:
                      control_affine=True, input_mask=scene.input_structure()).eval()
 
 
-def timed(fn, repeats: int) -> tuple[float, object]:
+def timed(fn, repeats: int) -> tuple[float, float, object]:
+    """(median wall s, median thread CPU s, last output) over ``repeats`` calls after a warm-up:
+    on a shared machine the CPU time is what a call costs on a core of its own."""
     out = fn()  # warm-up
-    times = []
+    times, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         out = fn()
         times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
+        cpu.append(time.thread_time() - c0)
+    return statistics.median(times), statistics.median(cpu), out
 
 
 def bench_scene(name: str, worlds, repeats: int) -> list[dict]:
@@ -98,20 +102,22 @@ def bench_scene(name: str, worlds, repeats: int) -> list[dict]:
                                         alpha1=a1, alpha2=a2, z_radius=zr, env_radius=er,
                                         model_error=model_error, stacked=stacked)
 
-        t_gen, r_gen = timed(call(False), max(1, repeats // 2) if n > 64 else repeats)
-        t_auto, r_auto = timed(call(None), repeats)
+        t_gen, c_gen, r_gen = timed(call(False), max(1, repeats // 2) if n > 64 else repeats)
+        t_auto, c_auto, r_auto = timed(call(None), repeats)
         scale = max(r_gen.l.abs().max().item(), 1.0)
         r = {"scene": name, "worlds": n, "rows": int(r_gen.l.shape[1]), "state_dim": int(z.shape[1]),
              "general_ms": 1e3 * t_gen, "stacked_ms": 1e3 * t_auto,
              "general_us_per_world": 1e6 * t_gen / n, "stacked_us_per_world": 1e6 * t_auto / n,
-             "speedup": t_gen / t_auto,
+             "speedup": t_gen / t_auto, "general_cpu_ms": 1e3 * c_gen, "stacked_cpu_ms": 1e3 * c_auto,
+             "speedup_cpu": c_gen / c_auto,
              "max_abs_diff_A": (r_gen.A - r_auto.A).abs().max().item(),
              "max_rel_diff_l": (r_gen.l - r_auto.l).abs().max().item() / scale,
              "max_abs_diff_margin": (r_gen.margin - r_auto.margin).abs().max().item()}
         rows_out.append(r)
         print(f"{name:9s} N={n:4d} c={r['rows']:2d} | general {r['general_ms']:9.1f} ms "
               f"{r['general_us_per_world']:9.0f} µs/world | stacked {r['stacked_ms']:8.1f} ms "
-              f"{r['stacked_us_per_world']:8.0f} µs/world | x{r['speedup']:6.1f} | "
+              f"{r['stacked_us_per_world']:8.0f} µs/world | x{r['speedup']:6.1f} (CPU time "
+              f"{r['general_cpu_ms']:.1f} -> {r['stacked_cpu_ms']:.1f} ms, x{r['speedup_cpu']:.1f}) | "
               f"|ΔA| {r['max_abs_diff_A']:.1e} |Δl|/|l| {r['max_rel_diff_l']:.1e}", file=sys.stderr, flush=True)
     return rows_out
 
@@ -127,7 +133,9 @@ def run(quick: bool = False) -> list[dict]:
         for r in bench_scene(name, worlds, repeats):
             rows.append(row("rows", f"{name} N={r['worlds']} c={r['rows']}", "barrier_rows (stacked)",
                             1e-6 * r["stacked_us_per_world"], "per world-step", "barrier_rows (general path)",
-                            1e-6 * r["general_us_per_world"], True, max_abs_diff_A=r["max_abs_diff_A"],
+                            1e-6 * r["general_us_per_world"], True,
+                            ours_cpu_s=1e-3 * r["stacked_cpu_ms"] / r["worlds"],
+                            reference_cpu_s=1e-3 * r["general_cpu_ms"] / r["worlds"], max_abs_diff_A=r["max_abs_diff_A"],
                             max_rel_diff_l=r["max_rel_diff_l"], max_abs_diff_margin=r["max_abs_diff_margin"]))
     return rows
 
