@@ -41,6 +41,7 @@ from torch import nn
 
 from ..loop import Observation
 from ..mcbf import barrier_rows
+from ..progress import say
 from ..scenes.base import Episode, Scene
 from .base import SafetyInfo
 from .cbf import CBFLayer, FilterSettings
@@ -239,7 +240,9 @@ class NeuralCBFLayer(CBFLayer):
         train: keyword arguments of :func:`train_barrier`.
 
     Trained and certified at the episode's first observation (the obstacles' estimates set the
-    rows); ``barrier``, ``certificate`` and ``domain`` are kept for later episodes.
+    rows); ``barrier``, ``certificate`` and ``domain`` are kept for later episodes. Where no safe
+    state's rows have a positive input authority nothing is trained (``barrier = False``, the
+    certificate failed): the ``cbf`` rows throughout.
     """
 
     def __init__(self, scene: Scene, model, region: OperatingRegion, settings: FilterSettings = FilterSettings(),
@@ -267,9 +270,12 @@ class NeuralCBFLayer(CBFLayer):
         safe = s[..., 0] >= 0
         authority = self._authority(z, env, n)
         auth = float(authority[safe].min()) if safe.any() else float(authority.min())
-        if not auth > 0:
-            raise ValueError(f"region: the rows' braking authority is {auth:.3g} <= 0 somewhere safe; the "
-                             "learned barrier needs a positive one (the input box cannot hold the rows)")
+        if not auth > 0:  # some safe state's row cannot be held by any input: nothing to certify
+            say(f"[neural-cbf] the rows' smallest input authority is {auth:.3g} <= 0: no barrier trained, "
+                "the cbf rows are used everywhere")
+            self.certificate = Certificate(False, math.nan, math.nan, math.nan, math.nan)
+            self.barrier = self.domain = False
+            return
         b_hi = float(s[..., 0].amax())
         if spec.relative_degree == 2:
             v_max = 1.5 * float(s[..., 1].abs().amax().clamp_min(1e-3))
@@ -279,6 +285,10 @@ class NeuralCBFLayer(CBFLayer):
             v_max, b_lo = None, -max(b_hi, 1e-3)
         self.domain = BarrierDomain(b_lo, b_hi, v_max, auth, inset=0.05 * b_hi)
         self.barrier, self.certificate = train_barrier(self.domain, self.settings.alpha1, **self.train)
+        c = self.certificate
+        say(f"[neural-cbf] certificate {'passed' if c.passed else 'FAILED (cbf rows used)'}: L = {c.lipschitz:.3g}, "
+            f"cell radius {c.cell_radius:.3g}, worst Φ + L·r on unsafe cells {c.worst_unsafe:.3g}, derivative "
+            f"condition violated at {100 * c.derivative_violation:.1f} % of Φ ≥ 0 grid points")
 
     def _authority(self, z: torch.Tensor, env: torch.Tensor, n: int) -> torch.Tensor:
         """``[S, c]`` per sample and row, the largest rate of change of the row's rate (degree 2:
@@ -301,8 +311,10 @@ class NeuralCBFLayer(CBFLayer):
         if self.barrier is None:
             self._fit(obs)
         fallback = self.rows(obs, u_nom, aware=False, fused=True)
-        s = features(self.scene, obs.z_meas, obs.env).detach()
-        use = self.domain.inside(s) & self.certificate.passed                              # [N, c]
+        if self.certificate.passed:
+            use = self.domain.inside(features(self.scene, obs.z_meas, obs.env).detach())      # [N, c]
+        else:
+            use = torch.zeros_like(fallback.l, dtype=torch.bool)
         if use.any():
             net = self.barrier
             learned = barrier_rows(lambda zz, ee: net(features(self.scene, zz, ee)), self.kin, obs.z_meas, obs.env,
