@@ -12,7 +12,7 @@ import torch
 
 from bundlewarp.loop import Observation
 from bundlewarp.safety import FilterSettings
-from bundlewarp.safety.gpmpc import ChanceTightening, ResidualGP, _Corrected, gp_mpc_layer
+from bundlewarp.safety.gpmpc import ChanceTightening, ResidualGP, Corrected, gp_mpc_layer
 from bundlewarp.safety.predictive import PredictiveFilter, PredictiveSettings, predict
 from bundlewarp.scenes.base import SceneSpec
 
@@ -89,7 +89,7 @@ def test_chance_constrained_mpc_matches_the_closed_form_and_keeps_the_constraint
     scene = integrator_scene()
     model = lambda z, u: u  # noqa: E731
     layer = PredictiveFilter(scene, model, FilterSettings(), ps, tightening=ChanceTightening(gp, 0, p),
-                             prediction=_Corrected(model, gp, 0))
+                             prediction=Corrected(model, gp, 0))
     u, info = layer.act(obs_at(torch.tensor([[x0]])), torch.ones(1, 1))
     assert info.status.tolist() == [0]
     u0, dt = float(u), 0.25
@@ -114,6 +114,24 @@ def test_chance_level_is_checked():
         ResidualGP(x, y, iterations=0).mean_var(x[:, :1])
 
 
+def no_drag(z, u):
+    """The point mass's model without its drag ``−0.5 v`` (what the GP must learn)."""
+    return torch.cat([z[:, 3:], u], 1)
+
+
+def point_data(scene) -> dict:
+    """Training trajectories of the point-mass double's true plant (exact readings, 40 steps per
+    world), inputs held 10 steps (the finite-difference window), as ``collect_transitions`` lays
+    them out."""
+    g = torch.Generator().manual_seed(0)
+    n = scene.num_worlds
+    z = torch.randn(41, n, 6, generator=g) * 0.5
+    u = (torch.rand(4, n, 3, generator=g) * 6 - 3).repeat_interleave(10, 0)
+    for t in range(40):
+        z[t + 1] = scene.step(z[t], u[t])
+    return {"z_meas": z, "z_radius": torch.full_like(z, 1e-4), "u": u, "dt": scene.spec.dt}
+
+
 def test_gp_mpc_learns_the_drag_from_the_run_data_and_keeps_the_point_mass_safe():
     """``gp-mpc`` through the registry and ``run_episode`` on the point-mass double, its model
     missing the drag ``−0.5 v``: the GP fitted to the data recovers it, and the filtered point stays
@@ -129,13 +147,8 @@ def test_gp_mpc_learns_the_drag_from_the_run_data_and_keeps_the_point_mass_safe(
 
     torch.set_default_dtype(torch.float32)
     scene = PointScene(4, gamma_max=0.05)
-    no_drag = lambda z, u: torch.cat([z[:, 3:], u], 1)  # noqa: E731
-    g = torch.Generator().manual_seed(0)
-    z = torch.randn(41, 4, 6, generator=g) * 0.5
-    u = (torch.rand(4, 4, 3, generator=g) * 6 - 3).repeat_interleave(10, 0)  # held 10 steps (the fd window)
-    for t in range(40):  # trajectories of the true plant (exact readings)
-        z[t + 1] = scene.step(z[t], u[t])
-    data = {"z_meas": z, "z_radius": torch.full_like(z, 1e-4), "u": u, "dt": scene.spec.dt}
+    data = point_data(scene)
+    z, u = data["z_meas"], data["u"]
     layer = make_layer("gp-mpc", scene, no_drag, SafetyContext(FilterSettings(4.0, 4.0), data=data))
     gp = layer.tightening.gp
     with pytest.raises(ValueError, match="data"):

@@ -24,7 +24,8 @@ def add_arguments(t) -> None:
                         "same scale")
     t.add_argument("--updates", type=int, default=None, help="gradient updates in all, >= 1 (default: the scale's)")
     t.add_argument("--worlds", type=int, default=None, help="parallel worlds, >= 1 (default: the scale's)")
-    t.add_argument("--method", default="mcbf", help="safety layer inside the loop: none, cbf, mcbf (default)")
+    t.add_argument("--method", default="mcbf", help="safety layer inside the loop: a method of `bundlewarp list` "
+                                                    "(none, cbf, mcbf (default), safe-rl: RL-CBF's compensator, ...)")
     t.add_argument("--horizon", type=int, default=None, help="control steps per episode (default: the protocol's)")
     t.add_argument("--action-repeat", type=int, default=None,
                    help="control steps per decision (default: the count nearest 20 ms)")
@@ -43,6 +44,8 @@ def add_arguments(t) -> None:
 def main(args) -> int:
     """``bundlewarp train-policy``: the learned model from the runner's stages, then the trainer."""
     import os
+
+    import torch
 
     from ..experiments.episode import FilterSettings, safety_layer
     from ..experiments.methods import get_method
@@ -79,7 +82,8 @@ def main(args) -> int:
     scene = make(args.scene, config.num_worlds, args.device, seed=args.seed, **run_cfg.sizes()["scene_params"])
     model, process_var, model_error = learned_model(run_cfg, model_dir, scene, method.loss,
                                                     tensorboard=not args.no_tensorboard)
-    layer = safety_layer(scene, method, model, FilterSettings(*run_cfg.gains()), model_error)
+    data = torch.load(os.path.join(model_dir, "data.pt"))  # the model's training data (learned_model wrote it)
+    layer = safety_layer(scene, method, model, FilterSettings(*run_cfg.gains()), model_error, data=data)
     say(f"policy folder: {out}")
     row = train_policy(scene, model, process_var, out, config, model_error=model_error, safety=layer,
                        tensorboard=not args.no_tensorboard)

@@ -105,6 +105,9 @@ METHODS: dict[str, Method] = {
         Method("gp-mpc", "gp-mpc",
                description="GP-MPC (Hewing et al. 2020; Bonzanini et al. 2021): GPyTorch GP on the model residual, "
                            "chance-constrained MPC (z_0.95 sigma tightening propagated along the horizon)"),
+        Method("safe-rl", "safe-rl", policy="sac",
+               description="RL-CBF (Cheng et al. 2019): SAC policy (train-policy --method safe-rl; run with --policy) "
+                           "through a CBF compensator on the GP-corrected model, k_delta sigma_GP bound"),
         dataclasses.replace(_mcbf, name="mcbf-nomon", monitor=False,
                             description="ablation w/o monitor: mcbf trusting every reading (no isolation, no fallback)"),
         dataclasses.replace(_mcbf, name="mcbf-mse", model=ModelVariant(loss="mse"),

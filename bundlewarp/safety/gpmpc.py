@@ -31,7 +31,7 @@ from .cbf import FilterSettings
 from .predictive import Prediction, PredictiveFilter, PredictiveSettings
 from .residual_data import residual_samples
 
-__all__ = ["ResidualGP", "ChanceTightening", "gp_mpc_layer"]
+__all__ = ["ResidualGP", "Corrected", "ChanceTightening", "fit_residual_gp", "gp_mpc_layer"]
 
 
 class _BatchGP(gpytorch.models.ExactGP):
@@ -135,7 +135,7 @@ class ResidualGP:
         return self._mean(ks).to(x.dtype), (var.T * self.y_std ** 2).to(x.dtype)
 
 
-class _Corrected:
+class Corrected:
     """``f̂(z, u) + [0, μ_GP(z, u)]`` (the GP on channels ``first:``); batch-independent."""
 
     def __init__(self, model, gp: ResidualGP, first: int):
@@ -178,18 +178,24 @@ class ChanceTightening:
         return self.quantile * var.sqrt()
 
 
-def gp_mpc_layer(scene: Scene, model, data: dict, settings: FilterSettings = FilterSettings(),
-                 predictive: PredictiveSettings = PredictiveSettings(), p: float = 0.05, samples: int = 400,
-                 seed: int = 0) -> PredictiveFilter:
-    """The ``gp-mpc`` layer: a :class:`ResidualGP` on at most ``samples`` residuals of ``data``
-    (the run's training trajectories, drawn evenly over its worlds under ``seed``), chance level
-    ``p`` per row, on the predictive filter."""
+def fit_residual_gp(scene: Scene, model, data: dict, samples: int = 400, seed: int = 0) -> tuple[ResidualGP, int]:
+    """A :class:`ResidualGP` on at most ``samples`` residuals of ``data`` (the run's training
+    trajectories, drawn evenly over its worlds under ``seed``), inputs ``[z, u]``, and the first
+    driven channel (``config_dim`` at relative degree 2, else 0)."""
     if not isinstance(samples, int) or samples < 2:
         raise ValueError(f"samples: got {samples!r}; accepted: an int >= 2")
     spec = scene.spec
     first = 0 if spec.relative_degree == 1 else spec.config_dim
     worlds = data["u"].shape[1]
     res = residual_samples(data, model, first, max_per_world=max(1, samples // worlds), seed=seed)
-    gp = ResidualGP(torch.cat([res.z, res.u], 1), res.residual, seed=seed)
+    return ResidualGP(torch.cat([res.z, res.u], 1), res.residual, seed=seed), first
+
+
+def gp_mpc_layer(scene: Scene, model, data: dict, settings: FilterSettings = FilterSettings(),
+                 predictive: PredictiveSettings = PredictiveSettings(), p: float = 0.05, samples: int = 400,
+                 seed: int = 0) -> PredictiveFilter:
+    """The ``gp-mpc`` layer: the GP of :func:`fit_residual_gp`, chance level ``p`` per row, on the
+    predictive filter."""
+    gp, first = fit_residual_gp(scene, model, data, samples, seed)
     return PredictiveFilter(scene, model, settings, predictive, tightening=ChanceTightening(gp, first, p),
-                            prediction=_Corrected(model, gp, first))
+                            prediction=Corrected(model, gp, first))

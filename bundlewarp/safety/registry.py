@@ -22,6 +22,7 @@ from .neural_cbf import NeuralCBFLayer
 from .gpmpc import gp_mpc_layer
 from .predictive import ModelErrorTightening, PredictiveFilter
 from .region import OperatingRegion
+from .rlcbf import safe_rl_layer
 from .robust import RobustCBFLayer
 from .structured import StructuredCBFLayer
 
@@ -69,6 +70,7 @@ LAYERS: dict[str, Factory] = {
     "data-filter": lambda scene, model, ctx: PredictiveFilter(scene, model, ctx.settings,
                                                               tightening=ModelErrorTightening(ctx.model_error)),
     "gp-mpc": lambda scene, model, ctx: gp_mpc_layer(scene, model, ctx.need_data("gp-mpc"), ctx.settings),
+    "safe-rl": lambda scene, model, ctx: safe_rl_layer(scene, model, ctx.need_data("safe-rl"), ctx.settings),
 }
 
 
