@@ -12,17 +12,10 @@ import torch
 
 from bundlewarp.loop import Observation
 from bundlewarp.safety import FilterSettings
-from bundlewarp.safety.gpmpc import ChanceTightening, ResidualGP, Corrected, gp_mpc_layer
+from bundlewarp.safety.gpmpc import ChanceTightening, Corrected, ResidualGP, gp_mpc_layer
 from bundlewarp.safety.predictive import PredictiveFilter, PredictiveSettings, predict
 from bundlewarp.scenes.base import SceneSpec
-
-
-@pytest.fixture(autouse=True)
-def float64_default():
-    previous = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(previous)
+from test_baselines import float64_default  # noqa: F401 (the autouse float64 fixture of these modules)
 
 
 def samples(n, noise, seed=0, fn=lambda x: 0.5 * torch.sin(2.0 * x[:, :1]) + 0.2 * x[:, 1:2]):

@@ -10,16 +10,9 @@ from bundlewarp.loop import Observation
 from bundlewarp.safety import FilterSettings
 from bundlewarp.safety.predictive import ModelErrorTightening, PredictiveFilter, PredictiveSettings, predict
 from bundlewarp.scenes.base import SceneSpec
+from test_baselines import float64_default  # noqa: F401 (the autouse float64 fixture of these modules)
 
 WALL = 1.0
-
-
-@pytest.fixture(autouse=True)
-def float64_default():
-    previous = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(previous)
 
 
 def wall_scene():
