@@ -161,6 +161,9 @@ def test_report_tables_hold_each_methods_seed_interval(tmp_path):
         assert os.path.isfile(tmp_path / f"main-{sc}.csv") and os.path.isfile(tmp_path / f"noise-{sc}.csv")
     assert os.path.isfile(tmp_path / "main.png") and os.path.isfile(tmp_path / "noise.png")
     assert "bundlewarp run grid --scale quick" in text and "simple connection" in text
+    assert "Produced by `test` in" in text and "| scene | runs of |" in text  # the cost table (no cost files here)
+    text = open(rp.reproduce_report(plan, chosen, results, str(tmp_path), wall_seconds=None, invocation="test")).read()
+    assert "Built by `test` from the finished runs it found (no run made" in text
 
 
 def test_finished_runs_are_found_whatever_code_made_them(tmp_path):

@@ -523,11 +523,15 @@ def experiments(names: Sequence[str] | None = None) -> list[Experiment]:
 # -- the report --------------------------------------------------------------------------------
 
 def write_report(out: str, plan: Plan, sections: Sequence[tuple[Experiment | None, Section]],
-                 commands: dict[str, list[str]], wall_seconds: float, invocation: str) -> str:
+                 commands: dict[str, list[str]], wall_seconds: float | None, invocation: str) -> str:
     """``out/REPORT.md`` and one CSV per table (a section of no experiment lists no commands);
-    returns the report's path."""
+    ``wall_seconds=None``: a report made from finished runs only (no run made). Returns the
+    report's path."""
+    made = (f"Produced by `{invocation}` in {wall_seconds / 60:.1f} min" if wall_seconds is not None else
+            f"Built by `{invocation}` from the finished runs it found (no run made; the missing ones are marked in "
+            "each section's commands, what the found ones cost is in 'Cost of the runs')")
     lines = ["# Reproducing the paper: our numbers", "",
-             f"Produced by `{invocation}` in {wall_seconds / 60:.1f} min (scale {plan.scale}, seeds 0..{plan.seeds - 1}, "
+             f"{made} (scale {plan.scale}, seeds 0..{plan.seeds - 1}, "
              f"trials per run: {', '.join(f'{sc} {plan.trials or TRIALS[plan.scale][sc]}' for sc in plan.scenes)}). "
              "Every interval is a 95 % Student-t interval over seeds unless a section says otherwise.", ""]
     for exp, sec in sections:
@@ -568,14 +572,14 @@ def reproduce(plan: Plan, out: str, root: str | None = None, backend: str = "loc
         done = execute(configs, root, backend=backend, address=address, num_cpus=num_cpus, progress=progress,
                        jobs=jobs)
     report.write_json_atomic(os.path.join(out, "results.json"), {k: {"folder": f, "metrics": m} for k, (f, m) in done.items()})
-    return reproduce_report(plan, chosen, done, out, time.time() - t0, invocation, root)
+    return reproduce_report(plan, chosen, done, out, None if report_only else time.time() - t0, invocation, root)
 
 
-def reproduce_report(plan: Plan, chosen: Sequence[Experiment], results: Results, out: str, wall_seconds: float,
-                     invocation: str, root: str = "runs") -> str:
+def reproduce_report(plan: Plan, chosen: Sequence[Experiment], results: Results, out: str,
+                     wall_seconds: float | None, invocation: str, root: str = "runs") -> str:
     """Build every section of ``chosen`` from ``results`` and write ``out/REPORT.md`` (each
-    section's commands name the runs in ``root``, a run missing from ``results`` marked so);
-    returns its path."""
+    section's commands name the runs in ``root``, a run missing from ``results`` marked so;
+    ``wall_seconds=None``: a report-only build); returns its path."""
     merged = {run_key(c): c for c in plan_runs(chosen, plan)}
     sections, commands = [], {}
     for exp in chosen:
