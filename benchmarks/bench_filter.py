@@ -10,7 +10,8 @@ reports µs per QP and the max |u − u_ref| against the exact reference, a dire
 on the raw problem (dual active set, exact to rounding). Beside it on the same problems: that DAQP
 loop's wall time and DAQP's own C solve time (its ``solve_time``), ProxSuite's bare ``BatchQP``
 ``solve_in_parallel`` (exact settings, set-up excluded) and a Clarabel loop (interior point,
-tolerances 1e-12; timed on the first ``--sample`` problems, scaled to N). Wall and thread CPU time
+tolerances 1e-12; timed on the first ``--sample`` problems, scaled to N), each timed over as many
+calls as ours. Wall and thread CPU time
 are both reported: on a shared machine the CPU time is what a call costs on a core of its own. ``--fuzz K`` also runs the
 fuzz checks of tests/test_filter_fuzz.py on about K random adversarial QPs and prints the counts of
 wrong optima, NaN and untruthful statuses. Prints a table and writes JSON atomically.
@@ -156,14 +157,16 @@ def bench_case(N, n, c, repeats, sample, proxsuite_threads, backends=None):
         filt = SafetyFilter(backend, num_threads=proxsuite_threads if N >= 64 else 1)
         seconds, (u, info) = timed(lambda: filt.solve(*tensors), repeats, calls)
         record(f"ours:{backend}", seconds, u.numpy(), N, info)
-    seconds, (u, c_time) = timed(lambda: daqp_loop(*arrays, N), repeats)
+    # the references are timed over as many calls as ours: a single short call is rarely preempted on
+    # a loaded machine, a run of 200 is, so unequal call counts skew the wall-time ratio
+    seconds, (u, c_time) = timed(lambda: daqp_loop(*arrays, N), repeats, calls)
     record("daqp.solve loop (reference)", seconds, u, N)
     record("daqp C solve_time", c_time, u, N, note="DAQP's own solve_time, summed", cpu_seconds=c_time)
     bare = BareBatchQP(*arrays, proxsuite_threads if N >= 64 else 1)
-    seconds, u = timed(bare.solve, repeats)
+    seconds, u = timed(bare.solve, repeats, calls)
     record("proxsuite bare BatchQP", seconds, u, N, note="solve_in_parallel only, exact settings")
     count = min(N, sample)
-    seconds, u = timed(lambda: clarabel_loop(*arrays, count), repeats)
+    seconds, u = timed(lambda: clarabel_loop(*arrays, count), repeats, calls)
     record("clarabel loop", seconds, u, count)
     return rows
 
