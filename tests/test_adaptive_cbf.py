@@ -73,12 +73,16 @@ def test_parameter_set_recovers_known_constants_from_data():
         us.append(u)
     data = {"z_meas": torch.stack(zs), "z_radius": torch.full((steps + 1, 4, 2), 1e-6), "u": torch.stack(us),
             "dt": torch.tensor(dt)}
-    ps = parameter_set(data, model, line_scene(), widen=0.0, window=1)
+    ps = parameter_set(data, model, line_scene(), widen=0.0, ridge=0.0, window=1)
     truth = torch.stack([gains - 1, biases, -damps], 1)
     assert torch.allclose(ps.lo, truth.amin(0).clamp_max(0), atol=0.02)
     assert torch.allclose(ps.hi, truth.amax(0).clamp_min(0), atol=0.02)
-    wide = parameter_set(data, model, line_scene(), widen=0.5, window=1)
+    wide = parameter_set(data, model, line_scene(), widen=0.5, ridge=0.0, window=1)
     assert (wide.lo < ps.lo - 0.05).all() and (wide.hi > ps.hi + 0.05).all()
+    shrunk = parameter_set(data, model, line_scene(), widen=0.0, ridge=10.0, window=1)
+    assert (shrunk.hi - shrunk.lo < ps.hi - ps.lo).all()             # the ridge pulls the fits toward 0
+    floor = parameter_set(data, model, line_scene(), widen=5.0, ridge=0.0, min_gain=-0.3, window=1)
+    assert float(floor.lo[0]) == pytest.approx(-0.3)
     with pytest.raises(ValueError, match="lo <= 0 <= hi"):
         ParameterSet(torch.tensor([0.1]), torch.tensor([0.2]))
 

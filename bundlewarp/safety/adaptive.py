@@ -16,7 +16,8 @@ averages over), with the regressor in the model's driven channels (:mod:`bundlew
 The kinetic constant enters through the Arrhenius rate, which no learned-model regressor isolates:
 its per-world spread is absorbed by the bias' bounds. The parameter set Θ (a box on θ, containing
 0) is the range of the per-world least-squares fits of θ on the training data (each data world has
-its own constants), widened by ``widen`` of its width on each side (:func:`parameter_set`).
+its own constants; ridge-regularised), widened by ``widen`` of its width on each side, the input
+gains kept above −1 (:func:`parameter_set`).
 
 The adaptive CBF for row ``j`` is ``h_a = h_j`` (``b0`` or the HOCBF's ``ψ1``; it does not depend
 on θ̂, so the tuning function is ``Λ = θ̂ − Γ(∂h_a/∂θ̂)ᵀ = θ̂``). Update law and condition:
@@ -73,13 +74,20 @@ def regressor(rows: LieRows, u: torch.Tensor) -> torch.Tensor:
     return torch.cat([rows.A * u[:, None], rows.grad, rows.grad * rows.rate[:, None]], -1)
 
 
-def parameter_set(data: dict, model, scene: Scene, widen: float = 0.5, window: int = 10,
-                  max_per_world: int = 512) -> ParameterSet:
-    """Θ from the training ``data`` (module docstring): per data world, the least-squares θ of the
-    model's residual on the regressor (all driven channels stacked), then the range over worlds,
-    widened by ``widen`` of its width on each side and extended to contain 0."""
-    if not widen >= 0:
-        raise ValueError(f"widen: got {widen}; accepted: >= 0")
+def parameter_set(data: dict, model, scene: Scene, widen: float = 0.25, ridge: float = 0.1, min_gain: float = -0.5,
+                  window: int = 10, max_per_world: int = 512) -> ParameterSet:
+    """Θ from the training ``data`` (module docstring): per data world, the ridge-regularised
+    least-squares θ of the model's residual on the regressor (all driven channels stacked; the
+    columns scaled to unit norm, ``ridge`` the penalty there, which shrinks directions the data
+    barely excite, e.g. damping at low speed, toward the model's own value instead of fitting
+    the derivative targets' noise), then the range over worlds, widened by ``widen`` of its width
+    on each side, extended to contain 0, and the gains kept at or above ``min_gain`` (> −1: every
+    input acts in the direction the learned model says, with at least ``1 + min_gain`` of its
+    strength; a gain estimate below −1 would flip the filter's rows)."""
+    if not widen >= 0 or not ridge >= 0:
+        raise ValueError(f"widen/ridge: got {widen}, {ridge}; accepted: >= 0")
+    if not -1.0 < min_gain <= 0.0:
+        raise ValueError(f"min_gain: got {min_gain}; accepted: -1 < min_gain <= 0")
     spec = scene.spec
     first = spec.config_dim if spec.relative_degree == 2 else 0
     rs = residual_samples(data, model, first, window=window, max_per_world=max_per_world)
@@ -94,12 +102,16 @@ def parameter_set(data: dict, model, scene: Scene, widen: float = 0.5, window: i
         pick = rs.world == w
         Yw, rw = Y[pick].reshape(-1, Y.shape[-1]).double(), rs.residual[pick].reshape(-1, 1).double()
         scale = Yw.norm(dim=0).clamp_min(1e-12)
-        sol = torch.linalg.lstsq(Yw / scale, rw, rcond=None).solution[:, 0] / scale
-        fits.append(sol.to(rs.z.dtype))
+        Yn = Yw / scale
+        gram = Yn.T @ Yn + ridge * torch.eye(Yn.shape[1], dtype=Yn.dtype)
+        fits.append((torch.linalg.solve(gram, Yn.T @ rw)[:, 0] / scale).to(rs.z.dtype))
     th = torch.stack(fits)
     lo, hi = th.amin(0), th.amax(0)
     pad = widen * (hi - lo)
-    return ParameterSet((lo - pad).clamp_max(0.0), (hi + pad).clamp_min(0.0))
+    lo, hi = (lo - pad).clamp_max(0.0), (hi + pad).clamp_min(0.0)
+    m = spec.control_dim
+    lo = torch.cat([lo[:m].clamp_min(min_gain), lo[m:]])
+    return ParameterSet(lo, hi)
 
 
 class AdaptiveCBFLayer(CBFLayer):
@@ -124,6 +136,8 @@ class AdaptiveCBFLayer(CBFLayer):
             raise ValueError(f"h_floor: got {h_floor}; accepted: > 0")
         spec = scene.spec
         k = spec.learn_dim - spec.config_dim if spec.relative_degree == 2 else spec.learn_dim
+        if (params.lo[:spec.control_dim] <= -1).any():
+            raise ValueError("params: a gain bound <= -1 would flip the input's sign; accepted: lo > -1 for the gains")
         if params.lo.shape[0] != spec.control_dim + 2 * k:
             raise ValueError(f"params: {params.lo.shape[0]} parameters; accepted: {spec.control_dim + 2 * k} "
                              f"(gain per input, bias and damping per driven channel)")
