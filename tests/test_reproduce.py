@@ -26,6 +26,13 @@ def test_plan_merges_runs_that_differ_only_in_methods():
     assert {c.seed for c in nominal} == {0, 1}
 
 
+def test_default_methods_leave_out_those_that_need_a_trained_policy():
+    plan = rp.Plan(scenes=("reactor",))
+    names = plan.methods_for("reactor")
+    assert "mcbf" in names and all(rp.METHODS[m].policy not in rp.TRAINED_POLICIES for m in names)
+    assert not set(names) & set(rp.VARIANT_METHODS)
+
+
 def test_run_command_parses_back_to_the_same_run():
     cfg = RunConfig(scene="reactor", methods=("none", "mcbf"), trials=7, seed=3, scale="quick",
                     faults=("delay:0.1",), horizon=12, noise_scale=2.0, learning="rollout")

@@ -45,6 +45,9 @@ SEEDS = {"quick": 2, "paper": 10}
 HORIZON = {"quick": {"quadrotor": 1500}, "paper": {}}
 #: Methods that are structure variants (their own experiments), not part of the main comparison.
 VARIANT_METHODS = ("mcbf-fixedfiber", "mcbf-simpleconn")
+#: Nominal policies that need a trained checkpoint (``bundlewarp train-policy``): methods with one
+#: are left out of a sweep's default method list (their runs would fail without ``--policy``).
+TRAINED_POLICIES = ("sac",)
 #: The ablation table's columns: the paper's names for our registry's recipes.
 ABLATIONS = {"Full model": "mcbf", "w/o bundle": "mcbf-mse", "w/o mCBF": "mcbf-nofilter",
              "w/o Lie group": "mcbf-nolie", "w/o monitor": "mcbf-nomon"}
@@ -100,9 +103,11 @@ class Plan:
                          horizon=horizon, **kw)
 
     def methods_for(self, scene: str, names: Sequence[str] | None = None) -> tuple[str, ...]:
-        """``names`` (default every registry method but the variants), restricted to the plan's
-        ``methods`` and to those that apply to ``scene``."""
-        names = [m for m in METHODS if m not in VARIANT_METHODS] if names is None else list(names)
+        """``names`` (default every registry method but the variants and those whose policy is a
+        trained SAC checkpoint, :data:`TRAINED_POLICIES`: a sweep trains no policy), restricted to
+        the plan's ``methods`` and to those that apply to ``scene``."""
+        names = [m for m in METHODS if m not in VARIANT_METHODS and METHODS[m].policy not in TRAINED_POLICIES] \
+            if names is None else list(names)
         keep = [m for m in names if (self.methods is None or m in self.methods) and METHODS[m].applies_to(scene)]
         return tuple(keep)
 
@@ -276,7 +281,9 @@ def _build_main(plan: Plan, results: Results, out: str) -> Section:
     sec = Section("Main comparison and ablations",
                   "Every registry method on every scene, the same starts, goals, parameters and noise "
                   "draws per seed. SR, CSR in %; MMC in the constraint's unit (m, rad, °C, %RH, Hz); "
-                  "ACM and CS on controls normalised to [0, 1]. Mean ± 95 % Student-t interval over seeds.\n")
+                  "ACM and CS on controls normalised to [0, 1]. Mean ± 95 % Student-t interval over seeds. "
+                  "Methods whose nominal is a trained SAC policy (`safe-rl`) are not run: the sweep trains no "
+                  "policy.\n")
     fig, grid = panels(2, 1, (4 + 2.5 * len(plan.scenes), 6.5))
     axes = grid[:, 0]
     all_methods = list(dict.fromkeys(m for sc in plan.scenes for m in plan.methods_for(sc)))
