@@ -1,13 +1,17 @@
 """Grey-box identification: physical parameters fitted to noisy measured trajectories, per world,
 against the true values the learner never reads."""
 
+import math
+
 import pytest
 import torch
 
 from bundlewarp.scenes import make
+from bundlewarp.scenes.worm import crawl_rates
 from bundlewarp.training.collect import collect_transitions
 from bundlewarp.training.data import DynamicsDataset, finite_difference_dataset
-from bundlewarp.training.greybox import PhysicalPrior, greybox_prior, identify, quadrotor_prior, true_parameters
+from bundlewarp.training.greybox import (PhysicalPrior, greybox_prior, identify, quadrotor_prior, true_parameters,
+                                         worm_prior)
 
 
 def _per_world_fit(name, steps, window, **collect):
@@ -69,7 +73,7 @@ def test_prior_rejects_bad_input():
     with pytest.raises(ValueError, match="worlds"):
         quadrotor_prior(4)(torch.zeros(6, 6), torch.zeros(6, 3))
     with pytest.raises(ValueError, match="scene"):
-        greybox_prior("worm")
+        greybox_prior("franka")
 
 
 def test_learning_recipe_is_checked_and_keeps_models_apart():
@@ -77,6 +81,35 @@ def test_learning_recipe_is_checked_and_keeps_models_apart():
     with pytest.raises(ValueError, match="learning"):
         RunConfig(scene="quadrotor", learning="adjoint").validate()
     with pytest.raises(ValueError, match="greybox"):
-        RunConfig(scene="worm", learning="greybox").validate()
+        RunConfig(scene="franka", learning="greybox").validate()
     ids = {RunConfig(scene="quadrotor", learning=m).model_id() for m in ("fd", "rollout", "jacobian", "greybox")}
     assert len(ids) == 4
+
+
+def test_worm_crawl_constants_recovered_from_noisy_cycle_means():
+    """Data from the crawl model itself with known constants (speed 0.085 m/s, yaw 0.3 rad/s,
+    relaxation 0.3 / 0.5 s), read with the worm's sensor radii (pose 3 mm, rate 1 cm/s) every
+    0.04 s, controls held 0.16 s (a gait cycle), 128 worlds: crawl speed, yaw gain and the yaw rate's
+    relaxation within 3 %; the velocity's relaxation within 10 % (noise-free: 1.5 %, the fine Euler
+    steps; the rate readings' noise on the state, not in Σ, biases it up by ~8 %)."""
+    truth = {"speed": 0.085, "yaw": 0.3, "tau_v": 0.3, "tau_w": 0.5}
+    g = torch.Generator().manual_seed(0)
+    n, T, dt, sub, hold = 128, 250, 0.04, 4, 4
+    z = torch.zeros(n, 6)
+    z[:, 2] = 2 * math.pi * torch.rand(n, generator=g)
+    zs, us = [z], []
+    for t in range(T):
+        if t % hold == 0:
+            u = torch.stack([torch.rand(n, generator=g), 2 * torch.rand(n, generator=g) - 1], 1)
+        for _ in range(sub):  # fine Euler steps: the 'plant'
+            z = z + dt / sub * crawl_rates(z, u, *truth.values())
+        zs.append(z)
+        us.append(u)
+    zs, us = torch.stack(zs), torch.stack(us)
+    radius = torch.tensor([3e-3, 3e-3, 3e-3, 1e-2, 1e-2, 1e-2]).expand_as(zs)
+    noisy = zs + radius * (2 * torch.rand(zs.shape, generator=g) - 1)
+    prior = worm_prior()
+    identify(prior, finite_difference_dataset(noisy, radius.contiguous(), us, dt, window=1))
+    got = prior.values()
+    for k, v in truth.items():
+        assert abs(float(got[k][0]) / v - 1.0) < (0.10 if k == "tau_v" else 0.03), (k, float(got[k][0]))

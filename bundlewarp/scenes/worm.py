@@ -97,7 +97,7 @@ from ..sensors import SensorArray, SensorBlock, tightest_estimate
 from ..symmetry import PlanarSE2
 from .base import Episode, Scene, SceneSpec, parse_device
 
-__all__ = ["WormScene", "WormSensors", "GaitPrior", "worm_body", "muscle_groups", "MUSCLE_LAYOUTS", "RESOLUTIONS", "simulate"]
+__all__ = ["WormScene", "WormSensors", "GaitPrior", "crawl_rates", "worm_body", "muscle_groups", "MUSCLE_LAYOUTS", "RESOLUTIONS", "simulate"]
 
 LENGTH, WIDTH, HEIGHT = 0.5, 0.12, 0.1  # m
 YOUNG, POISSON, DENSITY = 5.0e5, 0.45, 1.0e4  # Pa, -, kg/m³
@@ -310,10 +310,17 @@ class GaitPrior(torch.nn.Module):
         self.tau, self.speed, self.yaw = float(tau), float(speed), float(yaw)
 
     def forward(self, z: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        e = torch.stack([torch.cos(z[:, 2]), torch.sin(z[:, 2])], 1)
-        vdot = (self.speed * u[:, 0:1] * e - z[:, 3:5]) / self.tau
-        wdot = (self.yaw * u[:, 1:2] - z[:, 5:6]) / self.tau
-        return torch.cat([z[:, 3:6], vdot, wdot], 1)
+        return crawl_rates(z, u, self.speed, self.yaw, self.tau, self.tau)
+
+
+def crawl_rates(z: torch.Tensor, u: torch.Tensor, speed, yaw, tau_v, tau_w) -> torch.Tensor:
+    """``ż [N, 6]`` of the first-order crawl model (:class:`GaitPrior`) on ``z [N, 6]``, ``u [N, 2]``:
+    ``v̇ = (speed·drive·(cos ψ, sin ψ) − v) / tau_v``, ``ψ̈ = (yaw·steer − ψ̇) / tau_w``. The constants
+    (m/s per unit drive, rad/s per unit steer, s, s) are floats or ``[N, 1]`` tensors (per row)."""
+    e = torch.stack([torch.cos(z[:, 2]), torch.sin(z[:, 2])], 1)
+    vdot = (speed * u[:, 0:1] * e - z[:, 3:5]) / tau_v
+    wdot = (yaw * u[:, 1:2] - z[:, 5:6]) / tau_w
+    return torch.cat([z[:, 3:6], vdot, wdot], 1)
 
 
 class WormSensors(SensorArray):

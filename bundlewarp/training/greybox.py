@@ -19,6 +19,11 @@ Priors (:data:`GREYBOX_PRIORS`, by scene name):
   Gravity stays at the nominal g₀ = 9.81 m/s² (the worlds' 9.71–9.91 is 1 %): with it free, g and
   g_T trade off along the hover offset ``g_T g₀ − g`` (the data's ±1.5 m/s² of a_z do not
   separate them; measured: g fitted 8.9 m/s²). The attitude lag and the gusts are the residual.
+* ``worm``: the crawl model on the learned state (:func:`worm_prior`): crawl speed at full drive
+  (what the muscle gain shows at this level), yaw rate at full steer and two relaxation times. μ
+  and λ (±10 %) do not reach the cycle-mean pose and rate separately (fitting them needs the MPM in
+  the loop, not done); no prior parameter has a per-world true value (:func:`true_parameters` gives
+  none).
 * ``reactor``: the balances of :mod:`bundlewarp.scenes.reactor` with learnable rate constant
   ``k0``, jacket ``UA``, reaction heat ``−ΔH``, feed temperature and feed concentration (E_a/R,
   V, ρc_p fixed at their published values).
@@ -35,8 +40,8 @@ from ..losses import bundle_weighted_loss
 from .data import DynamicsDataset
 from .rollout import RolloutWindows, rollout_loss
 
-__all__ = ["PhysicalPrior", "identify", "quadrotor_prior", "reactor_prior", "GREYBOX_PRIORS", "greybox_prior",
-           "true_parameters"]
+__all__ = ["PhysicalPrior", "identify", "quadrotor_prior", "reactor_prior", "worm_prior", "GREYBOX_PRIORS",
+           "greybox_prior", "true_parameters"]
 
 Fn = Callable[[torch.Tensor, torch.Tensor, dict], torch.Tensor]
 
@@ -136,8 +141,24 @@ def reactor_prior(worlds: int = 1) -> PhysicalPrior:
                                                         "T_feed": NOMINAL["T_feed"], "C_A0": NOMINAL["C_A0"]}, worlds)
 
 
+def _worm_fn(z, u, p):
+    from ..scenes.worm import crawl_rates
+    return crawl_rates(z, u, p["speed"], p["yaw"], p["tau_v"], p["tau_w"])
+
+
+def worm_prior(worlds: int = 1) -> PhysicalPrior:
+    """The worm's crawl model (:class:`~bundlewarp.scenes.worm.GaitPrior`) with its constants
+    learnable: ``speed`` (m/s at full drive: the muscle gain's effect on the crawl), ``yaw`` (rad/s
+    at full steer), ``tau_v``, ``tau_w`` (s, the velocity's and the yaw rate's relaxation); ``z = [p,
+    ψ, v, ψ̇]``, ``u = [drive, steer]``. Starts at the nominal body's measured values."""
+    from ..scenes.worm import PRIOR_SPEED, PRIOR_TAU, PRIOR_YAW
+    return PhysicalPrior(_worm_fn, {"speed": PRIOR_SPEED, "yaw": PRIOR_YAW, "tau_v": PRIOR_TAU, "tau_w": PRIOR_TAU},
+                         worlds)
+
+
 #: Grey-box priors by scene name: ``factory(worlds) -> PhysicalPrior``.
-GREYBOX_PRIORS: dict[str, Callable[[int], PhysicalPrior]] = {"quadrotor": quadrotor_prior, "reactor": reactor_prior}
+GREYBOX_PRIORS: dict[str, Callable[[int], PhysicalPrior]] = {"quadrotor": quadrotor_prior, "reactor": reactor_prior,
+                                                            "worm": worm_prior}
 
 
 def greybox_prior(scene: str, worlds: int = 1) -> PhysicalPrior:
@@ -157,4 +178,6 @@ def true_parameters(scene: str, params: dict[str, torch.Tensor]) -> dict[str, to
     if scene == "reactor":
         return {"k0": params["k0"], "UA": params["UA"], "heat": -params["dH"], "T_feed": params["T_feed"],
                 "C_A0": params["C_A0"]}
+    if scene == "worm":  # crawl-level constants: no per-world truth (module docstring)
+        return {}
     raise ValueError(f"scene: no grey-box prior for {scene!r}; accepted: {sorted(GREYBOX_PRIORS)}")

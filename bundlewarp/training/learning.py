@@ -13,7 +13,7 @@ same collected data and the same model form, so only the fit differs.
   from a robot's log. A scene's ``JACOBIAN_REPLAY`` may space the linearisations further apart
   and take them by central differences of the simulator's forward (the worm: its MPM reverse pass
   costs ~10 forwards per output channel).
-* ``greybox``: the scene's physical prior (``training.greybox``; quadrotor, reactor) identified on
+* ``greybox``: the scene's physical prior (``training.greybox``; quadrotor, reactor, worm) identified on
   the derivative data first, then frozen, and the network fitted to the residual by ``fd``.
 """
 
