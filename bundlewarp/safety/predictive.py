@@ -20,7 +20,8 @@ safe set ``{b ≥ 0, ψ ≥ 0}``, which the CBF condition keeps invariant where 
 Solved by sequential quadratic programming, batched over worlds: linearise the predicted
 trajectory at the iterate (one batched Jacobian of the RK4 step per interval, sensitivities
 ``∂z_k/∂U`` by the chain rule), one QP over the horizon with the shared backends
-(:class:`~bundlewarp.filter.SafetyFilter`), repeat. A step:
+(:class:`~bundlewarp.filter.SafetyFilter`) on the 16 rows nearest their bounds (the batched
+kernel's size; every row is checked on the nonlinear prediction), repeat. A step:
 
 1. the candidate ``[u_nom, the previous plan shifted by the time since it was made]`` (at an
    episode's start the tail is ``u_nom``) is predicted; where it is safe, ``u_nom`` is applied
@@ -50,6 +51,7 @@ from typing import Callable
 import torch
 
 from ..filter import SafetyFilter
+from ..kernels import qp as qpk
 from ..loop import Observation
 from ..mcbf import _batch_independent, _row_grads
 from ..scenes.base import Episode, Scene
@@ -65,7 +67,8 @@ Field = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 class PredictiveSettings:
     """The MPC's size. ``horizon`` (s; ``None``: 4/α1 of the filter gains, the barrier's own
     response time); ``steps`` prediction intervals (constraint checks); ``blocks`` input blocks
-    (``steps`` a multiple of it); ``substeps`` RK4 steps per interval; ``iterations`` SQP steps
+    (``steps`` a multiple of it; ``blocks·m`` up to 16 keeps the QP on the batched kernel);
+    ``substeps`` RK4 steps per interval; ``iterations`` SQP steps
     per control step; ``tail_weight`` the proximal weight of the later blocks; ``tol`` accepted
     row violation of a plan (relative: ``tol·(1 + |b|)``, the rows' units)."""
 
@@ -302,9 +305,13 @@ class PredictiveFilter(SafetyLayer):
         lo, hi = self.u_min.repeat(n, B), self.u_max.repeat(n, B)
         if pin:
             lo, hi = torch.cat([u_nom, lo[:, m:]], 1), torch.cat([u_nom, hi[:, m:]], 1)
-        # rows no input in the box can make active are dropped (exact: they can never bind)
-        reach = (A.clamp_min(0) * hi[:, None] + A.clamp_max(0) * lo[:, None]).sum(-1)
-        l = torch.where(reach - l > 1e3 * (1.0 + l.abs()), torch.full_like(l, -math.inf), l)
+        # the QP keeps the rows nearest their bounds at the iterate, at most the batched kernel's
+        # row count (rows left out are still checked on the nonlinear prediction; a plan that
+        # breaks one is not accepted, and the next iteration takes it in)
+        gap = ((rows.value - rows.tight) / (1.0 + rows.value.abs())).permute(1, 0, 2).reshape(n, -1)
+        if gap.shape[1] > qpk.MAX_ROWS:
+            keep = gap.topk(qpk.MAX_ROWS, dim=1, largest=False).indices
+            A, l = A.gather(1, keep[:, :, None].expand(-1, -1, A.shape[2])), l.gather(1, keep)
         target = torch.cat([u_nom, flat[:, m:]], 1)
         tail = self.scale / math.sqrt(self.predictive.tail_weight)
         scale = torch.cat([self.scale, tail.repeat(B - 1)])
@@ -314,26 +321,22 @@ class PredictiveFilter(SafetyLayer):
             u[:, 0] = u_nom
         return u
 
-    def act(self, obs: Observation, u_nom: torch.Tensor) -> tuple[torch.Tensor, SafetyInfo]:
-        p, dev = self.predictive, u_nom.device
-        n, m = u_nom.shape
-        u_nom = torch.minimum(torch.maximum(u_nom, self.u_min), self.u_max)
-        z0, env = obs.z_meas, obs.env
-        prev = self.shifted()
-        tail = u_nom[:, None].expand(n, p.blocks, m) if prev is None else prev
-        plan = torch.cat([u_nom[:, None], tail[:, 1:]], 1)
-        pred, rows = self.rows(z0, env, plan)
-        tight1 = rows.tight[0]
-        # 1. the candidate; 2. u_nom with the best backup the QP finds after it
-        kept = rows.violation <= p.tol
-        if not bool(kept.all()):
-            plan = torch.where(kept[:, None, None], plan, self.qp_step(pred, rows, plan, u_nom, pin=True))
+    def _search(self, z0, env, plan, u_nom, pred, rows, kept):
+        """Steps 2 and 3 (module docstring) on a batch whose worlds ``kept`` already have their
+        plan (``pred``, ``rows``: the linearisation at ``plan``, or ``None`` to compute it). Returns
+        the chosen plans, the last iterates, which worlds found a safe plan, and each last
+        iterate's largest row excess (rows' units)."""
+        p, n = self.predictive, plan.shape[0]
+        if pred is None:
             pred, rows = self.rows(z0, env, plan)
-            kept |= rows.violation <= p.tol
+        # 2. u_nom with the best backup the QP finds after it
+        plan = torch.where(kept[:, None, None], plan, self.qp_step(pred, rows, plan, u_nom, pin=True))
+        pred, rows = self.rows(z0, env, plan)
+        kept = kept | (rows.violation <= p.tol)
         chosen = plan
         # 3. the SQP on every input until each world's iterate is safe and settled; the safe
         # iterate with the first input closest to u_nom is kept
-        best = torch.full((n,), math.inf, device=dev)
+        best = torch.full((n,), math.inf, device=plan.device)
         settled = kept.clone()
         span = (self.u_max - self.u_min).clamp_min(1e-12)
         for _ in range(p.iterations):
@@ -349,15 +352,41 @@ class PredictiveFilter(SafetyLayer):
             chosen = torch.where(better[:, None, None], plan, chosen)
             best = torch.where(better, cost, best)
             settled |= safe & (moved <= p.tol)
-        accepted = kept | torch.isfinite(best)
+        excess = (rows.tight - rows.value).amax(dim=(0, 2)).clamp_min(0.0)
+        return chosen, plan, kept | torch.isfinite(best), excess
+
+    def act(self, obs: Observation, u_nom: torch.Tensor) -> tuple[torch.Tensor, SafetyInfo]:
+        p, dev = self.predictive, u_nom.device
+        n, m = u_nom.shape
+        u_nom = torch.minimum(torch.maximum(u_nom, self.u_min), self.u_max)
+        z0, env = obs.z_meas, obs.env
+        prev = self.shifted()
+        tail = u_nom[:, None].expand(n, p.blocks, m) if prev is None else prev
+        plan = torch.cat([u_nom[:, None], tail[:, 1:]], 1)
+        pred, rows = self.rows(z0, env, plan)
+        tight1 = rows.tight[0]
+        # 1. the candidate
+        kept = rows.violation <= p.tol
+        chosen, last, accepted = plan.clone(), plan.clone(), kept.clone()
+        excess = torch.zeros(n, dtype=rows.value.dtype, device=dev)
+        if not bool(kept.all()):
+            if self.stacked:  # the rest on the worlds whose candidate failed (padded to a power of 2)
+                idx = torch.nonzero(~kept)[:, 0]
+                size = min(n, 1 << (len(idx) - 1).bit_length())
+                idx = torch.cat([idx, idx[:1].expand(size - len(idx))])
+                sub = self._search(z0[idx], env[idx], plan[idx], u_nom[idx], None, None,
+                                   torch.zeros(size, dtype=torch.bool, device=dev))
+                for full, part in zip((chosen, last, accepted, excess), sub):
+                    full[idx] = part
+            else:
+                chosen, last, accepted, excess = self._search(z0, env, plan, u_nom, pred, rows, kept)
         # the fallback: the previous plan, shifted (its own timing kept), or the last iterate
-        keep_plan = plan if prev is None else self.plan
+        keep_plan = last if prev is None else self.plan
         keep_age = torch.zeros(n, device=dev) if prev is None else self.age
-        backup = plan if prev is None else prev
+        backup = last if prev is None else prev
         u = torch.where(accepted[:, None], chosen[:, 0], backup[:, 0])
         self.plan = torch.where(accepted[:, None, None], chosen, keep_plan)
         self.age = torch.where(accepted, torch.zeros_like(keep_age), keep_age) + self.scene.spec.dt
         status = torch.where(accepted, 0, 1).to(torch.int8)
-        excess = (rows.tight - rows.value).amax(dim=(0, 2)).clamp_min(0.0)  # the last iterate's, rows' units
         slack = torch.where(accepted, torch.zeros_like(excess), excess)
         return u, SafetyInfo(status, slack.float(), tight1.float())
