@@ -70,3 +70,10 @@ def test_safe_rl_trains_sac_with_the_compensator_and_runs_its_checkpoint(tmp_pat
                       no_drag, torch.full((6,), 1e-3), seed=1, settings=FilterSettings(4.0, 4.0), steps=40,
                       progress=False, policy=policy)
     assert out["h"].amin() > -0.005 and get_method("safe-rl").policy == "sac"
+
+
+def test_a_run_of_safe_rl_without_a_checkpoint_stops_before_any_work():
+    from bundlewarp.experiments.runner import RunConfig
+
+    with pytest.raises(ValueError, match=r"policy_checkpoint: the 'sac' nominal \(safe-rl\)"):
+        RunConfig(scene="reactor", methods=("none", "safe-rl"), trials=2, scale="quick").validate()
