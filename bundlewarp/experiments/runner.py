@@ -116,7 +116,8 @@ class RunConfig:
                                  f"{list(get_method(m).scenes)}")
         if self.nominal is not None and self.nominal not in NOMINALS:
             raise ValueError(f"nominal: got {self.nominal!r}; accepted: None (the scene's default) or {list(NOMINALS)}")
-        sac = [m for m in self.methods if get_method(m).policy == "sac"] + (["--nominal"] if self.nominal_policy() == "sac" else [])
+        sac = [m for m in self.methods if get_method(m).policy == "sac"]
+        sac += ["--nominal"] if self.nominal_policy() == "sac" else []
         if sac and not (self.policy_checkpoint and os.path.isfile(self.policy_checkpoint)):
             raise ValueError(f"policy_checkpoint: the 'sac' nominal ({', '.join(sac)}) needs an existing checkpoint "
                              f"file, got {self.policy_checkpoint!r} (make one with bundlewarp train-policy; for "

@@ -168,7 +168,8 @@ class ChanceTightening:
         sig = [torch.zeros(n, d, d, dtype=pred.z.dtype, device=pred.z.device)]
         for k in range(H):
             jw = pred.jw[k]
-            sig.append(pred.jz[k] @ sig[-1] @ pred.jz[k].transpose(1, 2) + (jw * full[k][:, None, :]) @ jw.transpose(1, 2))
+            noise = (jw * full[k][:, None, :]) @ jw.transpose(1, 2)                  # J_w diag(σ²) J_wᵀ
+            sig.append(pred.jz[k] @ sig[-1] @ pred.jz[k].transpose(1, 2) + noise)
         return torch.stack(sig)
 
     def __call__(self, pred: Prediction, grads: torch.Tensor, steps: list[int]) -> torch.Tensor:
