@@ -13,20 +13,25 @@ from bundlewarp.safety import FallbackLayer, SafetyInfo, SafetyLayer
 from bundlewarp.scenes.base import Scene
 
 
-def observe(scene, z_hat, degraded=None, tube=None):
-    """An observation whose estimate is ``z_hat`` (the tests hand in the true learned state)."""
+def observe(scene, z_hat, degraded=None, tube=None, env=None):
+    """An observation whose estimate is ``z_hat`` (the tests hand in the true learned state), its
+    radius the ``tube`` where one is given (a dead-reckoned state's radius is its tube), the
+    environment ``env [N, 3K]`` known exactly (default one zero column)."""
     n = z_hat.shape[0]
-    e = torch.zeros(n, 1)
-    return Observation(t=0, z_hat=z_hat, z_meas=z_hat, z_radius=torch.zeros_like(z_hat), env=e,
-                       env_radius=e, env_now=e, env_now_radius=e, goal=torch.zeros(n, 1), y=z_hat,
+    e = torch.zeros(n, 1) if env is None else env
+    r = torch.zeros(n, max(1, e.shape[1] // 3))
+    radius = torch.zeros_like(z_hat) if tube is None else tube[:, None].expand_as(z_hat).clone()
+    return Observation(t=0, z_hat=z_hat, z_meas=z_hat, z_radius=radius, env=e,
+                       env_radius=r, env_now=e, env_now_radius=r, goal=torch.zeros(n, 1), y=z_hat,
                        radius=torch.zeros_like(z_hat), degraded=degraded, tube=tube)
 
 
-def fly(scene, x, steps, hold=False):
-    """Fly the fallback from the true state for ``steps``; ``hold``: hold the start's estimate."""
+def fly(scene, x, steps, hold=False, env=None):
+    """Fly the fallback from the true state for ``steps``; ``hold``: hold the start's estimate;
+    ``env``: the environment the observations carry (see :func:`observe`)."""
     xs, z0 = [x], scene.learn_state(x)
     for _ in range(steps):
-        x = scene.step(x, scene.fallback_action(observe(scene, scene.learn_state(x)), z0 if hold else None))
+        x = scene.step(x, scene.fallback_action(observe(scene, scene.learn_state(x), env=env), z0 if hold else None))
         xs.append(x)
     return torch.stack(xs)
 
@@ -50,20 +55,49 @@ def test_quadrotor_hover_balances_gravity_and_speed_decays():
     # at rest and level the hover command is the firmware's hover thrust m g
     rest = x.clone()
     rest[:, 7:10] = 0.0
-    u0 = scene.fallback_action(observe(scene, scene.learn_state(rest)))
+    far = torch.full((4, 3), 5.0)  # the obstacle estimate, far away
+    u0 = scene.fallback_action(observe(scene, scene.learn_state(rest), env=far))
     assert torch.equal(u0, torch.zeros_like(u0))
     omega = scene.rotor_command(rest, u0)
     torch.testing.assert_close(K_F * (omega ** 2).sum(1), torch.full((4,), MASS * GRAVITY), rtol=1e-3, atol=0)
-    xs = fly(scene, x, 500)  # 1 s, velocity loop alone
+    xs = fly(scene, x, 500, env=far)  # 1 s, velocity loop alone
     speed = xs[:, :, 7:10].norm(dim=2)
     assert (speed[-1] < 0.12).all(), speed[-1]
     assert (speed[-1] < 0.25 * speed[0]).all()
     # with the held position: back to it and at rest there (braking distance 0.5 v²/a + v/k_d)
-    xs = fly(scene, x, 1000, hold=True)
+    xs = fly(scene, x, 1000, hold=True, env=far)
     away = (xs[:, :, 0:3] - x[:, None, 0:3].transpose(0, 1)).norm(dim=2)
     assert (away.amax(0) < 0.5 * 0.5 ** 2 / 4.0 + 0.5 / 9.0 + 0.02).all(), away.amax(0)
     # offset: the thrust residual (≤ ~1.1 m/s²: mass, k_f ±5 %, g) over k_p = 25 1/s²
     assert (away[-1] < 0.05).all() and (xs[-1, :, 7:10].norm(dim=1) < 0.02).all()
+
+
+def test_quadrotor_hold_point_keeps_clear_of_the_floor_band_and_the_obstacles():
+    """Held at take-off height (1 cm above the floor row) the hover climbs to ``ARENA_CLEARANCE +
+    HOVER_SAG + r_z`` (with the height's radius r_z, capped) and the true floor margin never goes
+    negative; a hold point near an obstacle moves straight out of its safety zone grown by the
+    sag and the position's radius."""
+    from bundlewarp.scenes.quadrotor import ARENA_CLEARANCE, HOLD_RADIUS_MAX, HOVER_SAG, QuadrotorScene
+    scene = QuadrotorScene(4, seed=0)
+    x = scene.reset(0).x0.clone()
+    x[:, 2] = ARENA_CLEARANCE + 0.01
+    z = scene.learn_state(x)
+    far = torch.full((4, 3), 5.0)
+    tube = torch.tensor([0.0, 0.05, 0.1, 0.2])
+    p = scene.hold_point(observe(scene, z, tube=tube, env=far), z)
+    torch.testing.assert_close(p[:, 2], ARENA_CLEARANCE + HOVER_SAG + tube.clamp_max(HOLD_RADIUS_MAX))
+    torch.testing.assert_close(p[:, :2], z[:, :2])
+    zc = z.clone()
+    zc[:, 2] = 1.0                                                      # mid-air
+    side = zc[:, 0:3] + torch.tensor([0.2, 0.0, 0.0])                  # an obstacle 0.2 m ahead
+    p = scene.hold_point(observe(scene, zc, tube=tube, env=side), zc)
+    reach = scene.obstacle_radius + scene.d_safe + HOVER_SAG + tube.clamp_max(HOLD_RADIUS_MAX)
+    torch.testing.assert_close((p - side).norm(dim=1), reach)
+    torch.testing.assert_close(p[:, 1:], zc[:, 1:3])                    # straight away from it
+    xs = fly(scene, x, 1000, hold=True, env=far)
+    floor = torch.stack([scene.constraints(xt) for xt in xs])[:, :, -1]   # arena_z row
+    assert (floor >= 0).all(), floor.amin(0)
+    assert ((xs[-1, :, 2] - (ARENA_CLEARANCE + HOVER_SAG)).abs() < 0.05).all()
 
 
 def test_franka_brakes_and_holds_within_joint_limits_and_torques():
