@@ -167,7 +167,8 @@ class _Workspace:
                                inputs=[n, c, 1.0, 0, 10 * (2 * c + 2 * n) + 20, batch])
         self.rescale = wp.launch(qpk.rescale_kernel, dim=N, device=dev, record_cmd=True, inputs=[n, c, 0, batch])
         self.finish = wp.launch(qpk.finish_kernel, dim=N, device=dev, record_cmd=True, inputs=[n, c, 0, batch])
-        self.run_solve = qpk.cpu_invoker(self.solve)
+        self.run_solve, self.run_rescale, self.run_finish = (qpk.cpu_invoker(cmd) for cmd in (
+            self.solve, self.rescale, self.finish))
         self.params = (1.0, 0)  # (rho, out_f32) the recorded launches hold
         self.scaled_input = False  # whether "scale" holds a caller's scale (else ones)
         self.n, self.c, self.N = n, c, N
@@ -179,7 +180,8 @@ class _Workspace:
             self.solve.set_param_at_index(3, out_f32)
             self.finish.set_param_at_index(2, out_f32)
             self.rescale.set_param_at_index(2, out_f32)
-            self.run_solve = qpk.cpu_invoker(self.solve)
+            self.run_solve, self.run_rescale, self.run_finish = (qpk.cpu_invoker(cmd) for cmd in (
+                self.solve, self.rescale, self.finish))
             self.params = (rho, out_f32)
 
     def load(self, u_nom, A, l, u_min, u_max, scale):
@@ -227,7 +229,7 @@ class _Workspace:
 
     def rescaled(self) -> _Scaled:
         """Run the rescaling kernel alone (for the torch / numpy backends) and return its views."""
-        self.rescale.launch()
+        self.run_rescale()
         self.check_input()
         return self.scaled()
 
@@ -264,7 +266,7 @@ class _Workspace:
         t["v"][:, : self.n].copy_(v)
         t["prestatus"].copy_(status)
         t["iterations"].copy_(iterations)
-        self.finish.launch()
+        self.run_finish()
 
     def redo_by_daqp(self, filt: "SafetyFilter") -> torch.Tensor:
         """Re-solve the worlds marked REDO with DAQP; returns their mask [N] bool."""
@@ -276,7 +278,7 @@ class _Workspace:
         t["v"][idx, : self.n] = torch.from_numpy(v).to(redo.device)
         t["prestatus"][idx] = torch.from_numpy(status).to(redo.device)
         t["iterations"][idx] += torch.from_numpy(iterations).to(redo.device)
-        self.finish.launch()
+        self.run_finish()
         return redo
 
 
