@@ -47,7 +47,7 @@ from .base import SafetyInfo
 from .cbf import CBFLayer, FilterSettings
 from .region import OperatingRegion, by_worlds, check_region, region_samples
 
-__all__ = ["NeuralBarrier", "BarrierDomain", "features", "train_barrier", "certify", "NeuralCBFLayer"]
+__all__ = ["NeuralBarrier", "BarrierDomain", "Certificate", "features", "train_barrier", "certify", "NeuralCBFLayer"]
 
 
 class NeuralBarrier(nn.Module):
