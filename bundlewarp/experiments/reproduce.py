@@ -429,6 +429,12 @@ def _band(ax, x: Sequence[float], curves: Sequence[Sequence[float]], label: str)
     return pts
 
 
+def _mean_pm(mean: float, hw: float) -> str:
+    """``mean ± half-width`` (4 and 2 significant digits), the mean alone where no interval exists
+    (one seed)."""
+    return f"{mean:.4g} ± {hw:.2g}" if math.isfinite(hw) else f"{mean:.4g}"
+
+
 def policy_curves(paths: Sequence[str]) -> dict[str, list[dict[str, list[float]]]]:
     """``{label: [curve per seed]}`` from ``bundlewarp train-policy`` learning curves
     (``learning_curve.csv``: one row per episode with ``transitions``, ``return``, ``CSR``,
@@ -473,7 +479,7 @@ def _build_convergence(plan: Plan, results: Results, out: str) -> Section:
                 curves.setdefault(model, []).append([h["val"] for h in hist])
         for model, cs in curves.items():
             pts = _band(ax, list(range(1, max(map(len, cs)) + 1)), cs, model)
-            rows.append([sc, model, len(pts), f"{pts[0][0]:.4g}", f"{pts[-1][0]:.4g} ± {pts[-1][1]:.2g}", len(cs)])
+            rows.append([sc, model, len(pts), f"{pts[0][0]:.4g}", _mean_pm(*pts[-1][:2]), len(cs)])
         ax.set_yscale("log")
         ax.set_xlabel("epoch")
         ax.set_ylabel("validation loss (bundle-weighted / MSE)")
@@ -486,7 +492,7 @@ def _build_convergence(plan: Plan, results: Results, out: str) -> Section:
             pts = _band(ax, cs[0]["transitions"], [c["return"] for c in cs], label)
             last = [seed_interval([c[k][len(pts) - 1] for c in cs]) for k in ("CSR", "intervention_rate")]
             prow.append([label, len(pts), f"{int(cs[0]['transitions'][len(pts) - 1])}", f"{pts[0][0]:.4g}",
-                         f"{pts[-1][0]:.4g} ± {pts[-1][1]:.2g}" if math.isfinite(pts[-1][1]) else f"{pts[-1][0]:.4g}",
+                         _mean_pm(*pts[-1][:2]),
                          f"{100 * last[0][0]:.1f}", f"{100 * last[1][0]:.1f}", len(cs)])
         ax.set_xlabel("environment transitions (all worlds)")
         ax.set_ylabel("episode return (reward units)")
@@ -629,7 +635,8 @@ def cost_section(configs: Sequence[RunConfig], results: Results) -> Section:
     if every:
         text += (f"In all {len(every)} runs took {sum(c['cpu_s'] for c in every) / 60:.1f} CPU minutes: on an "
                  "otherwise idle machine the sweep takes about that divided by the runs made at once (`--jobs`, "
-                 "one core each); wall time beyond it was spent waiting for a core.\n")
+                 "one core each); wall time beyond it was spent waiting for a core.")
+    text += "\n" if every else "No run here recorded its cost (made outside a sweep, e.g. by `bundlewarp run`).\n"
     sec = Section("Cost of the runs", text)
     sec.tables["cost"] = (["scene", "runs of", "runs", "mean wall (min)", "mean CPU (min)", "total CPU (min)",
                            "load average"], rows)
