@@ -45,7 +45,7 @@ def add_arguments(r) -> None:
     r.add_argument("--learning", default="fd", choices=LEARNING,
                    help="how the Neural ODE is fitted: fd (finite-difference derivatives, default), rollout "
                         "(multi-step rollout loss), jacobian (plus the simulator tape's Jacobians), greybox "
-                        "(identified physical prior + residual network; quadrotor, reactor)")
+                        "(identified physical prior + residual network; quadrotor, reactor, worm)")
     r.add_argument("--nominal", default=None, choices=NOMINALS,
                    help="nominal policy: obstacle-aware guidance, straight at the goal, or a trained SAC policy "
                         "(default: the scene's: guidance for the quadrotor and the Franka, straight otherwise)")
