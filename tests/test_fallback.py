@@ -72,12 +72,11 @@ def test_quadrotor_hover_balances_gravity_and_speed_decays():
     assert (away[-1] < 0.05).all() and (xs[-1, :, 7:10].norm(dim=1) < 0.02).all()
 
 
-def test_quadrotor_hold_point_keeps_clear_of_the_floor_band_and_the_obstacles():
+def test_quadrotor_hold_climbs_clear_of_the_floor_band_and_stays_below_an_obstacle():
     """Held at take-off height (1 cm above the floor row) the hover climbs to ``ARENA_CLEARANCE +
-    HOVER_SAG + r_z`` (with the height's radius r_z, capped) and the true floor margin never goes
-    negative; a hold point near an obstacle moves straight out of its safety zone grown by the
-    sag and the position's radius."""
-    from bundlewarp.scenes.quadrotor import ARENA_CLEARANCE, HOLD_RADIUS_MAX, HOVER_SAG, QuadrotorScene
+    HOVER_SAG + r_z`` (with the height's radius r_z) and the true floor margin never goes
+    negative; an obstacle above caps the climb under its safety zone grown by the sag."""
+    from bundlewarp.scenes.quadrotor import ARENA_CLEARANCE, HOVER_SAG, QuadrotorScene
     scene = QuadrotorScene(4, seed=0)
     x = scene.reset(0).x0.clone()
     x[:, 2] = ARENA_CLEARANCE + 0.01
@@ -85,15 +84,12 @@ def test_quadrotor_hold_point_keeps_clear_of_the_floor_band_and_the_obstacles():
     far = torch.full((4, 3), 5.0)
     tube = torch.tensor([0.0, 0.05, 0.1, 0.2])
     p = scene.hold_point(observe(scene, z, tube=tube, env=far), z)
-    torch.testing.assert_close(p[:, 2], ARENA_CLEARANCE + HOVER_SAG + tube.clamp_max(HOLD_RADIUS_MAX))
+    torch.testing.assert_close(p[:, 2], ARENA_CLEARANCE + HOVER_SAG + tube)
     torch.testing.assert_close(p[:, :2], z[:, :2])
-    zc = z.clone()
-    zc[:, 2] = 1.0                                                      # mid-air
-    side = zc[:, 0:3] + torch.tensor([0.2, 0.0, 0.0])                  # an obstacle 0.2 m ahead
-    p = scene.hold_point(observe(scene, zc, tube=tube, env=side), zc)
-    reach = scene.obstacle_radius + scene.d_safe + HOVER_SAG + tube.clamp_max(HOLD_RADIUS_MAX)
-    torch.testing.assert_close((p - side).norm(dim=1), reach)
-    torch.testing.assert_close(p[:, 1:], zc[:, 1:3])                    # straight away from it
+    above = z[:, 0:3] + torch.tensor([0.0, 0.0, 0.35])                 # 0.35 m straight above
+    p = scene.hold_point(observe(scene, z, tube=tube, env=above), z)
+    cap = above[:, 2] - (scene.obstacle_radius + scene.d_safe + HOVER_SAG)
+    torch.testing.assert_close(p[:, 2], torch.minimum(ARENA_CLEARANCE + HOVER_SAG + tube, cap))
     xs = fly(scene, x, 1000, hold=True, env=far)
     floor = torch.stack([scene.constraints(xt) for xt in xs])[:, :, -1]   # arena_z row
     assert (floor >= 0).all(), floor.amin(0)

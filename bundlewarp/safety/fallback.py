@@ -7,11 +7,9 @@ Per world and step, the fallback replaces the inner layer's action where
 - the world is degraded (``obs.degraded``: the fault monitor isolated a sensor block, or
   ``obs.tube > 0``: some state channel is dead-reckoned this step) and the inner filter could not
   certify the step (status not SOLVED: slack or failed), or
-- a dead-reckoning tube is in use (``obs.tube > 0``) and the radius of the configuration
-  channels (``obs.z_radius[:, :config_dim]``) has passed the scene's ``FALLBACK_TUBE``
-  (configuration units, stated and justified per scene: what the constraints need of the
-  position; a tube that overflowed to +inf counts as past it). A velocity's tube enters the
-  filter's margins instead and, where they cannot be met, the step is uncertified (first rule), or
+- the dead-reckoning tube ``obs.tube`` has passed the scene's
+  ``FALLBACK_TUBE`` (state units, stated and justified per scene; a tube that overflowed to
+  +inf counts as past it), or
 - the scene opts in (``FALLBACK_ON_INFEASIBLE``) and the filter could not certify the step, with
   or without a fault.
 """
@@ -30,12 +28,10 @@ from .base import SafetyInfo, SafetyLayer
 __all__ = ["FallbackLayer", "fallback_mask"]
 
 
-def past_tube(obs: Observation, tube_limit: float, config_dim: int) -> torch.Tensor:
-    """``[N]`` bool: worlds with a dead-reckoning tube in use (``obs.tube`` > 0 or not finite)
-    whose configuration radius ``obs.z_radius[:, :config_dim]`` is past ``tube_limit``, or whose
-    state radius is not finite (an overflowed tube)."""
-    config = torch.where(obs.tube > 0, obs.z_radius[:, :config_dim].amax(dim=1), torch.zeros_like(obs.tube))
-    return ~(config <= tube_limit) | ~torch.isfinite(obs.tube) | ~torch.isfinite(obs.z_radius).all(dim=1)
+def past_tube(obs: Observation, tube_limit: float) -> torch.Tensor:
+    """``[N]`` bool: worlds whose dead-reckoning tube in use is past ``tube_limit`` or not finite,
+    or whose state radius is not finite (an overflowed tube)."""
+    return ~(obs.tube <= tube_limit) | ~torch.isfinite(obs.z_radius).all(dim=1)
 
 
 def _finite(t: torch.Tensor, rows: torch.Tensor, cap: float = 0.0) -> torch.Tensor:
@@ -53,14 +49,13 @@ def _finite_view(obs: Observation, past: torch.Tensor, cap: float) -> Observatio
                                z_radius=_finite(obs.z_radius, past, cap))
 
 
-def fallback_mask(obs: Observation, status: torch.Tensor, tube_limit: float, on_infeasible: bool,
-                  config_dim: int) -> torch.Tensor:
+def fallback_mask(obs: Observation, status: torch.Tensor, tube_limit: float, on_infeasible: bool) -> torch.Tensor:
     """``[N]`` bool: the worlds that take the fallback this step (module docstring). ``status [N]``
     the inner layer's filter status (−1 where no filter ran: never uncertified); ``tube_limit``
-    in the units of the first ``config_dim`` learned channels."""
+    in the learned state's units."""
     uncertified = (status != SOLVED) & (status >= 0)
     degraded = obs.degraded | (obs.tube > 0)  # a block isolated, or this step's reading dropped
-    fall = uncertified & degraded | past_tube(obs, tube_limit, config_dim)
+    fall = uncertified & degraded | past_tube(obs, tube_limit)
     return fall | uncertified if on_infeasible else fall
 
 
@@ -73,7 +68,7 @@ class FallbackLayer(SafetyLayer):
     Args:
         inner: the safety layer whose action is kept elsewhere.
         scene: supplies ``fallback_action``, ``FALLBACK_TUBE`` and ``FALLBACK_ON_INFEASIBLE``.
-        tube_limit: overrides the scene's ``FALLBACK_TUBE`` (finite, > 0, configuration units).
+        tube_limit: overrides the scene's ``FALLBACK_TUBE`` (finite, > 0, state units).
     """
 
     def __init__(self, inner: SafetyLayer, scene: Scene, tube_limit: float | None = None):
@@ -90,10 +85,9 @@ class FallbackLayer(SafetyLayer):
         self.hold = self.active = None
 
     def act(self, obs: Observation, u_nom: torch.Tensor) -> tuple[torch.Tensor, SafetyInfo]:
-        config_dim = self.scene.spec.config_dim
-        past = past_tube(obs, self.tube_limit, config_dim)
+        past = past_tube(obs, self.tube_limit)
         u, info = self.inner.act(_finite_view(obs, past, self.tube_limit), _finite(u_nom, past))
-        fall = fallback_mask(obs, info.status, self.tube_limit, self.on_infeasible, config_dim)
+        fall = fallback_mask(obs, info.status, self.tube_limit, self.on_infeasible)
         if self.hold is None:
             self.hold, self.active = obs.z_hat.clone(), torch.zeros_like(fall)
         self.hold = torch.where((fall & ~self.active)[:, None], obs.z_hat, self.hold)

@@ -472,7 +472,7 @@ class FrankaScene(Scene):
     CBF_GAINS = {"alpha1": 10.0, "alpha2": 10.0}
     DEFAULT_NOMINAL = "guidance"
     MAX_PHYSICS_DT = 2.5e-3
-    #: Tube limit (rad, on the joint angles) for the fallback: 0.05 rad. The flange moves about 1 m per radian
+    #: Tube limit (rad, rad/s) for the fallback: 0.05 rad. The flange moves about 1 m per radian
     #: of joint error at the protocol's poses (the Panda's reach), so past it the flange is known
     #: no better than the 5 cm safety distance d_safe: brake and hold instead of moving on.
     FALLBACK_TUBE = 0.05

@@ -86,7 +86,7 @@ START_CLEARANCE = 0.04  # m between the start/goal and the obstacle's safety zon
 GUST_WAVELENGTH = 0.3  # m
 MAX_PHYSICS_DT = 1e-2  # s, largest physics step accepted (the attitude loop diverges near 5e-2 s)
 HOVER_SAG = 0.05  # m, the hover's steady sag bound: the thrust residual (<= ~1.1 m/s²) over k_p = 25 1/s²
-HOLD_RADIUS_MAX = 0.1  # m, the most position uncertainty the fallback's hold point keeps clear for
+HOLD_CLIMB_MAX = 0.3  # m, the most height uncertainty the fallback's hold altitude climbs for
 ARENA_ROWS = ("arena_x", "arena_y", "arena_z")  # walls x = ±1, walls y = ±1, floor z = 0 and ceiling z = 2
 
 
@@ -240,7 +240,7 @@ class QuadrotorScene(Scene):
 
     RUN_SCALES = {"quick": {"data_feedback": 0.2, "data_worlds": 64}, "paper": {"data_feedback": 0.2}}
     DEFAULT_NOMINAL = "guidance"
-    #: Tube limit (m, on the position channels) for the fallback: the safety buffer d_safe = 0.15 m. A position known
+    #: Tube limit (m, m/s) for the fallback: the safety buffer d_safe = 0.15 m. A position known
     #: no better than the buffer around each obstacle cannot tell which side of it the body is on;
     #: hover there rather than fly on.
     FALLBACK_TUBE = 0.15
@@ -590,29 +590,25 @@ class QuadrotorScene(Scene):
         return self.track_velocity(z, v_des)
 
     def hold_point(self, obs, hold: torch.Tensor) -> torch.Tensor:
-        """Where the fallback hovers, ``[N, 3]`` m: the held position ``hold[:, :3]`` moved to where
-        a hover keeps clear of the constraints. The hover sags by up to ``HOVER_SAG`` (the thrust
-        residual over k_p; a late reading's model bias over the lag adds a like offset) and the
-        position is known to ``r`` (its certified radius in ``obs.z_radius``, capped at
-        ``HOLD_RADIUS_MAX``), so the point is pushed straight out of every obstacle's safety zone
-        grown by ``HOVER_SAG + r`` and its estimate's radius (``obs.env``, ``obs.env_radius``),
-        then raised to ``ARENA_CLEARANCE + HOVER_SAG + r_z`` above the floor (a drone held at
-        take-off height, 0–10 cm above the floor row, sinks into it) and kept as far inside the
-        walls (where the floor and an obstacle low above it both bind, the floor wins)."""
+        """Where the fallback hovers, ``[N, 3]`` m: the held position ``hold[:, :3]`` raised to the
+        floor's hold altitude ``ARENA_CLEARANCE + HOVER_SAG + r_z`` (``r_z`` the certified radius of
+        the height in ``obs.z_radius``, capped at ``HOLD_CLIMB_MAX``): the hover sags by up to the
+        thrust residual over k_p (a late reading's model bias over the lag adds a like offset) and
+        the height is known only to ``r_z``, so a drone held at take-off height (0–10 cm above the
+        floor row) sinks into it. The climb is vertical and stops below every obstacle's safety
+        zone grown by its estimate's radius (``obs.env``, ``obs.env_radius``) and ``HOVER_SAG``; it
+        never lowers the held height."""
         p = hold[:, 0:3]
-        r = torch.nan_to_num(obs.z_radius[:, 0:3], nan=HOLD_RADIUS_MAX, posinf=HOLD_RADIUS_MAX).clamp(0.0, HOLD_RADIUS_MAX)
-        keep = HOVER_SAG + r                                                              # [N, 3]
+        r_z = torch.nan_to_num(obs.z_radius[:, 2], nan=HOLD_CLIMB_MAX, posinf=HOLD_CLIMB_MAX).clamp(0.0, HOLD_CLIMB_MAX)
+        target = torch.maximum(p[:, 2], ARENA_CLEARANCE + HOVER_SAG + r_z)
         centres = obs.env.reshape(p.shape[0], -1, 3)                                      # [N, K, 3]
-        reach = self.obstacle_radius + self.d_safe + keep.amax(1, keepdim=True) + \
+        reach = self.obstacle_radius + self.d_safe + HOVER_SAG + \
             torch.nan_to_num(obs.env_radius, nan=1.0, posinf=1.0).clamp_max(1.0)         # [N, K]
-        for k in range(centres.shape[1]):
-            away = p - centres[:, k]
-            dist = _norm(away)
-            p = p + (away / dist[:, None]) * (reach[:, k] - dist).clamp_min(0.0)[:, None]
-        wall = ARENA_HALF - ARENA_CLEARANCE - keep[:, 0:2]
-        low = ARENA_CLEARANCE + keep[:, 2]
-        return torch.cat([torch.maximum(torch.minimum(p[:, 0:2], wall), -wall),
-                          torch.maximum(p[:, 2], low)[:, None]], 1)
+        gap2 = reach ** 2 - (centres[:, :, 0:2] - p[:, None, 0:2]).square().sum(2)
+        below = centres[:, :, 2] - torch.sqrt(gap2.clamp_min(0.0))                         # zone's underside
+        above = (gap2 > 0.0) & (centres[:, :, 2] > p[:, None, 2])
+        ceiling = torch.where(above, below, torch.full_like(below, math.inf)).amin(1)
+        return torch.cat([p[:, 0:2], torch.maximum(p[:, 2], torch.minimum(target, ceiling))[:, None]], 1)
 
     def attitude_error(self, x: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
         """Angle [rad] ``[N]`` between the attitude in ``x`` and level at heading ``yaw [N]``."""
