@@ -167,8 +167,7 @@ class _Workspace:
                                inputs=[n, c, 1.0, 0, 10 * (2 * c + 2 * n) + 20, batch])
         self.rescale = wp.launch(qpk.rescale_kernel, dim=N, device=dev, record_cmd=True, inputs=[n, c, 0, batch])
         self.finish = wp.launch(qpk.finish_kernel, dim=N, device=dev, record_cmd=True, inputs=[n, c, 0, batch])
-        self.run_solve, self.run_rescale, self.run_finish = (qpk.cpu_invoker(cmd) for cmd in (
-            self.solve, self.rescale, self.finish))
+        self._bind_invokers()
         self.params = (1.0, 0)  # (rho, out_f32) the recorded launches hold
         self.scaled_input = False  # whether "scale" holds a caller's scale (else ones)
         self.n, self.c, self.N = n, c, N
@@ -180,9 +179,14 @@ class _Workspace:
             self.solve.set_param_at_index(3, out_f32)
             self.finish.set_param_at_index(2, out_f32)
             self.rescale.set_param_at_index(2, out_f32)
-            self.run_solve, self.run_rescale, self.run_finish = (qpk.cpu_invoker(cmd) for cmd in (
-                self.solve, self.rescale, self.finish))
+            self._bind_invokers()
             self.params = (rho, out_f32)
+
+    def _bind_invokers(self):
+        """The fast CPU launchers of the recorded launches (``qp.cpu_invoker``): rebuilt whenever a
+        recorded launch's parameters change."""
+        self.run_solve, self.run_rescale, self.run_finish = (qpk.cpu_invoker(cmd) for cmd in (
+            self.solve, self.rescale, self.finish))
 
     def load(self, u_nom, A, l, u_min, u_max, scale):
         """Copy one batch in (float64, boxes broadcast to [N,n]) and zero the counters: on CPU one
