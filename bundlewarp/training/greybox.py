@@ -141,19 +141,14 @@ def reactor_prior(worlds: int = 1) -> PhysicalPrior:
                                                         "T_feed": NOMINAL["T_feed"], "C_A0": NOMINAL["C_A0"]}, worlds)
 
 
-def _worm_fn(z, u, p):
-    from ..scenes.worm import crawl_rates
-    return crawl_rates(z, u, p["speed"], p["yaw"], p["tau_v"], p["tau_w"])
-
-
 def worm_prior(worlds: int = 1) -> PhysicalPrior:
     """The worm's crawl model (:class:`~bundlewarp.scenes.worm.GaitPrior`) with its constants
     learnable: ``speed`` (m/s at full drive: the muscle gain's effect on the crawl), ``yaw`` (rad/s
     at full steer), ``tau_v``, ``tau_w`` (s, the velocity's and the yaw rate's relaxation); ``z = [p,
     ψ, v, ψ̇]``, ``u = [drive, steer]``. Starts at the nominal body's measured values."""
-    from ..scenes.worm import PRIOR_SPEED, PRIOR_TAU, PRIOR_YAW
-    return PhysicalPrior(_worm_fn, {"speed": PRIOR_SPEED, "yaw": PRIOR_YAW, "tau_v": PRIOR_TAU, "tau_w": PRIOR_TAU},
-                         worlds)
+    from ..scenes.worm import PRIOR_SPEED, PRIOR_TAU, PRIOR_YAW, crawl_rates
+    return PhysicalPrior(lambda z, u, p: crawl_rates(z, u, p["speed"], p["yaw"], p["tau_v"], p["tau_w"]),
+                         {"speed": PRIOR_SPEED, "yaw": PRIOR_YAW, "tau_v": PRIOR_TAU, "tau_w": PRIOR_TAU}, worlds)
 
 
 #: Grey-box priors by scene name: ``factory(worlds) -> PhysicalPrior``.
