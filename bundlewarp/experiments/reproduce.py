@@ -593,7 +593,8 @@ def reproduce_report(plan: Plan, chosen: Sequence[Experiment], results: Results,
     """Build every section of ``chosen`` from ``results`` and write ``out/REPORT.md`` (each
     section's commands name the runs in ``root``, a run missing from ``results`` marked so;
     ``wall_seconds=None``: a report-only build); returns its path."""
-    merged = {run_key(c): c for c in plan_runs(chosen, plan)}
+    configs = plan_runs(chosen, plan)
+    merged = {run_key(c): c for c in configs}
     sections, commands = [], {}
     for exp in chosen:
         keys = list(dict.fromkeys(run_key(c) for c in exp.runs(plan)))
@@ -606,7 +607,7 @@ def reproduce_report(plan: Plan, chosen: Sequence[Experiment], results: Results,
             sec = Section(exp.title, f"**Building this section failed**: `{type(err).__name__}: {err}` "
                                      f"(the runs are in `{root}`; `results.json` indexes them).\n")
         sections.append((exp, sec))
-    sections.append((None, cost_section(plan_runs(chosen, plan), results)))
+    sections.append((None, cost_section(configs, results)))
     return write_report(out, plan, sections, commands, wall_seconds, invocation)
 
 
