@@ -201,7 +201,7 @@ class BundleVectorEnv(VectorEnv):
             last = k == self.action_repeat - 1
             if last and self._count % (self.episode_steps + 1) == self.episode_steps:
                 loop.process.reset(seed=int(self.np_random.integers(2**31)))  # the sensors' clock restarts
-            obs = loop.step(u, restart, episode) if last else loop.step(u)
+            obs = loop.step(u, restart, episode) if last and episode is not None else loop.step(u)
             new_dist = self._distance()
             bad = loop.h.amin(-1) < 0
             reward += decision_reward(dist, new_dist, new_dist <= spec.goal_tolerance, bad, u, u_nom,
