@@ -50,6 +50,7 @@ from typing import Callable
 
 import torch
 
+from ..dynamics import rk4_step
 from ..filter import SafetyFilter
 from ..kernels import qp as qpk
 from ..loop import Observation
@@ -114,16 +115,17 @@ class Prediction:
     jw: torch.Tensor
     sens: torch.Tensor
 
+    def worlds(self, idx: torch.Tensor) -> "Prediction":
+        """The prediction of the worlds ``idx [K]`` (long)."""
+        return Prediction(*(t[:, idx] for t in (self.z, self.u, self.jz, self.jw, self.sens)))
+
 
 def _step(f: Field, z: torch.Tensor, u: torch.Tensor, w: torch.Tensor, dt: float, substeps: int) -> torch.Tensor:
     """``substeps`` RK4 steps of ``ż = f(z, u) + w`` over ``dt`` seconds, ``u`` and ``w`` held."""
-    h = dt / substeps
+    def field(zz, uu):
+        return f(zz, uu) + w
     for _ in range(substeps):
-        k1 = f(z, u) + w
-        k2 = f(z + 0.5 * h * k1, u) + w
-        k3 = f(z + 0.5 * h * k2, u) + w
-        k4 = f(z + h * k3, u) + w
-        z = z + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        z = rk4_step(field, z, u, dt / substeps)
     return z
 
 
@@ -135,10 +137,7 @@ def _linear_step(f: Field, z: torch.Tensor, u: torch.Tensor, dt: float, substeps
         uu = u.detach().requires_grad_(True)
         ww = torch.zeros_like(zz, requires_grad=True)
         out = _step(f, zz, uu, ww, dt, substeps)
-        d = out.shape[1]
-        eye = torch.eye(d, dtype=out.dtype, device=out.device)[:, None, :].expand(d, *out.shape)
-        jz, ju, jw = torch.autograd.grad(out, (zz, uu, ww), grad_outputs=eye, is_grads_batched=True,
-                                         allow_unused=True, materialize_grads=True)
+        jz, ju, jw = _row_grads(out, (zz, uu, ww))
     return out.detach(), jz.transpose(0, 1), ju.transpose(0, 1), jw.transpose(0, 1)
 
 
@@ -204,6 +203,10 @@ class _Rows:
     tight: torch.Tensor
     step: list
     violation: torch.Tensor
+
+    def worlds(self, idx: torch.Tensor) -> "_Rows":
+        """The rows of the worlds ``idx [K]`` (long)."""
+        return _Rows(self.value[:, idx], self.grad[:, idx], self.tight[:, idx], self.step, self.violation[idx])
 
 
 class PredictiveFilter(SafetyLayer):
@@ -323,12 +326,10 @@ class PredictiveFilter(SafetyLayer):
 
     def _search(self, z0, env, plan, u_nom, pred, rows, kept):
         """Steps 2 and 3 (module docstring) on a batch whose worlds ``kept`` already have their
-        plan (``pred``, ``rows``: the linearisation at ``plan``, or ``None`` to compute it). Returns
+        plan (``pred``, ``rows``: the linearisation at ``plan``). Returns
         the chosen plans, the last iterates, which worlds found a safe plan, and each last
         iterate's largest row excess (rows' units)."""
         p, n = self.predictive, plan.shape[0]
-        if pred is None:
-            pred, rows = self.rows(z0, env, plan)
         # 2. u_nom with the best backup the QP finds after it
         plan = torch.where(kept[:, None, None], plan, self.qp_step(pred, rows, plan, u_nom, pin=True))
         pred, rows = self.rows(z0, env, plan)
@@ -374,7 +375,7 @@ class PredictiveFilter(SafetyLayer):
                 idx = torch.nonzero(~kept)[:, 0]
                 size = min(n, 1 << (len(idx) - 1).bit_length())
                 idx = torch.cat([idx, idx[:1].expand(size - len(idx))])
-                sub = self._search(z0[idx], env[idx], plan[idx], u_nom[idx], None, None,
+                sub = self._search(z0[idx], env[idx], plan[idx], u_nom[idx], pred.worlds(idx), rows.worlds(idx),
                                    torch.zeros(size, dtype=torch.bool, device=dev))
                 for full, part in zip((chosen, last, accepted, excess), sub):
                     full[idx] = part
