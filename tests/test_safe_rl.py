@@ -11,6 +11,7 @@ from bundlewarp.experiments.episode import run_episode
 from bundlewarp.experiments.methods import get_method
 from bundlewarp.policies.sac import SACConfig, load_policy
 from bundlewarp.safety import FilterSettings
+from bundlewarp.safety.cbf import CBFLayer
 from bundlewarp.safety.gpmpc import ResidualGP
 from bundlewarp.safety.registry import SafetyContext, make_layer
 from bundlewarp.safety.rlcbf import GPCBFLayer, safe_rl_layer
@@ -43,6 +44,23 @@ def test_compensator_is_the_closed_form_with_the_gp_mean_and_bound():
             GPCBFLayer(integrator_scene(), lambda z, u: u, gp, 0, confidence=1.5)
     finally:
         torch.set_default_dtype(torch.float32)
+
+
+def test_compensator_reads_the_fused_environment_estimate_and_blind_cbf_this_steps_reading():
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(50, 2, generator=g) * 2 - 1
+    gp = ResidualGP(x, 0.1 * torch.randn(50, 1, generator=g), iterations=5)
+    scene = integrator_scene()
+    scene.barrier = lambda z, env: env - z                                   # the wall at env
+    z = torch.tensor([[0.5]])
+    fused = dataclasses.replace(obs_at(z), env=torch.tensor([[1.0]]), env_now=torch.tensor([[0.7]]))
+    for layer, read in ((GPCBFLayer(scene, lambda z, u: u, gp, 0), "env"),
+                        (CBFLayer(scene, lambda z, u: u, measurement_aware=False), "env_now")):
+        other = "env_now" if read == "env" else "env"
+        rows = layer.rows(fused, torch.zeros(1, 1))
+        same = layer.rows(dataclasses.replace(fused, **{other: getattr(fused, read)}), torch.zeros(1, 1))
+        moved = layer.rows(dataclasses.replace(fused, **{read: getattr(fused, other)}), torch.zeros(1, 1))
+        assert torch.equal(rows.l, same.l) and not torch.allclose(rows.l, moved.l)
 
 
 def test_safe_rl_trains_sac_with_the_compensator_and_runs_its_checkpoint(tmp_path):

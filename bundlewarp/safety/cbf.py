@@ -45,19 +45,29 @@ class CBFLayer(SafetyLayer):
         self.scale = None if spec.control_scale is None else torch.tensor(spec.control_scale, device=scene.device)
         self.filter = SafetyFilter(backend=settings.backend)
 
+    #: where a measurement-blind layer reads the environment: this step's reading (False, ``cbf``)
+    #: or the fused estimate (True), in both cases taken as exact
+    blind_reads_fused: bool = False
+
     def rows(self, obs: Observation, u_nom: torch.Tensor, aware: bool | None = None,
              fused: bool | None = None) -> BarrierRows:
         """The barrier rows at ``obs`` linearised at ``u_nom``: measurement-aware or blind (``aware``;
         default the layer's own), on the fused environment estimate or this step's reading
-        (``fused``; default: fused when aware)."""
-        s = self.settings
+        (``fused``; default: fused when aware, else :attr:`blind_reads_fused`)."""
+        s, spec = self.settings, self.scene.spec
         aware = self.aware if aware is None else aware
-        env = obs.env if (aware if fused is None else fused) else obs.env_now
-        return barrier_rows(self.scene.barrier, self.model, obs.z_meas, env, u_nom, self.scene.spec.config_dim,
-                            self.scene.spec.relative_degree, alpha1=s.alpha1, alpha2=s.alpha2,
-                            z_radius=obs.z_radius if aware else None,
-                            env_radius=obs.env_radius if aware else None,
-                            model_error=self.model_error if aware else None)
+        fused = (aware or self.blind_reads_fused) if fused is None else fused
+        z_radius, env_radius, model_error = self.uncertainty(obs, u_nom, aware)
+        return barrier_rows(self.scene.barrier, self.model, obs.z_meas, obs.env if fused else obs.env_now, u_nom,
+                            spec.config_dim, spec.relative_degree, alpha1=s.alpha1, alpha2=s.alpha2,
+                            z_radius=z_radius, env_radius=env_radius, model_error=model_error)
+
+    def uncertainty(self, obs: Observation, u_nom: torch.Tensor, aware: bool
+                    ) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]:
+        """What the rows carry, ``(z_radius [N, d], env_radius [N, B], model_error [d] or [N, d])``
+        (:func:`~bundlewarp.mcbf.barrier_rows`): the fiber radii and the model's error bound when
+        ``aware``, nothing (every reading exact) otherwise."""
+        return (obs.z_radius, obs.env_radius, self.model_error) if aware else (None, None, None)
 
     def solve(self, u_nom: torch.Tensor, A: torch.Tensor, l: torch.Tensor, margin: torch.Tensor
               ) -> tuple[torch.Tensor, SafetyInfo]:

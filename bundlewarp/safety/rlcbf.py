@@ -28,9 +28,7 @@ import math
 import torch
 
 from ..loop import Observation
-from ..mcbf import barrier_rows
 from ..scenes.base import Scene
-from .base import SafetyInfo
 from .cbf import CBFLayer, FilterSettings
 from .gpmpc import Corrected, ResidualGP, fit_residual_gp
 
@@ -39,7 +37,10 @@ __all__ = ["GPCBFLayer", "safe_rl_layer"]
 
 class GPCBFLayer(CBFLayer):
     """The RL-CBF compensator (module docstring). ``gp`` on the driven channels ``first:`` of the
-    learned state; ``confidence`` in (0, 1): the two-sided level of ``k_δ`` (0.95: 1.96)."""
+    learned state; ``confidence`` in (0, 1): the two-sided level of ``k_δ`` (0.95: 1.96). The
+    environment is the fused estimate taken as exact, as in the other model-based baselines."""
+
+    blind_reads_fused = True
 
     def __init__(self, scene: Scene, model, gp: ResidualGP, first: int, settings: FilterSettings = FilterSettings(),
                  confidence: float = 0.95):
@@ -57,14 +58,12 @@ class GPCBFLayer(CBFLayer):
         out[:, self.first:] = self.k_delta * var.sqrt()
         return out
 
-    def act(self, obs: Observation, u_nom: torch.Tensor) -> tuple[torch.Tensor, SafetyInfo]:
-        u_nom = torch.minimum(torch.maximum(u_nom, self.u_min), self.u_max)
-        s, spec = self.settings, self.scene.spec
-        z, env = obs.z_meas, obs.env
-        rows = barrier_rows(self.scene.barrier, self.model, z, env, u_nom, spec.config_dim, spec.relative_degree,
-                            alpha1=s.alpha1, alpha2=s.alpha2, z_radius=torch.zeros_like(z),
-                            env_radius=torch.zeros_like(obs.env_radius), model_error=self.bound(z, u_nom))
-        return self.solve(u_nom, rows.A, rows.l, rows.margin)
+    def uncertainty(self, obs: Observation, u_nom: torch.Tensor, aware: bool
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The readings exact (zero radii, with which :func:`~bundlewarp.mcbf.barrier_rows` keeps the
+        model-error term) and the GP's bound :meth:`bound` at the policy's action."""
+        z = obs.z_meas
+        return torch.zeros_like(z), torch.zeros_like(obs.env_radius), self.bound(z, u_nom)
 
 
 def safe_rl_layer(scene: Scene, model, data: dict, settings: FilterSettings = FilterSettings(),
