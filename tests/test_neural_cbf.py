@@ -24,6 +24,35 @@ def trained():
     return train_barrier(DOMAIN, 2.0, iters=300, attempts=2)
 
 
+def test_features_are_each_rows_margin_and_rate_from_one_barrier_call():
+    from types import SimpleNamespace
+
+    from bundlewarp.safety.neural_cbf import features
+    from bundlewarp.scenes.base import SceneSpec
+
+    calls = []
+
+    def barrier(z, env):  # three rows in q = z[:, :2], the wall at env
+        calls.append(1)
+        q = z[:, :2]
+        return torch.stack([env[:, 0] - q[:, 0], 1.0 + q[:, 1], 2.0 - (q ** 2).sum(1)], 1)
+
+    spec = SceneSpec("plane", 4, 2, 4, 4, 2, dt=0.01, horizon=10, control_min=(-1.0, -1.0),
+                     control_max=(1.0, 1.0), constraint_names=("a", "b", "c"), goal_tolerance=0.1)
+    scene = SimpleNamespace(spec=spec, barrier=barrier)
+    z = torch.tensor([[0.3, -0.2, 0.5, 1.5], [1.0, 0.4, -2.0, 0.1]])
+    env = torch.tensor([[1.0], [2.0]])
+    s = features(scene, z, env)
+    q, qd = z[:, :2], z[:, 2:]
+    rate = torch.stack([-qd[:, 0], qd[:, 1], -2.0 * (q * qd).sum(1)], 1)
+    assert len(calls) == 1 and s.shape == (2, 3, 2)
+    assert torch.allclose(s[..., 0], barrier(z, env)) and torch.allclose(s[..., 1], rate)
+    # differentiable in z: d(rate of row c)/dq̇ = ∇_q b0 = −2q
+    zz = z.clone().requires_grad_(True)
+    g = torch.autograd.grad(features(scene, zz, env)[:, 2, 1].sum(), zz)[0]
+    assert torch.allclose(g[:, 2:], -2.0 * q)
+
+
 def test_certified_barrier_is_safe_on_a_dense_grid(trained):
     net, cert = trained
     assert cert.passed and cert.worst_unsafe < 0

@@ -40,7 +40,7 @@ import torch
 from torch import nn
 
 from ..loop import Observation
-from ..mcbf import barrier_rows
+from ..mcbf import _row_grads, barrier_rows
 from ..progress import say
 from ..scenes.base import Episode, Scene
 from .base import SafetyInfo
@@ -124,20 +124,19 @@ class BarrierDomain:
 
 def features(scene: Scene, z: torch.Tensor, env: torch.Tensor) -> torch.Tensor:
     """``s [N, c, f]``: per row, ``(b0, ∇_q b0·q̇)`` at relative degree 2 or ``(b0,)`` at degree 1,
-    differentiable in z and env (the rate by a gradient with its graph kept)."""
+    differentiable in z and env (the rate by a gradient with its graph kept); one barrier call."""
     spec = scene.spec
-    b0 = scene.barrier(z, env)
-    b0 = b0[:, None] if b0.ndim == 1 else b0
     if spec.relative_degree == 1:
-        return b0[..., None]
+        b0 = scene.barrier(z, env)
+        return (b0[:, None] if b0.ndim == 1 else b0)[..., None]
     cd = spec.config_dim
     with torch.enable_grad():
         zz = z if z.requires_grad else z.detach().requires_grad_(True)
-        bb = scene.barrier(zz, env) if zz is not z else b0
-        bb = bb[:, None] if bb.ndim == 1 else bb
-        rates = [(torch.autograd.grad(bb[:, j].sum(), zz, create_graph=True, retain_graph=True)[0][:, :cd]
-                  * zz[:, cd:]).sum(-1) for j in range(bb.shape[1])]
-    return torch.stack([bb, torch.stack(rates, 1)], -1)
+        b0 = scene.barrier(zz, env)
+        b0 = b0[:, None] if b0.ndim == 1 else b0
+        grads = _row_grads(b0, (zz,), create_graph=True)[0]                          # [c, N, d]
+    rates = (grads[..., :cd] * zz[:, cd:]).sum(-1).T                                    # [N, c]
+    return torch.stack([b0, rates], -1)
 
 
 def _grid(domain: BarrierDomain, points: int) -> tuple[torch.Tensor, torch.Tensor]:
