@@ -105,6 +105,33 @@ def test_train_policy_names_an_unreadable_model_run(tmp_path, capsys):
     assert "model-run" in err and "config.json is unreadable" in err and len(err.splitlines()) == 1
 
 
+def test_train_policy_reads_the_models_data_once_for_the_model_and_the_safety_layer(tmp_path, monkeypatch, capsys):
+    import torch
+
+    from bundlewarp.experiments import episode, runner
+    from bundlewarp.training import policy as policy_training
+
+    torch.save({"u": torch.zeros(2, 1, 1)}, tmp_path / "data.pt")
+    reads, given = [], {}
+    real_load = torch.load
+
+    def counting_load(f, *args, **kwargs):
+        reads.append(str(f))
+        return real_load(f, *args, **kwargs)
+
+    def layer(scene, method, model, settings, model_error, data=None):
+        given["layer"] = data
+
+    monkeypatch.setattr(torch, "load", counting_load)
+    monkeypatch.setattr(runner, "_stage_model", lambda cfg, out, data, loss, scene, tensorboard=True:
+                        (given.setdefault("model", data), None, None, None))
+    monkeypatch.setattr(episode, "safety_layer", layer)
+    monkeypatch.setattr(policy_training, "train_policy", lambda *args, **kwargs: {"updates": 0})
+    assert main(["train-policy", "grid", "--model-run", str(tmp_path), "--out", str(tmp_path / "p")]) == 0
+    assert [r for r in reads if r.endswith("data.pt")] == [str(tmp_path / "data.pt")]
+    assert given["layer"] is given["model"] and torch.equal(given["layer"]["u"], torch.zeros(2, 1, 1))
+
+
 def test_ctrl_c_says_how_to_resume_and_exits_130(monkeypatch, capsys):
     from bundlewarp.commands import list as list_command
 

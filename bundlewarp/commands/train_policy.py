@@ -45,11 +45,9 @@ def main(args) -> int:
     """``bundlewarp train-policy``: the learned model from the runner's stages, then the trainer."""
     import os
 
-    import torch
-
     from ..experiments.episode import FilterSettings, safety_layer
     from ..experiments.methods import get_method
-    from ..experiments.runner import learned_model
+    from ..experiments.runner import _stage_data, learned_model
     from ..progress import say
     from ..scenes import make
     from ..training.policy import PolicyTrainConfig, train_policy
@@ -80,9 +78,9 @@ def main(args) -> int:
                              "command") from None
     os.makedirs(model_dir, exist_ok=True)
     scene = make(args.scene, config.num_worlds, args.device, seed=args.seed, **run_cfg.sizes()["scene_params"])
+    data = _stage_data(run_cfg, model_dir)  # the model's training data (read once: the model and the layer)
     model, process_var, model_error = learned_model(run_cfg, model_dir, scene, method.loss,
-                                                    tensorboard=not args.no_tensorboard)
-    data = torch.load(os.path.join(model_dir, "data.pt"))  # the model's training data (learned_model wrote it)
+                                                    tensorboard=not args.no_tensorboard, data=data)
     layer = safety_layer(scene, method, model, FilterSettings(*run_cfg.gains()), model_error, data=data)
     say(f"policy folder: {out}")
     row = train_policy(scene, model, process_var, out, config, model_error=model_error, safety=layer,

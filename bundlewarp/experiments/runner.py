@@ -321,11 +321,14 @@ def _stage_model(cfg: RunConfig, out: str, data: dict, loss: str | ModelVariant,
     return model.to(cfg.device), process_var.to(cfg.device), model_error.to(cfg.device), innovation_error.to(cfg.device)
 
 
-def learned_model(cfg: RunConfig, out: str, scene, loss: str = "bundle", tensorboard: bool = True
-                  ) -> tuple[NeuralODE, torch.Tensor, torch.Tensor]:
+def learned_model(cfg: RunConfig, out: str, scene, loss: str = "bundle", tensorboard: bool = True,
+                  data: dict | None = None) -> tuple[NeuralODE, torch.Tensor, torch.Tensor]:
     """The run's learned model for ``scene`` with ``loss``: ``(model, process_var [d], model_error [d])``,
-    collecting the data and training in ``out`` unless they are already there (the run's stages)."""
-    return _stage_model(cfg, out, _stage_data(cfg, out), loss, scene, tensorboard)[:3]
+    collecting the data and training in ``out`` unless they are already there (the run's stages).
+    ``data``: the run's transitions when the caller already holds them (``out/data.pt`` is then
+    not read)."""
+    data = _stage_data(cfg, out) if data is None else data
+    return _stage_model(cfg, out, data, loss, scene, tensorboard)[:3]
 
 
 def _stage_eval(cfg: RunConfig, out: str, method_name: str, model, process_var, model_error, scene, episode, faults,
