@@ -147,6 +147,27 @@ def _row_grads(val: torch.Tensor, inputs: tuple[torch.Tensor, ...], create_graph
                  for g, x in zip(grads, inputs))
 
 
+def _lie_terms(b: torch.Tensor, gb: torch.Tensor, qd: torch.Tensor, grad: Callable, config_dim: int,
+               relative_degree: int, alpha1: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(h, ∇_z h)``: the function whose derivative a row constrains, ``h = b`` at relative degree 1
+    or the HOCBF's ``h = ψ1 = ∇_q b·q̇ + α1·b`` at degree 2, and its gradient.
+
+    ``b`` is any batch of barrier values (``[M]`` stacked items or ``[N, c]`` rows) with its gradient
+    ``gb = ∇_z b`` (a trailing ``d``), ``grad(v)`` gives ``∇_z v`` in the same layout (built on the
+    graph where further derivatives are wanted) and ``qd`` the velocity ``z[:, config_dim:]``
+    broadcastable against ``∇_q b``. Every row path (stacked, general,
+    :func:`bundlewarp.safety.lie.lie_rows`) builds its rows from these terms."""
+    if relative_degree == 1:
+        return b, gb
+    psi1 = (gb[..., :config_dim] * qd).sum(-1) + alpha1 * b
+    return psi1, grad(psi1)
+
+
+def _world_row_grad(zz: torch.Tensor, create_graph: bool) -> Callable:
+    """``v [N, c] -> ∇_z v [N, c, d]`` row by row (batched over rows, :func:`_row_grads`)."""
+    return lambda v: _row_grads(v, (zz,), create_graph=create_graph)[0].transpose(0, 1)
+
+
 def _worst_case(fn: Callable, z: torch.Tensor, env: torch.Tensor, z_radius: torch.Tensor, env_radius: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
     """First-order worst case of ``fn(z, env) -> [N, c]`` over the fiber: a box on z, and on env
@@ -297,17 +318,12 @@ def _row_terms(barrier, model, z, env, u, row, config_dim, relative_degree, alph
             used = model(zz, uu)[:, first:]
         else:
             used = lin[0]
-        if relative_degree == 1:
-            weight = gz                                               # ∂C/∂ż
-            c_val = (gz * used).sum(-1) + alpha1 * b
-            coef = alpha1
-        else:
-            qd = zz[:, config_dim:]
-            psi1 = (gz[:, :config_dim] * qd).sum(-1) + alpha1 * b
-            gpsi = torch.autograd.grad(psi1.sum(), zz, create_graph=True)[0]
-            weight = torch.cat([torch.zeros_like(qd), gpsi[:, config_dim:]], 1)
-            c_val = (gpsi * torch.cat([qd, used], 1)).sum(-1) + alpha2 * psi1
-            coef = alpha1 * alpha2
+        grad = lambda v: torch.autograd.grad(v.sum(), zz, create_graph=True)[0]  # noqa: E731
+        h, gh = _lie_terms(b, gz, zz[:, config_dim:], grad, config_dim, relative_degree, alpha1)
+        kin = used if relative_degree == 1 else torch.cat([zz[:, config_dim:], used], 1)
+        weight = gh if relative_degree == 1 else torch.cat([torch.zeros_like(zz[:, config_dim:]), gh[:, config_dim:]], 1)
+        c_val = (gh * kin).sum(-1) + (alpha1 if relative_degree == 1 else alpha2) * h
+        coef = alpha1 if relative_degree == 1 else alpha1 * alpha2
         rest = c_val - coef * b
         inputs = (zz, ee, uu) if lin is None and need_u else (zz, ee)
         grads = torch.autograd.grad(rest.sum(), inputs, allow_unused=True)
@@ -448,14 +464,10 @@ def barrier_rows(barrier: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], 
             zz = zz if zz.requires_grad else zz.detach().requires_grad_(True)
             b = barrier(zz, ee) - shrink
             zdot = model(zz, uu) if dz is None else model(zz, uu) + dz
-            gb = _row_grads(b, (zz,), create_graph=True)[0]                       # [c, N, d]
-            if relative_degree == 1:
-                return ((gb * zdot).sum(-1) + alpha1 * b.T).T
-            qd = zz[:, config_dim:]
-            kin = torch.cat([qd, zdot[:, config_dim:]], dim=1)  # [q̇, q̈]
-            psi1 = (gb[..., :config_dim] * qd).sum(-1).T + alpha1 * b            # [N, c]
-            gpsi = _row_grads(psi1, (zz,), create_graph=True)[0]
-            return ((gpsi * kin).sum(-1) + alpha2 * psi1.T).T
+            grad = _world_row_grad(zz, create_graph=True)
+            h, gh = _lie_terms(b, grad(b), zz[:, None, config_dim:], grad, config_dim, relative_degree, alpha1)
+            kin = zdot if relative_degree == 1 else torch.cat([zz[:, config_dim:], zdot[:, config_dim:]], dim=1)
+            return (gh * kin[:, None]).sum(-1) + (alpha1 if relative_degree == 1 else alpha2) * h
 
     # Affine in u: C(u) ≈ C(u0) + (∂C/∂u)(u − u0). The same pass gives ∂C/∂ż for the model-error
     # term (C is linear in the model's output, so it is read at ż + dz with dz = 0).

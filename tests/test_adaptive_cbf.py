@@ -87,15 +87,30 @@ def test_parameter_set_recovers_known_constants_from_data():
         ParameterSet(torch.tensor([0.1]), torch.tensor([0.2]))
 
 
-def test_lie_rows_equal_the_blind_hocbf_rows():
-    # a 3-D point mass with drag around a sphere: A u >= l from lie_rows is barrier_rows's blind row
-    spec = SceneSpec("pt", 6, 3, 6, 6, 3, dt=0.01, horizon=10, control_min=(-3.0,) * 3, control_max=(3.0,) * 3,
-                     constraint_names=("obs",), goal_tolerance=0.1)
-    scene = SimpleNamespace(spec=spec, device=torch.device("cpu"),
-                            barrier=lambda z, env: sphere_barrier(z[:, :3], env, 0.2)[:, None])
-    m = lambda z, u: torch.cat([z[:, 3:], u - 0.5 * z[:, 3:] + 0.1 * z[:, :3] ** 2], 1)  # noqa: E731
+@pytest.mark.parametrize("degree", [1, 2])
+@pytest.mark.parametrize("rows", [1, 3])
+def test_lie_rows_equal_the_blind_barrier_rows(degree, rows):
+    # a 3-D point mass with drag around spheres (and, with 3 rows, a curved wall): A u >= l from
+    # lie_rows is barrier_rows's blind row, at relative degree 2 (force control) and 1 (velocity
+    # control, u moves every channel), one row or several (batched over rows), float64
+    def barrier(z, env):
+        rows_ = [sphere_barrier(z[:, :3], env[:, :3], 0.2), sphere_barrier(z[:, :3], env[:, 3:], 0.3),
+                 1.0 - z[:, 0] * z[:, 1] - z[:, 2] ** 2][:rows]
+        return torch.stack(rows_, 1)
+
+    d = 6 if degree == 2 else 3
+    spec = SceneSpec("pt", d, 3, d, d, 3, dt=0.01, horizon=10, control_min=(-3.0,) * 3, control_max=(3.0,) * 3,
+                     constraint_names=tuple(f"c{j}" for j in range(rows)), goal_tolerance=0.1, relative_degree=degree)
+    scene = SimpleNamespace(spec=spec, device=torch.device("cpu"), barrier=barrier)
+    if degree == 2:
+        m = lambda z, u: torch.cat([z[:, 3:], u * (1 + 0.2 * z[:, :3].sin()) - 0.5 * z[:, 3:] + 0.1 * z[:, :3] ** 2], 1)  # noqa: E731
+    else:
+        m = lambda z, u: u * (1 + 0.2 * z.cos()) + 0.1 * z ** 2  # noqa: E731
     g = torch.Generator().manual_seed(2)
-    z, env, u = torch.randn(5, 6, generator=g), torch.randn(5, 3, generator=g), torch.randn(5, 3, generator=g)
+    n = 5
+    z, env, u = (torch.randn(n, k, generator=g, dtype=torch.float64) for k in (d, 6, 3))
     lr = lie_rows(scene, m, z, env, u, 1.5, 2.5)
-    ref = barrier_rows(scene.barrier, m, z, env, u, 3, 2, alpha1=1.5, alpha2=2.5, stacked=False)
-    assert torch.allclose(lr.A, ref.A, atol=1e-10) and torch.allclose(lr.bound(torch.zeros(5, 1)), ref.l, atol=1e-10)
+    ref = barrier_rows(barrier, m, z, env, u, 3, degree, alpha1=1.5, alpha2=2.5, stacked=False)
+    assert lr.A.shape == (n, rows, 3)
+    assert torch.allclose(lr.A, ref.A, rtol=0, atol=1e-10)
+    assert torch.allclose(lr.bound(torch.zeros(n, rows)), ref.l, rtol=0, atol=1e-10)

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..mcbf import _model_jacobians
+from ..mcbf import _as_rows, _lie_terms, _model_jacobians, _world_row_grad
 
 __all__ = ["LieRows", "lie_rows"]
 
@@ -59,22 +59,10 @@ def lie_rows(scene, model, z: torch.Tensor, env: torch.Tensor, u0: torch.Tensor,
     first = cd if rd == 2 else 0
     with torch.enable_grad():
         zz = z.detach().requires_grad_(True)
-        b0 = scene.barrier(zz, env.detach())
-        b0 = b0[:, None] if b0.ndim == 1 else b0
-        hs, grads, gzs = [], [], []
-        for j in range(b0.shape[1]):
-            gb = torch.autograd.grad(b0[:, j].sum(), zz, create_graph=rd == 2, retain_graph=True)[0]
-            if rd == 1:
-                hs.append(b0[:, j])
-                grads.append(gb)
-                gzs.append(gb)
-                continue
-            psi = (gb[:, :cd] * zz[:, cd:]).sum(-1) + alpha1 * b0[:, j]
-            gpsi = torch.autograd.grad(psi.sum(), zz, retain_graph=True)[0]
-            hs.append(psi)
-            grads.append(gb[:, :cd])
-            gzs.append(gpsi)
-    h, grad, gz = torch.stack(hs, 1).detach(), torch.stack(grads, 1).detach(), torch.stack(gzs, 1).detach()
+        b0 = _as_rows(scene.barrier)(zz, env.detach())
+        gb = _world_row_grad(zz, create_graph=rd == 2)(b0)                  # [N, c, d]
+        h, gz = _lie_terms(b0, gb, zz[:, None, cd:], _world_row_grad(zz, create_graph=False), cd, rd, alpha1)
+    h, gz, grad = h.detach(), gz.detach(), (gb[..., :cd] if rd == 2 else gb).detach()
     f, _, ju = _model_jacobians(model, z, u0, first)                         # [N, k], [N, k, m]
     zdot = torch.cat([z[:, cd:], f], 1) if rd == 2 else f                   # ż_used at u0
     A = torch.einsum("nck,nkm->ncm", grad, ju)
