@@ -239,14 +239,13 @@ class _Workspace:
 
     def outputs(self, dtype: torch.dtype, fallback: torch.Tensor | None) -> tuple[torch.Tensor, "FilterInfo"]:
         """Fresh copies of the outputs: u [N,n] and a FilterInfo (float32 outputs were rounded in
-        the kernel); fallback [N] bool, or None for no world re-solved. On CPU the packed buffers
+        the kernel; the float64 buffer is cast and copied in one step); fallback [N] bool, or None for no world re-solved. On CPU the packed buffers
         are copied by numpy and wrapped (a torch clone per field costs twice as much at N = 1)."""
         N, n = self.N, self.n
         if self.host is not None:
-            fout, bout, iterations, no_fallback = (a.copy() for a in self.host)
+            fout = self.host[0].astype(np.float64 if dtype is torch.float64 else np.float32)  # one copy, cast
+            bout, iterations, no_fallback = (a.copy() for a in self.host[1:])
             u, slack = fout[: N * n].reshape(N, n), fout[N * n:]
-            if dtype is not torch.float64:
-                u, slack = u.astype(np.float32), slack.astype(np.float32)
             flags = bout[N:].view(np.bool_)
             info = FilterInfo(
                 status=torch.from_numpy(bout[:N]), solved=torch.from_numpy(flags[:N]),
@@ -254,10 +253,8 @@ class _Workspace:
                 iterations=torch.from_numpy(iterations),
                 exact_fallback=torch.from_numpy(no_fallback) if fallback is None else fallback)
             return torch.from_numpy(u), info
-        fout, bout = self.fout.clone(), self.bout.clone()
+        fout, bout = self.fout.to(dtype, copy=True), self.bout.clone()  # one copy, cast
         u, slack = fout[: N * n].view(N, n), fout[N * n:]
-        if dtype is not torch.float64:
-            u, slack = u.to(dtype), slack.to(dtype)
         flags = bout[N:].view(torch.bool)
         info = FilterInfo(status=bout[:N], solved=flags[:N], infeasible=flags[N:], slack=slack,
                           iterations=self.t["iterations"].clone(),
