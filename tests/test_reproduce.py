@@ -29,7 +29,7 @@ def test_plan_merges_runs_that_differ_only_in_methods():
 def test_default_methods_leave_out_those_that_need_a_trained_policy():
     plan = rp.Plan(scenes=("reactor",))
     names = plan.methods_for("reactor")
-    assert "mcbf" in names and all(rp.METHODS[m].policy not in rp.TRAINED_POLICIES for m in names)
+    assert "mcbf" in names and "safe-rl" not in names and not any(rp.METHODS[m].needs_checkpoint for m in names)
     assert not set(names) & set(rp.VARIANT_METHODS)
 
 

@@ -26,6 +26,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Callable
 
+from ..policies import TRAINED_NOMINALS
 from .variants import CONNECTIONS, fixed_fiber_layer
 
 __all__ = ["ModelVariant", "Method", "METHODS", "get_method"]
@@ -75,6 +76,11 @@ class Method:
     def loss(self) -> str:
         """The dynamics loss of the method's model (``model.loss``)."""
         return self.model.loss
+
+    @property
+    def needs_checkpoint(self) -> bool:
+        """Its policy is a trained one (:data:`~bundlewarp.policies.TRAINED_NOMINALS`)."""
+        return self.policy in TRAINED_NOMINALS
 
     def applies_to(self, scene: str) -> bool:
         return self.scenes is None or scene in self.scenes

@@ -45,9 +45,6 @@ SEEDS = {"quick": 2, "paper": 10}
 HORIZON = {"quick": {"quadrotor": 1500}, "paper": {}}
 #: Methods that are structure variants (their own experiments), not part of the main comparison.
 VARIANT_METHODS = ("mcbf-fixedfiber", "mcbf-simpleconn")
-#: Nominal policies that need a trained checkpoint (``bundlewarp train-policy``): methods with one
-#: are left out of a sweep's default method list (their runs would fail without ``--policy``).
-TRAINED_POLICIES = ("sac",)
 #: The ablation table's columns: the paper's names for our registry's recipes.
 ABLATIONS = {"Full model": "mcbf", "w/o bundle": "mcbf-mse", "w/o mCBF": "mcbf-nofilter",
              "w/o Lie group": "mcbf-nolie", "w/o monitor": "mcbf-nomon"}
@@ -104,9 +101,10 @@ class Plan:
 
     def methods_for(self, scene: str, names: Sequence[str] | None = None) -> tuple[str, ...]:
         """``names`` (default every registry method but the variants and those whose policy is a
-        trained SAC checkpoint, :data:`TRAINED_POLICIES`: a sweep trains no policy), restricted to
+        trained checkpoint, :attr:`~bundlewarp.experiments.methods.Method.needs_checkpoint`: a sweep
+        trains no policy), restricted to
         the plan's ``methods`` and to those that apply to ``scene``."""
-        names = [m for m in METHODS if m not in VARIANT_METHODS and METHODS[m].policy not in TRAINED_POLICIES] \
+        names = [m for m in METHODS if m not in VARIANT_METHODS and not METHODS[m].needs_checkpoint] \
             if names is None else list(names)
         keep = [m for m in names if (self.methods is None or m in self.methods) and METHODS[m].applies_to(scene)]
         return tuple(keep)

@@ -40,7 +40,7 @@ from ..training.dynamics import TrainConfig, train_dynamics
 from ..training.fit import write_curve_csv
 from ..training.learning import check_learning, fit_learned, learning_prior
 from . import report
-from ..policies import NOMINALS, make_policy
+from ..policies import NOMINALS, TRAINED_NOMINALS, make_policy
 from .episode import FilterSettings, run_episode
 from ..safety.region import OperatingRegion
 from .methods import ModelVariant, get_method
@@ -116,12 +116,13 @@ class RunConfig:
                                  f"{list(get_method(m).scenes)}")
         if self.nominal is not None and self.nominal not in NOMINALS:
             raise ValueError(f"nominal: got {self.nominal!r}; accepted: None (the scene's default) or {list(NOMINALS)}")
-        sac = [m for m in self.methods if get_method(m).policy == "sac"]
-        sac += ["--nominal"] if self.nominal_policy() == "sac" else []
-        if sac and not (self.policy_checkpoint and os.path.isfile(self.policy_checkpoint)):
-            raise ValueError(f"policy_checkpoint: the 'sac' nominal ({', '.join(sac)}) needs an existing checkpoint "
-                             f"file, got {self.policy_checkpoint!r} (make one with bundlewarp train-policy; for "
-                             "safe-rl: --method safe-rl)")
+        trained = [m for m in self.methods if get_method(m).needs_checkpoint]
+        trained += ["--nominal"] if self.nominal_policy() in TRAINED_NOMINALS else []
+        if trained and not (self.policy_checkpoint and os.path.isfile(self.policy_checkpoint)):
+            kinds = "/".join(repr(p) for p in TRAINED_NOMINALS)
+            raise ValueError(f"policy_checkpoint: the {kinds} nominal ({', '.join(trained)}) needs an existing "
+                             f"checkpoint file, got {self.policy_checkpoint!r} (make one with bundlewarp "
+                             "train-policy; for safe-rl: --method safe-rl)")
         for f in self.faults:
             parse_fault(f)
         if self.horizon is not None and self.horizon < 1:

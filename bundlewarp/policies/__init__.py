@@ -14,7 +14,7 @@ import importlib
 from ..scenes.base import Episode, Scene
 from .base import Policy, StraightPolicy, policy_observation
 
-__all__ = ["Policy", "StraightPolicy", "policy_observation", "GUIDANCE", "NOMINALS", "make_policy"]
+__all__ = ["Policy", "StraightPolicy", "policy_observation", "GUIDANCE", "NOMINALS", "TRAINED_NOMINALS", "make_policy"]
 
 #: scene name -> ``"module:Class"`` (in this package) of its obstacle-aware guidance, a
 #: ``Policy`` built as ``Class(scene)``; imported when asked for
@@ -25,6 +25,9 @@ GUIDANCE: dict[str, str] = {
 }
 
 NOMINALS = ("straight", "guidance", "sac")
+#: Nominals loaded from a trained checkpoint (``bundlewarp train-policy``): a run with one needs it
+#: (``--policy``), and a sweep, which trains no policy, leaves their methods out by default.
+TRAINED_NOMINALS = ("sac",)
 
 
 def make_policy(name: str, scene: Scene, episode: Episode, checkpoint: str | None = None) -> Policy:
