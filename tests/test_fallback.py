@@ -218,6 +218,37 @@ def test_fallback_layer_switches_degraded_uncertified_or_past_the_tube():
             FallbackLayer(Fixed(scene, status), scene, tube_limit=bad)
 
 
+def test_fallback_layer_hands_the_last_applied_control_to_a_scene_that_takes_it():
+    from bundlewarp.scenes.reactor import ReactorScene
+
+    class Keeps(ReactorScene):
+        FALLBACK_TAKES_LAST = FALLBACK_ON_INFEASIBLE = True
+
+        def fallback_action(self, obs, hold=None, last=None):
+            return last + torch.tensor([20.0, 0.0])  # inside the input bounds ([20, 90], [0, 1])
+
+    scene = Keeps(3, seed=0)
+    z = scene.learn_state(scene.reset(0).x0)
+    status = torch.tensor([SOLVED, SOLVED, SOLVED], dtype=torch.int8)
+    inner = Fixed(scene, status)
+    layer = FallbackLayer(inner, scene)
+    layer.reset(None)
+    steps = [torch.tensor([[21.0, 0.1], [22.0, 0.2], [23.0, 0.3]]) + torch.tensor([k, 0.1 * k]) for k in (0.0, 1.0, 2.0)]
+    plans = ([SOLVED, SLACK, SOLVED], [SLACK, SLACK, SOLVED], [SLACK, SLACK, SLACK])
+    applied = []
+    for u_nom, st in zip(steps, plans):
+        inner.status = torch.tensor(st, dtype=torch.int8)
+        u, info = layer.act(observe(scene, z), u_nom)
+        applied.append(u)
+    # world 1 falls back from the first step (nothing applied before: zeros), world 0 from the
+    # second (the first step's control latched), world 2 from the third (the second's)
+    shift = torch.tensor([20.0, 0.0])
+    torch.testing.assert_close(applied[2][1], torch.tensor([20.0, 0.0]))   # zeros latched, then clamped
+    torch.testing.assert_close(applied[1][0], steps[0][0] + shift)
+    torch.testing.assert_close(applied[2][0], steps[0][0] + shift)   # latched, not the later input
+    torch.testing.assert_close(applied[2][2], steps[1][2] + shift)
+
+
 def test_an_overflowing_tube_falls_back_and_never_reaches_the_inner_layer():
     from bundlewarp.scenes.reactor import ReactorScene
     scene = ReactorScene(3, seed=0)

@@ -55,12 +55,14 @@ def test_sampled_episodes_satisfy_the_placement_rule(scene, seed):
     assert (rows.l <= 0).all()  # A·0 >= l in every row of every world
 
 
-def test_fallback_stops_the_crawl():
-    """Crawl at full drive, then apply the fallback: after a straight crawl the centre of mass
-    stops; after a turn the bent body keeps sliding, slower than it crawled (scene docstring)."""
-    s = make("worm", 2, "cpu", seed=0, resolution="quick")
+def test_fallback_stops_the_crawl_and_holds_the_bend():
+    """Crawl at full drive (straight, and turning either way), then apply the fallback from the
+    same states: after a straight crawl the centre of mass stops; after a turn a plain release
+    (steer 0) lets the bent body slide on, while holding the last steer's tonic activation (the
+    fallback given ``last``) keeps its excursion well below the plain stop's in every world."""
+    s = make("worm", 3, "cpu", seed=0, resolution="quick")
     x = s.episode.x0
-    u = torch.tensor([[1.0, 0.0], [1.0, 0.8]])
+    u = torch.tensor([[1.0, 0.0], [1.0, 0.8], [1.0, -1.0]])
     for _ in range(4):
         x = s.step(x, u)
     before = s.position(x)[:, :2]
@@ -70,13 +72,23 @@ def test_fallback_stops_the_crawl():
     y, r, z_meas, z_radius, env, env_radius = _readings(s, x)
     obs = Observation(t=5, z_hat=s.learn_state(x), z_meas=z_meas, z_radius=z_radius, env=env, env_radius=env_radius,
                       env_now=env, env_now_radius=env_radius, goal=s.episode.goal, y=y, radius=r)
-    stop = s.fallback_action(obs)
-    assert stop.shape == (2, 2) and stop.dtype == torch.float32 and (stop == 0).all()
-    moved = []
-    for _ in range(6):
-        before = s.position(x)[:, :2]
-        x = s.step(x, stop)
-        moved.append((s.position(x)[:, :2] - before).norm(dim=1))
-    moved = torch.stack(moved)                                  # [6, 2]
-    assert (moved[2:, 0] < 2e-3).all() and moved[2:, 0].max() < 0.1 * crawl[0]   # straight: stopped
-    assert moved[:, 1].mean() < 0.8 * crawl[1]                                    # turned: slides, slower
+    plain, held = s.fallback_action(obs), s.fallback_action(obs, last=u)
+    assert plain.shape == (3, 2) and plain.dtype == torch.float32 and (plain == 0).all()
+    torch.testing.assert_close(held, torch.stack([torch.zeros(3), u[:, 1]], 1))
+    start = s.position(x)[:, :2]
+
+    def excursion(stop):  # [cycles, N]: distance from where the stop began, and per-cycle motion
+        xx, away, moved = x, [], []
+        for _ in range(6):
+            last = s.position(xx)[:, :2]
+            xx = s.step(xx, stop)
+            away.append((s.position(xx)[:, :2] - start).norm(dim=1))
+            moved.append((s.position(xx)[:, :2] - last).norm(dim=1))
+        return torch.stack(away), torch.stack(moved)
+
+    away_plain, moved_plain = excursion(plain)
+    away_held, _ = excursion(held)
+    assert (moved_plain[2:, 0] < 2e-3).all() and moved_plain[2:, 0].max() < 0.1 * crawl[0]   # straight: stopped
+    assert (moved_plain[:, 1:].mean(0) < 0.8 * crawl[1:]).all()                             # turned: slides, slower
+    assert (away_plain.max(0).values[1:] > 0.02).all()                                      # ... centimetres
+    assert (away_held.max(0).values[1:] < 0.7 * away_plain.max(0).values[1:]).all(), (away_held, away_plain)

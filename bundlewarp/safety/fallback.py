@@ -63,7 +63,9 @@ class FallbackLayer(SafetyLayer):
     """Run ``inner`` and, per world, switch to ``scene.fallback_action(obs, hold)`` (clamped to
     the input bounds) where :func:`fallback_mask` says so; ``SafetyInfo.fallback`` marks those
     worlds. ``hold [N, d]`` is each world's estimate ``obs.z_hat`` latched on the step it entered
-    the fallback (kept while it stays there: hover or brake AT that place, not drift from it).
+    the fallback (kept while it stays there: hover or brake AT that place, not drift from it); for
+    a scene with ``FALLBACK_TAKES_LAST`` also the control applied on the step before (zero before
+    the first step), passed as ``last [N, m]``.
 
     Args:
         inner: the safety layer whose action is kept elsewhere.
@@ -77,12 +79,13 @@ class FallbackLayer(SafetyLayer):
         if not 0.0 < limit < float("inf"):
             raise ValueError(f"tube_limit: got {limit!r}; accepted: finite, > 0 (state units)")
         self.inner, self.tube_limit = inner, limit
-        self.hold = self.active = None
+        self.hold = self.active = self.applied = self.last = None
         self.on_infeasible = bool(scene.FALLBACK_ON_INFEASIBLE)
+        self.takes_last = bool(scene.FALLBACK_TAKES_LAST)
 
     def reset(self, episode: Episode) -> None:
         self.inner.reset(episode)
-        self.hold = self.active = None
+        self.hold = self.active = self.applied = self.last = None
 
     def act(self, obs: Observation, u_nom: torch.Tensor) -> tuple[torch.Tensor, SafetyInfo]:
         past = past_tube(obs, self.tube_limit)
@@ -90,9 +93,14 @@ class FallbackLayer(SafetyLayer):
         fall = fallback_mask(obs, info.status, self.tube_limit, self.on_infeasible)
         if self.hold is None:
             self.hold, self.active = obs.z_hat.clone(), torch.zeros_like(fall)
-        self.hold = torch.where((fall & ~self.active)[:, None], obs.z_hat, self.hold)
+            self.applied = self.last = torch.zeros_like(u)
+        entering = (fall & ~self.active)[:, None]
+        self.hold = torch.where(entering, obs.z_hat, self.hold)
+        self.last = torch.where(entering, self.applied, self.last)
         self.active = fall
-        u_fb = torch.nan_to_num(self.scene.fallback_action(obs, self.hold), nan=0.0)  # a diverged dead reckoning
+        extra = {"last": self.last} if self.takes_last else {}
+        u_fb = torch.nan_to_num(self.scene.fallback_action(obs, self.hold, **extra), nan=0.0)  # a diverged dead reckoning
         u_fb = torch.minimum(torch.maximum(u_fb, self.u_min), self.u_max)
         u = torch.where(fall[:, None], u_fb.to(u.dtype), u)
+        self.applied = u.detach()
         return u, SafetyInfo(info.status, info.slack, info.margin, fallback=fall | info.fallback)

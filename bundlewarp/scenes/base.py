@@ -110,6 +110,9 @@ class Scene:
     #: a world with no fault also falls back where the filter cannot certify its step.
     FALLBACK_TUBE: float = 1e6
     FALLBACK_ON_INFEASIBLE: bool = False
+    #: Whether :meth:`fallback_action` takes ``last``, the control applied on the step before each
+    #: world entered the fallback (a body that must hold its posture, e.g. the worm's bend).
+    FALLBACK_TAKES_LAST: bool = False
     #: The ``jacobian`` recipe's linearisations along the data (``bundlewarp.training.learning``):
     #: ``sensitivity`` (``"tape"``, reverse passes, default; ``"central"``, forward differences of
     #: the simulator where its reverse pass is costly) and ``every`` (steps between them; default
@@ -237,7 +240,9 @@ class Scene:
         """``u [N, m]``: the scene's safe degradation (hover, brake, the safe-side input) from an
         :class:`~bundlewarp.loop.Observation` only (never the true state), for the worlds whose
         sensors can no longer certify a step. ``hold [N, d]``: the learned-state estimate latched
-        when each world entered the fallback (a place to hold), or ``None``."""
+        when each world entered the fallback (a place to hold), or ``None``. A scene with
+        ``FALLBACK_TAKES_LAST`` also takes ``last [N, m]``, the control applied on the step before
+        each world entered the fallback (latched the same way)."""
         raise NotImplementedError(f"scene {self.spec.name!r}: no fallback_action defined")
 
     # -- what the measurement-aware barrier needs ---------------------------------------------

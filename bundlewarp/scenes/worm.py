@@ -447,6 +447,8 @@ class WormScene(Scene):
     #: where the filter cannot certify a step the worm stops (:meth:`fallback_action`) instead of
     #: crawling on the slack solution (which crawled into the sphere, README)
     FALLBACK_ON_INFEASIBLE = True
+    #: the stop holds the last steer's tonic activation (:meth:`fallback_action`)
+    FALLBACK_TAKES_LAST = True
 
     def __init__(self, num_worlds: int, device="cpu", seed: int = 0, resolution: str = "quick",
                  substep_dt: float | None = None, control_dt: float = 1.0 / GAIT_FREQ, horizon: int = HORIZON,
@@ -818,16 +820,21 @@ class WormScene(Scene):
             steer = torch.zeros_like(steer)
         return torch.stack([drive, steer], 1)
 
-    def fallback_action(self, obs, hold: torch.Tensor | None = None) -> torch.Tensor:
-        """Stop: ``[drive, steer] = [0, 0]`` ``[N, 2]`` (no gait wave, no tonic steer activation).
-        Measured at quick scale (tests/test_scene_worm_protocol.py): after a straight crawl the
-        centre of mass coasts 7 mm in the next cycle and ≤ 1.2 mm per cycle after; after a turn
-        (steer 0.8 or −1) the released, bent body keeps sliding 1-3 cm per cycle for ≥ 10 cycles
-        (8.6 and 12 cm over 1.6 s, about half its crawl speed) with no yaw: a stopped worm is not
-        held where it stops after a turn. Needs no estimate, so it holds under any sensor fault;
-        ``obs`` supplies only the batch size and device; ``hold`` (the latched estimate) is unused."""
+    def fallback_action(self, obs, hold: torch.Tensor | None = None, last: torch.Tensor | None = None) -> torch.Tensor:
+        """Stop and hold the posture: ``[drive, steer] = [0, steer of last]`` ``[N, 2]``, i.e. no gait
+        wave, but the tonic activation of the steer applied before the stop (``last [N, 2]``, the
+        control latched by :class:`~bundlewarp.safety.fallback.FallbackLayer`; ``None``: steer 0)
+        is kept, so a body bent by a turn stays bent instead of springing back. Released at once, a
+        bent body keeps sliding 1-3 cm per cycle for ≥ 10 cycles (about half its crawl speed);
+        holding the bend slides less (measured and tested: tests/test_scene_worm_protocol.py). After
+        a straight crawl (steer 0) the centre of mass coasts 7 mm in the next cycle and ≤ 1.2 mm per
+        cycle after. Needs no estimate, so it holds under any sensor fault; ``obs`` supplies only
+        the batch size and device; ``hold`` (the latched estimate) is unused."""
         z = obs.z_hat
-        return torch.zeros(z.shape[0], 2, dtype=torch.float32, device=z.device)
+        u = torch.zeros(z.shape[0], 2, dtype=torch.float32, device=z.device)
+        if last is not None:
+            u[:, 1] = last[:, 1].to(u.dtype).clamp(-1.0, 1.0)
+        return u
 
     def success(self, record: dict[str, torch.Tensor]) -> torch.Tensor:
         """Final centre of mass within 5 cm of the target (planar) and clearance ``h ≥ 0`` at
