@@ -249,6 +249,22 @@ def test_make_rejects_an_unknown_saturation():
         make("grid", saturation="soft")
 
 
+def test_control_bounds_are_made_once_per_device_and_dtype_and_used_by_saturate_and_clamp():
+    from bundlewarp import make
+    from bundlewarp.scenes import smooth_clip
+    scene = make("grid", num_worlds=3, saturation="smooth")
+    spec = scene.spec
+    lo, hi = torch.tensor(spec.control_min), torch.tensor(spec.control_max)
+    u = 2.0 * hi * torch.linspace(-1.0, 1.0, 3 * spec.control_dim).reshape(3, -1)
+    first = scene.control_bounds(u)
+    assert all(a is b for a, b in zip(first, scene.control_bounds(u)))             # kept, not rebuilt
+    assert torch.equal(first[0], lo) and torch.equal(first[1], hi)
+    wide = scene.control_bounds(u.double())
+    assert wide[0].dtype == torch.float64 and torch.equal(wide[1], hi.double())
+    assert torch.equal(scene.saturate(u), smooth_clip(u, lo, hi))
+    assert torch.equal(scene.clamp_control(u), torch.maximum(torch.minimum(u, hi), lo))
+
+
 @pytest.fixture(scope="module")
 def rollout_cost():
     """A 10-step quadrotor rollout cost of commands ``us [T, 2, 3]``, two worlds, one channel each

@@ -150,9 +150,17 @@ class Scene:
         """``u [N, m]`` as :meth:`step` passes it to the plant's own clamp (:meth:`set_saturation`)."""
         if self.saturation == "clip":
             return u
-        lo = torch.tensor(self.spec.control_min, dtype=u.dtype, device=u.device)
-        hi = torch.tensor(self.spec.control_max, dtype=u.dtype, device=u.device)
-        return smooth_clip(u, lo, hi)
+        return smooth_clip(u, *self.control_bounds(u))
+
+    def control_bounds(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(lo [m], hi [m])``: ``spec.control_min/max`` in ``like``'s dtype on its device, made once
+        per (device, dtype) and kept (read every step: do not modify them)."""
+        box = self.__dict__.setdefault("_control_bounds", {})
+        key = (like.device, like.dtype)
+        if key not in box:
+            box[key] = tuple(torch.tensor(b, dtype=like.dtype, device=like.device)
+                             for b in (self.spec.control_min, self.spec.control_max))
+        return box[key]
 
     # -- input checks shared by the scenes -----------------------------------------------------
     def check_tensor(self, name: str, t, width: int) -> None:

@@ -183,7 +183,6 @@ class ProcessScene(Scene):
         self._op = WarpOp(self._integrate_fn, (self.STATE_TYPE, self.CONTROL_TYPE),
                           (((num_worlds, self.ode_dim), self.STATE_TYPE),))
         self._p = None
-        self._control_box: dict = {}  # device -> (lo, hi) of spec's control bounds (clamp_control)
 
     def install_params(self, matrix: torch.Tensor) -> None:
         """Per-world kernel constants ``[N, P]`` (float32, finite)."""
@@ -216,12 +215,8 @@ class ProcessScene(Scene):
         return self.integrate(x, self.clamp_control(self.saturate(u)))
 
     def clamp_control(self, u: torch.Tensor) -> torch.Tensor:
-        """``u`` clamped to the control box (the bounds made once per device: called every step)."""
-        box = self._control_box
-        if u.device not in box:
-            box[u.device] = (torch.tensor(self.spec.control_min, device=u.device),
-                             torch.tensor(self.spec.control_max, device=u.device))
-        lo, hi = box[u.device]
+        """``u`` clamped to the control box (:meth:`control_bounds`)."""
+        lo, hi = self.control_bounds(u)
         return torch.maximum(torch.minimum(u, hi), lo)
 
     def environment_estimate(self, y: torch.Tensor, radius: torch.Tensor, z_meas: torch.Tensor

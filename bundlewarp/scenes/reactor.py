@@ -211,8 +211,7 @@ class ReactorScene(ProcessScene):
         with the constants at their worst: C_A < 0.5 mol/L; the campaign runs at 0.15-0.4).
         Conversion only rises, so a campaign past its target stays past it. ``hold``: unused."""
         n = obs.z_hat.shape[0]
-        lo = torch.tensor(self.spec.control_min, device=obs.z_hat.device)
-        return lo.expand(n, 2).clone()
+        return self.control_bounds(obs.z_hat)[0].expand(n, 2).clone()
 
     def success(self, record: dict[str, torch.Tensor]) -> torch.Tensor:
         """``[N]``: final conversion ≥ 0.85 and every margin ≥ 0 at every step ``t ≥ 1``."""
