@@ -56,3 +56,22 @@ def test_bad_input_is_named(tmp_path, capsys):
     assert "only: unknown benchmark(s) ['nope']" in capsys.readouterr().err
     assert exit_status(["bench", "--only", "filter", "--out", str(tmp_path)]) == 2
     assert "out:" in capsys.readouterr().err
+
+
+def test_sweep_cost_plans_its_run_with_the_sweeps_planner():
+    from bundlewarp.experiments import reproduce as rp
+    bench = load("sweep_cost")
+    cfg, configs = bench.plan("quadrotor", trials=3, methods=["none", "mcbf"])
+    sweep = rp.plan_runs(rp.experiments(), rp.Plan(scale="quick", scenes=("quadrotor",)))
+    assert configs == sweep and cfg.methods == ("none", "mcbf") and cfg.trials == 3 and cfg.seed == 0
+    # the quick sweep's quadrotor horizon (not the protocol's), as every sweep run of the scene has
+    assert cfg.sizes()["horizon"] == rp.HORIZON["quick"]["quadrotor"] == configs[0].sizes()["horizon"]
+    default, _ = bench.plan("quadrotor")
+    assert default.trials == rp.TRIALS["quick"]["quadrotor"] and set(default.methods) == {
+        m for c in configs for m in c.methods}
+    # Σ runs × methods of horizon × CPU per step: a run's own horizon, else the protocol's; uncosted 0
+    runs = [rp.RunConfig(scene="quadrotor", methods=("none", "mcbf"), horizon=10),
+            rp.RunConfig(scene="quadrotor", methods=("none", "gp-mpc"))]
+    assert runs[1].sizes()["horizon"] is None  # the protocol's
+    total = bench.sweep_cpu_seconds(runs, {"none": 1e-3, "mcbf": 2e-3}, 99)
+    assert math.isclose(total, 10 * 3e-3 + 99 * 1e-3)
