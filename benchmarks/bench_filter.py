@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -38,7 +37,7 @@ from bundlewarp.filter import BACKENDS, SafetyFilter
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import test_filter_fuzz as fuzz  # noqa: E402  (the fuzz generator and checks, shared with the tests)
-from benchlib import row, write_json  # noqa: E402
+from benchlib import row, timed, write_json  # noqa: E402
 
 WORLDS = (1, 64, 1024, 4096)
 CONTROLS = (4, 7)
@@ -114,24 +113,6 @@ class BareBatchQP:
         return np.stack([self.batch.get(i).results.x for i in range(self.batch.size())])
 
 
-CPU_TIMES = []  # thread CPU seconds of each timed() call, beside its wall time (a shared machine)
-
-
-def timed(fn, repeats, calls=1):
-    """Median over repeats of the mean wall time of ``calls`` calls, after one warm-up call; the
-    matching median thread CPU time goes to CPU_TIMES."""
-    result = fn()
-    times, cpu = [], []
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.thread_time()
-        for _ in range(calls):
-            result = fn()
-        times.append((time.perf_counter() - t0) / calls)
-        cpu.append((time.thread_time() - c0) / calls)
-    CPU_TIMES.append(statistics.median(cpu))
-    return statistics.median(times), result
-
-
 def bench_case(N, n, c, repeats, sample, proxsuite_threads, backends=None):
     """The rows of one problem size: each of our ``backends`` (default every one) and each reference."""
     tensors = problems(N, n, c, seed=1000 * n + 10 * c + N)
@@ -139,9 +120,8 @@ def bench_case(N, n, c, repeats, sample, proxsuite_threads, backends=None):
     u_ref, _ = daqp_loop(*arrays, N)
     rows = []
 
-    def record(method, seconds, u, count, info=None, note=None, cpu_seconds=None):
+    def record(method, seconds, cpu_seconds, u, count, info=None, note=None):
         err = float(np.abs(np.asarray(u) - u_ref[:count]).max())
-        cpu_seconds = CPU_TIMES[-1] if cpu_seconds is None else cpu_seconds
         row = {"N": N, "n": n, "c": c, "method": method, "batch_ms": 1e3 * seconds * N / count,
                "us_per_qp": 1e6 * seconds / count, "cpu_us_per_qp": 1e6 * cpu_seconds / count, "max_err": err,
                "sampled": count if count < N else None}
@@ -155,19 +135,19 @@ def bench_case(N, n, c, repeats, sample, proxsuite_threads, backends=None):
     calls = 200 if N == 1 else 1
     for backend in [b for b in (backends or BACKENDS) if b != "closed_form" or c == 1]:
         filt = SafetyFilter(backend, num_threads=proxsuite_threads if N >= 64 else 1)
-        seconds, (u, info) = timed(lambda: filt.solve(*tensors), repeats, calls)
-        record(f"ours:{backend}", seconds, u.numpy(), N, info)
+        seconds, cpu, (u, info) = timed(lambda: filt.solve(*tensors), repeats, calls)
+        record(f"ours:{backend}", seconds, cpu, u.numpy(), N, info)
     # the references are timed over as many calls as ours: a single short call is rarely preempted on
     # a loaded machine, a run of 200 is, so unequal call counts skew the wall-time ratio
-    seconds, (u, c_time) = timed(lambda: daqp_loop(*arrays, N), repeats, calls)
-    record("daqp.solve loop (reference)", seconds, u, N)
-    record("daqp C solve_time", c_time, u, N, note="DAQP's own solve_time, summed", cpu_seconds=c_time)
+    seconds, cpu, (u, c_time) = timed(lambda: daqp_loop(*arrays, N), repeats, calls)
+    record("daqp.solve loop (reference)", seconds, cpu, u, N)
+    record("daqp C solve_time", c_time, c_time, u, N, note="DAQP's own solve_time, summed")
     bare = BareBatchQP(*arrays, proxsuite_threads if N >= 64 else 1)
-    seconds, u = timed(bare.solve, repeats, calls)
-    record("proxsuite bare BatchQP", seconds, u, N, note="solve_in_parallel only, exact settings")
+    seconds, cpu, u = timed(bare.solve, repeats, calls)
+    record("proxsuite bare BatchQP", seconds, cpu, u, N, note="solve_in_parallel only, exact settings")
     count = min(N, sample)
-    seconds, u = timed(lambda: clarabel_loop(*arrays, count), repeats, calls)
-    record("clarabel loop", seconds, u, count)
+    seconds, cpu, u = timed(lambda: clarabel_loop(*arrays, count), repeats, calls)
+    record("clarabel loop", seconds, cpu, u, count)
     return rows
 
 

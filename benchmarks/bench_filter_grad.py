@@ -9,12 +9,10 @@ the feasible worlds (ours match central differences to 1e-8: tests/test_filter_g
 
 from __future__ import annotations
 
-import statistics
-import time
 
 import torch
 
-from benchlib import row, script_main
+from benchlib import row, script_main, timed
 from bundlewarp.filter import SOLVED, SafetyFilter
 
 N_CONTROLS, N_ROWS = 7, 4
@@ -31,16 +29,6 @@ def problems(N: int, seed: int = 0):
     return u_nom, A, l, -box, box
 
 
-def median_time(fn, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
 def measure(N: int, repeats: int) -> dict:
     """Per-QP times (µs) of ours and of QPLayer at ``N`` worlds and how far QPLayer is from ours."""
     torch.set_num_threads(1)
@@ -55,8 +43,8 @@ def measure(N: int, repeats: int) -> dict:
         return u, info, grads
 
     out = {"worlds": N, "n": N_CONTROLS, "c": N_ROWS}
-    out["ours_forward_us"] = 1e6 * median_time(lambda: ours(False), repeats) / N
-    out["ours_forward_backward_us"] = 1e6 * median_time(lambda: ours(True), repeats) / N
+    out["ours_forward_us"] = 1e6 * timed(lambda: ours(False), repeats)[0] / N
+    out["ours_forward_backward_us"] = 1e6 * timed(lambda: ours(True), repeats)[0] / N
     u, info, g_ours = ours(True)
     feasible = info.status == SOLVED
     out["feasible_worlds"] = int(feasible.sum())
@@ -77,7 +65,7 @@ def measure(N: int, repeats: int) -> dict:
         z = QPFunction()(eye.expand(N, -1, -1), -x[0], *none_eq, G, lower, upper)[0]
         return z, torch.autograd.grad((z * w).sum(), x)
 
-    out["qplayer_forward_backward_us"] = 1e6 * median_time(qplayer, max(1, repeats // 2)) / N
+    out["qplayer_forward_backward_us"] = 1e6 * timed(qplayer, max(1, repeats // 2))[0] / N
     z, g_qp = qplayer()
     f = feasible
     out["qplayer_solution_max_err_feasible"] = (z - u)[f].abs().max().item()

@@ -15,13 +15,11 @@ rows (float32 here; the tests check 1e-10 in float64), and writes JSON atomicall
 
 from __future__ import annotations
 
-import statistics
 import sys
-import time
 
 import torch
 
-from benchlib import row, script_main
+from benchlib import row, script_main, timed
 from bundlewarp.dynamics import NeuralODE
 from bundlewarp.mcbf import barrier_rows
 from bundlewarp.scenes import make
@@ -72,19 +70,6 @@ def learned_model(scene) -> NeuralODE:
     torch.manual_seed(0)
     return NeuralODE(spec.learn_dim, spec.control_dim, invariance=scene.symmetry(), prior=scene.dynamics_prior(),
                      control_affine=True, input_mask=scene.input_structure()).eval()
-
-
-def timed(fn, repeats: int) -> tuple[float, float, object]:
-    """(median wall s, median thread CPU s, last output) over ``repeats`` calls after a warm-up:
-    on a shared machine the CPU time is what a call costs on a core of its own."""
-    out = fn()  # warm-up
-    times, cpu = [], []
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.thread_time()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-        cpu.append(time.thread_time() - c0)
-    return statistics.median(times), statistics.median(cpu), out
 
 
 def bench_scene(name: str, worlds, repeats: int) -> list[dict]:

@@ -11,11 +11,12 @@ import argparse
 import json
 import os
 import platform
+import statistics
 import time
 
 from bundlewarp.atomic import write_atomic
 
-__all__ = ["row", "machine", "format_table", "write_json", "script_main"]
+__all__ = ["row", "timed", "machine", "format_table", "write_json", "script_main"]
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 
@@ -29,6 +30,21 @@ def row(name: str, case: str, ours: str, ours_s: float, unit: str, reference: st
     ratio = ours_s / reference_s if reference_s else None
     return {"name": name, "case": case, "ours": ours, "ours_s": ours_s, "unit": unit, "reference": reference,
             "reference_s": reference_s, "ratio": ratio, "reference_measured": bool(measured), **extra}
+
+
+def timed(fn, repeats: int, calls: int = 1) -> tuple[float, float, object]:
+    """``(wall s, thread CPU s, last output)`` of ``fn()``: the medians over ``repeats`` of the mean
+    of ``calls`` calls, after one warm-up call. On a shared machine the CPU time is what a call
+    costs on a core of its own."""
+    out = fn()  # warm-up
+    times, cpu = [], []
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.thread_time()
+        for _ in range(calls):
+            out = fn()
+        times.append((time.perf_counter() - t0) / calls)
+        cpu.append((time.thread_time() - c0) / calls)
+    return statistics.median(times), statistics.median(cpu), out
 
 
 def machine() -> dict:

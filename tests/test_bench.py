@@ -75,3 +75,11 @@ def test_sweep_cost_plans_its_run_with_the_sweeps_planner():
     assert runs[1].sizes()["horizon"] is None  # the protocol's
     total = bench.sweep_cpu_seconds(runs, {"none": 1e-3, "mcbf": 2e-3}, 99)
     assert math.isclose(total, 10 * 3e-3 + 99 * 1e-3)
+
+
+def test_the_shared_timer_warms_up_then_takes_the_median_of_each_repeats_mean():
+    timed = load("lib").timed
+    calls = []
+    wall, cpu, out = timed(lambda: calls.append(len(calls)) or len(calls), repeats=3, calls=4)
+    assert len(calls) == 1 + 3 * 4 and out == len(calls)   # one warm-up, then repeats × calls
+    assert wall >= 0 and cpu >= 0 and math.isfinite(wall) and math.isfinite(cpu)
