@@ -57,6 +57,29 @@ def test_theta_hat_follows_the_update_law():
     assert torch.allclose(layer.theta[:, 0], want2, atol=1e-12)
 
 
+def test_the_rows_regressor_is_the_row_gradient_times_the_models_regressor():
+    """``regressor`` (∂h/∂x·Y, the update law's) and ``parameter_set``'s ``Y`` share one layout:
+    on a model with two inputs and two driven channels, grad·Y equals the rows' regressor."""
+    from bundlewarp.mcbf import _model_jacobians
+    from bundlewarp.safety.adaptive import ParameterLayout, regressor
+
+    spec = SceneSpec("plane", 4, 2, 4, 4, 2, dt=0.01, horizon=10, control_min=(-1.0, -1.0),
+                     control_max=(1.0, 1.0), constraint_names=("a", "b"), goal_tolerance=0.1)
+    scene = SimpleNamespace(spec=spec, barrier=lambda z, env: torch.stack([1.0 - z[:, 0] ** 2, 2.0 + z[:, 1]], 1))
+    mix = torch.tensor([[1.0, 0.5], [-0.3, 2.0]])
+    plane = lambda z, u: torch.cat([z[:, 2:], u @ mix.T * (1.0 + z[:, :1] ** 2) - 0.1 * z[:, 2:]], 1)  # noqa: E731
+    g = torch.Generator().manual_seed(4)
+    z, u = torch.randn(3, 4, generator=g), torch.randn(3, 2, generator=g)
+    rows = lie_rows(scene, plane, z, torch.zeros(3, 1), u, 2.0, 2.0)
+    layout = ParameterLayout.of(spec)
+    _, _, ju = _model_jacobians(plane, z, u, 2)                                   # [N, k, m]
+    Y = layout.columns(ju * u[:, None], torch.eye(2).expand(3, 2, 2), z[:, None, 2:])  # [N, k, p]
+    assert layout.size == 6 and Y.shape == (3, 2, 6)
+    assert torch.allclose(regressor(rows, u), rows.grad @ Y)
+    theta = torch.arange(6.0)
+    assert torch.equal(layout.gains(theta), theta[:2])
+
+
 def test_parameter_set_recovers_known_constants_from_data():
     # four worlds: ẍ = g_w u + β_w − d_w v; their deviations from the model ẍ = u are (g_w − 1, β_w, −d_w)
     g = torch.Generator().manual_seed(0)

@@ -38,6 +38,8 @@ gets κ for ``h_floor`` (its H(0) may then be negative: no guarantee for that ro
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
 from ..loop import Observation
@@ -48,12 +50,44 @@ from .cbf import CBFLayer, FilterSettings
 from .lie import LieRows, lie_rows
 from .residual_data import residual_samples
 
-__all__ = ["ParameterSet", "parameter_set", "regressor", "AdaptiveCBFLayer"]
+__all__ = ["ParameterLayout", "ParameterSet", "parameter_set", "regressor", "AdaptiveCBFLayer"]
+
+
+@dataclass(frozen=True)
+class ParameterLayout:
+    """The order of θ, defined here once: ``[gain per input (m), bias per driven channel (k),
+    damping per driven channel on its rate (k)]``, ``p = m + 2k``."""
+
+    inputs: int
+    channels: int
+
+    @classmethod
+    def of(cls, spec) -> "ParameterLayout":
+        """The layout of a scene: its inputs and the channels the model drives (q̈ at relative
+        degree 2, every channel at degree 1)."""
+        k = spec.learn_dim - spec.config_dim if spec.relative_degree == 2 else spec.learn_dim
+        return cls(spec.control_dim, k)
+
+    @property
+    def size(self) -> int:
+        return self.inputs + 2 * self.channels
+
+    @staticmethod
+    def columns(input_terms: torch.Tensor, channel: torch.Tensor, rate: torch.Tensor) -> torch.Tensor:
+        """The regressor's columns ``[..., p]`` in this order: ``input_terms [..., m]`` (each input's
+        term of the model, ``∂f̂/∂u_k·u_k``, as seen through ``channel``), ``channel [..., k]`` (what a
+        unit error of each driven channel adds: the identity for ``Y`` itself, a row's gradient for
+        ``∂h/∂x·Y``) and ``rate [..., k]`` (broadcast against ``channel``)."""
+        return torch.cat([input_terms, channel, channel * rate], -1)
+
+    def gains(self, theta: torch.Tensor) -> torch.Tensor:
+        """The input gains ``[..., m]`` of ``theta [..., p]``."""
+        return theta[..., :self.inputs]
 
 
 class ParameterSet:
-    """A box ``lo ≤ θ ≤ hi`` (``[p]`` each, ``lo ≤ 0 ≤ hi``) of the unknown parameters, ordered
-    ``[gain per input (m), bias per driven channel (k), damping per driven channel (k)]``."""
+    """A box ``lo ≤ θ ≤ hi`` (``[p]`` each, ``lo ≤ 0 ≤ hi``) of the unknown parameters, in the order
+    of :class:`ParameterLayout`."""
 
     def __init__(self, lo: torch.Tensor, hi: torch.Tensor):
         if lo.shape != hi.shape or lo.ndim != 1 or not (torch.isfinite(lo).all() and torch.isfinite(hi).all()):
@@ -69,9 +103,9 @@ class ParameterSet:
 
 
 def regressor(rows: LieRows, u: torch.Tensor) -> torch.Tensor:
-    """``∂h/∂x · Y(z, u)`` ``[N, c, p]`` for the parameter layout of :class:`ParameterSet`, from the
-    rows' input terms ``A``, gradients and rates, at the control ``u [N, m]``."""
-    return torch.cat([rows.A * u[:, None], rows.grad, rows.grad * rows.rate[:, None]], -1)
+    """``∂h/∂x · Y(z, u)`` ``[N, c, p]`` (:class:`ParameterLayout`), from the rows' input terms ``A``,
+    gradients and rates, at the control ``u [N, m]``."""
+    return ParameterLayout.columns(rows.A * u[:, None], rows.grad, rows.rate[:, None])
 
 
 def parameter_set(data: dict, model, scene: Scene, widen: float = 0.25, ridge: float = 0.1, min_gain: float = -0.5,
@@ -92,10 +126,11 @@ def parameter_set(data: dict, model, scene: Scene, widen: float = 0.25, ridge: f
     first = spec.config_dim if spec.relative_degree == 2 else 0
     rs = residual_samples(data, model, first, window=window, max_per_world=max_per_world)
     _, _, ju = _model_jacobians(model, rs.z, rs.u, first)                       # [S, k, m]
-    k = ju.shape[1]
+    layout = ParameterLayout.of(spec)
+    k = layout.channels
     rate = rs.z[:, spec.config_dim:] if spec.relative_degree == 2 else rs.z
     eye = torch.eye(k, dtype=rs.z.dtype, device=rs.z.device).expand(len(rs.z), k, k)
-    Y = torch.cat([ju * rs.u[:, None], eye, torch.diag_embed(rate)], -1)         # [S, k, p]
+    Y = layout.columns(ju * rs.u[:, None], eye, rate[:, None])                  # [S, k, p]
     n = int(rs.world.max()) + 1
     fits = []
     for w in range(n):  # one small least-squares problem per data world (a fit, not a rollout)
@@ -109,8 +144,7 @@ def parameter_set(data: dict, model, scene: Scene, widen: float = 0.25, ridge: f
     lo, hi = th.amin(0), th.amax(0)
     pad = widen * (hi - lo)
     lo, hi = (lo - pad).clamp_max(0.0), (hi + pad).clamp_min(0.0)
-    m = spec.control_dim
-    lo = torch.cat([lo[:m].clamp_min(min_gain), lo[m:]])
+    lo = torch.cat([layout.gains(lo).clamp_min(min_gain), lo[layout.inputs:]])
     return ParameterSet(lo, hi)
 
 
@@ -134,12 +168,11 @@ class AdaptiveCBFLayer(CBFLayer):
             raise ValueError(f"budget: got {budget}; accepted: 0 < budget < 1")
         if not h_floor > 0:
             raise ValueError(f"h_floor: got {h_floor}; accepted: > 0")
-        spec = scene.spec
-        k = spec.learn_dim - spec.config_dim if spec.relative_degree == 2 else spec.learn_dim
-        if (params.lo[:spec.control_dim] <= -1).any():
+        self.layout = ParameterLayout.of(scene.spec)
+        if (self.layout.gains(params.lo) <= -1).any():
             raise ValueError("params: a gain bound <= -1 would flip the input's sign; accepted: lo > -1 for the gains")
-        if params.lo.shape[0] != spec.control_dim + 2 * k:
-            raise ValueError(f"params: {params.lo.shape[0]} parameters; accepted: {spec.control_dim + 2 * k} "
+        if params.lo.shape[0] != self.layout.size:
+            raise ValueError(f"params: {params.lo.shape[0]} parameters; accepted: {self.layout.size} "
                              f"(gain per input, bias and damping per driven channel)")
         dev = scene.device
         self.params = ParameterSet(params.lo.to(dev), params.hi.to(dev))
@@ -151,7 +184,7 @@ class AdaptiveCBFLayer(CBFLayer):
 
     def act(self, obs: Observation, u_nom: torch.Tensor) -> tuple[torch.Tensor, SafetyInfo]:
         u_nom = torch.minimum(torch.maximum(u_nom, self.u_min), self.u_max)
-        s, m = self.settings, u_nom.shape[1]
+        s = self.settings
         rows = lie_rows(self.scene, self.model, obs.z_meas, obs.env, u_nom, s.alpha1, s.alpha2)
         p = self.params.lo.shape[0]
         if self.theta is None:  # Γ_j sized so that c_j = ρ h_j(x0): H_j(0) ≥ 0 for every θ in Θ
@@ -162,10 +195,9 @@ class AdaptiveCBFLayer(CBFLayer):
             self.offset = p / (2.0 * kappa)
             self.theta = torch.zeros(n, c, p, dtype=rows.h.dtype, device=rows.h.device)
         lam = self.theta                                   # Λ = θ̂: h_a does not depend on θ̂
-        k = rows.grad.shape[-1]
-        gain, bias, damp = lam[..., :m], lam[..., m:m + k], lam[..., m + k:]
-        A = rows.A * (1.0 + gain)
-        extra = (rows.grad * bias).sum(-1) + (rows.grad * rows.rate[:, None] * damp).sum(-1)
+        # ∂h/∂x·Y·Λ = (A ∘ gains)·u + the regressor's u-free columns (bias, damping)·Λ
+        A = rows.A * (1.0 + self.layout.gains(lam))
+        extra = (regressor(rows, torch.zeros_like(u_nom)) * lam).sum(-1)
         if self.relaxed:
             l, raised = rows.bound(extra, self.offset), rows.gain * self.offset
         else:
