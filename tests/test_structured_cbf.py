@@ -57,3 +57,21 @@ def test_each_filtered_episode_is_learned_from():
     h2, _ = push_at_wall(layer, gain, PUSH, steps=250)
     assert layer.episodes == 1 and sum(len(x.z) for x in layer.samples) > n1
     assert (h1 < -0.01).all() and (h2 > h1 + 0.01).all()
+
+
+def test_residual_samples_name_a_non_finite_field_and_ignore_the_radii():
+    from bundlewarp.safety.residual_data import residual_samples
+
+    data = episodes_data(PUSH, worlds=2, steps=40)
+    base = residual_samples(data, model, 1, window=5)
+    # the samples carry no weights: radii, even unusable ones, change nothing
+    blind = dict(data, z_radius=torch.full_like(data["z_radius"], float("nan")))
+    assert torch.equal(residual_samples(blind, model, 1, window=5).residual, base.residual)
+    no_radius = {k: v for k, v in data.items() if k != "z_radius"}
+    assert torch.equal(residual_samples(no_radius, model, 1, window=5).residual, base.residual)
+    assert base.residual.shape == (2 * (40 + 1 - 5), 1) and torch.isfinite(base.residual).all()
+    for name in ("z_meas", "u"):
+        bad = {k: v.clone() for k, v in data.items()}
+        bad[name][3, 1, 0] = float("nan")
+        with pytest.raises(ValueError, match=rf"data\['{name}'\]: 1 non-finite entries"):
+            residual_samples(bad, model, 1, window=5)

@@ -117,13 +117,12 @@ class StructuredCBFLayer(CBFLayer):
         rec = self._record
         if rec is not None and len(rec["u"]) > self.window:  # learn from the episode just run
             # z at steps 0..T−1 with the controls applied there: the last control has no next state
-            radius = torch.nan_to_num(torch.stack(rec["r"]), posinf=0.0)   # (only the targets' weights)
-            data = {"z_meas": torch.stack(rec["z"]), "z_radius": radius, "u": torch.stack(rec["u"][:-1]),
+            data = {"z_meas": torch.stack(rec["z"]), "u": torch.stack(rec["u"][:-1]),
                     "dt": torch.tensor(self.scene.spec.dt)}
             self.samples.append(self._samples(data))
             self.residual = fit_residual(self._all(), **self.fit)
             self.episodes += 1
-        self._record = {"z": [], "r": [], "u": []}
+        self._record = {"z": [], "u": []}
 
     def act(self, obs: Observation, u_nom: torch.Tensor) -> tuple[torch.Tensor, SafetyInfo]:
         u_nom = torch.minimum(torch.maximum(u_nom, self.u_min), self.u_max)
@@ -136,6 +135,5 @@ class StructuredCBFLayer(CBFLayer):
         u, info = self.solve(u_nom, rows.A + b, rows.bound(a), torch.zeros_like(a))
         if self._record is not None:
             self._record["z"].append(obs.z_meas)
-            self._record["r"].append(obs.z_radius)
             self._record["u"].append(u.detach())
         return u, info
