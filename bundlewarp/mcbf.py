@@ -271,19 +271,24 @@ def _batch_independent(barrier: Callable, model: Callable, z: torch.Tensor, env:
     return c
 
 
-def _model_jacobians(model, z, u, first: int):
+def _model_jacobians(model, z, u, first: int, wrt_z: bool = True):
     """The model's output ``ż[:, first:]`` ``[N, k]`` at ``(z, u)`` and its Jacobians ``∂/∂z
-    [N, k, d]``, ``∂/∂u [N, k, m]``: one model evaluation and one batched (vmapped) backward
-    over the k outputs."""
+    [N, k, d]`` (``None`` unless ``wrt_z``), ``∂/∂u [N, k, m]``: one model evaluation and one
+    batched (vmapped) backward over the k outputs. Without ``wrt_z`` the graph holds only what
+    depends on u (for a control-affine model a small part: its z-dependent terms are constants)."""
     with torch.enable_grad():
-        zz = z.detach().requires_grad_(True)
+        zz = z.detach().requires_grad_(wrt_z)
         uu = u.detach().requires_grad_(True)
         f = model(zz, uu)[:, first:]
         k = f.shape[1]
         eye = torch.eye(k, dtype=f.dtype, device=f.device)[:, None, :].expand(k, *f.shape)
-        jz, ju = torch.autograd.grad(f, (zz, uu), grad_outputs=eye, is_grads_batched=True, allow_unused=True)
-    jz = torch.zeros(k, *zz.shape, dtype=zz.dtype, device=zz.device) if jz is None else jz
+        inputs = (zz, uu) if wrt_z else (uu,)
+        grads = torch.autograd.grad(f, inputs, grad_outputs=eye, is_grads_batched=True, allow_unused=True)
+    jz, ju = grads if wrt_z else (None, grads[0])
     ju = torch.zeros(k, *uu.shape, dtype=uu.dtype, device=uu.device) if ju is None else ju
+    if not wrt_z:
+        return f.detach(), None, ju.transpose(0, 1)
+    jz = torch.zeros(k, *zz.shape, dtype=zz.dtype, device=zz.device) if jz is None else jz
     return f.detach(), jz.transpose(0, 1), ju.transpose(0, 1)
 
 
