@@ -125,7 +125,7 @@ def parameter_set(data: dict, model, scene: Scene, widen: float = 0.25, ridge: f
     spec = scene.spec
     first = spec.config_dim if spec.relative_degree == 2 else 0
     rs = residual_samples(data, model, first, window=window, max_per_world=max_per_world)
-    _, _, ju = _model_jacobians(model, rs.z, rs.u, first, wrt_z=False)                       # [S, k, m]
+    _, _, ju = _model_jacobians(model, rs.z, rs.u, first, wrt_z=False)          # [S, k, m]
     layout = ParameterLayout.of(spec)
     k = layout.channels
     rate = rs.z[:, spec.config_dim:] if spec.relative_degree == 2 else rs.z
