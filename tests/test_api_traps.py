@@ -263,6 +263,15 @@ def test_control_bounds_are_made_once_per_device_and_dtype_and_used_by_saturate_
     assert wide[0].dtype == torch.float64 and torch.equal(wide[1], hi.double())
     assert torch.equal(scene.saturate(u), smooth_clip(u, lo, hi))
     assert torch.equal(scene.clamp_control(u), torch.maximum(torch.minimum(u, hi), lo))
+    # on the base Scene: every scene has them, not only the process scenes
+    from bundlewarp.scenes.base import Scene, SceneSpec
+
+    class Bare(Scene):
+        spec = SceneSpec("bare", 1, 2, 1, 2, 1, dt=0.1, horizon=1, control_min=(-1.0, 0.0), control_max=(1.0, 2.0),
+                         constraint_names=("c",), goal_tolerance=0.1)
+
+    clamped = Bare().clamp_control(torch.tensor([[-3.0, 3.0], [0.5, 1.0]]))
+    assert torch.equal(clamped, torch.tensor([[-1.0, 2.0], [0.5, 1.0]]))
 
 
 @pytest.fixture(scope="module")

@@ -162,6 +162,11 @@ class Scene:
                              for b in (self.spec.control_min, self.spec.control_max))
         return box[key]
 
+    def clamp_control(self, u: torch.Tensor) -> torch.Tensor:
+        """``u [N, m]`` clamped to the control box (:meth:`control_bounds`)."""
+        lo, hi = self.control_bounds(u)
+        return torch.maximum(torch.minimum(u, hi), lo)
+
     # -- input checks shared by the scenes -----------------------------------------------------
     def check_tensor(self, name: str, t, width: int) -> None:
         """Raise unless ``t`` is a finite float32 ``[N, width]`` tensor on the scene's device."""

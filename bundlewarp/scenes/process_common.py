@@ -214,11 +214,6 @@ class ProcessScene(Scene):
         self.check_tensor("u", u, self.spec.control_dim)
         return self.integrate(x, self.clamp_control(self.saturate(u)))
 
-    def clamp_control(self, u: torch.Tensor) -> torch.Tensor:
-        """``u`` clamped to the control box (:meth:`control_bounds`)."""
-        lo, hi = self.control_bounds(u)
-        return torch.maximum(torch.minimum(u, hi), lo)
-
     def environment_estimate(self, y: torch.Tensor, radius: torch.Tensor, z_meas: torch.Tensor
                              ) -> tuple[torch.Tensor, torch.Tensor]:
         """No spatial environment: the constraints are fixed bands. ``(zeros [N, 1], zeros [N])``."""
