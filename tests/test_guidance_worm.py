@@ -161,3 +161,89 @@ def test_reaches_protocol_targets_on_the_crawl_model():
 
     dist_field, _ = run(circulate)
     assert int((dist_field <= s.spec.goal_tolerance).sum()) < int((dist <= s.spec.goal_tolerance).sum())
+
+
+def test_stop_margin_bounds_the_filter_rows_margin_at_rest(scene):
+    """``stop_margin`` (plus the estimate's radius) bounds, in metres, what the measurement-aware
+    HOCBF row of the capsule barrier subtracts for a body at rest (``barrier_rows`` on the crawl
+    prior, seeded random poses, radii and model-error bounds), and is not looser than 3x."""
+    from bundlewarp.mcbf import barrier_rows
+    from bundlewarp.policies.guidance_worm import stop_margin
+
+    g = torch.Generator().manual_seed(3)
+    n = scene.num_worlds
+    a1, a2 = scene.CBF_GAINS["alpha1"], scene.CBF_GAINS["alpha2"]
+    for _ in range(16):
+        z = torch.zeros(n, 6)
+        z[:, :2] = torch.rand(n, 2, generator=g) - 0.5
+        z[:, 2] = (torch.rand(n, generator=g) - 0.5) * 2 * math.pi
+        angle = torch.rand(n, generator=g) * 2 * math.pi
+        reach = 0.25 + 0.4 * torch.rand(n, generator=g)                  # centre 0.25-0.65 m away
+        env = torch.cat([z[:, :2] + reach[:, None] * torch.stack([torch.cos(angle), torch.sin(angle)], 1),
+                         z[:, :2] + 5.0], 1)                              # the second obstacle far away
+        z_radius = torch.tensor([3e-3, 3e-3, 0.01, 0.02, 0.02, 0.05]) * (0.2 + torch.rand(n, 6, generator=g))
+        env_radius = 0.02 + 0.04 * torch.rand(n, 2, generator=g)
+        model_error = torch.tensor([0.01, 0.01, 0.02, 0.05, 0.1, 0.1]) * (0.2 + torch.rand(6, generator=g))
+        rows = barrier_rows(scene.barrier, scene.dynamics_prior(), z, env, torch.zeros(n, 2), 3, 2, alpha1=a1,
+                            alpha2=a2, z_radius=z_radius, env_radius=env_radius, model_error=model_error)
+        need = rows.margin[:, 0] / (a1 * a2)                              # metres of barrier
+        bound = env_radius[:, 0] + stop_margin(z_radius, model_error, a1, a2)
+        assert (need <= bound + 1e-5).all(), (need, bound)
+        assert (need >= 0.35 * bound).all(), (need, bound)  # first order, not vacuous
+
+
+def test_with_the_model_error_the_detour_keeps_a_stop_certifiable(scene):
+    """Given the filter's model-error bound, the guidance's detour on the crawl model keeps the
+    capsule barrier above the estimate's radius plus the rows' margin at rest, so the filter's rows
+    would accept a stop anywhere along it; without it the detour comes closer than that."""
+    from bundlewarp.policies.guidance_worm import stop_margin
+
+    n = 4
+    z0 = _pose(n, [-0.6, 0.0], 0.0)
+    z0[:, 2] = torch.tensor([0.0, 0.1, -0.1, 0.05])
+    goal = torch.tensor([[0.6, 0.0, 0.0]]).expand(n, 3)
+    centres = torch.tensor([[[0.1, 0.02], [0.1, 0.9]]]).expand(n, 2, 2)
+    model_error = torch.tensor([0.008, 0.01, 0.023, 0.052, 0.108, 0.098])   # the quick fd model's (README)
+    rest = float(stop_margin(torch.zeros(1, 6), model_error, scene.CBF_GAINS["alpha1"], scene.CBF_GAINS["alpha2"]))
+    worst = {}
+    for given in (True, False):
+        policy = WormGuidance(scene, model_error=model_error if given else None)
+        policy.reset(goal)
+        z, worst[given] = _crawl(scene, policy, z0, centres, goal, 150, scene.spec.dt)
+    assert worst[True] - 0.035 >= rest, (worst, rest)
+    assert worst[False] - 0.035 < rest
+    assert float((z[:, :2] - goal[:, :2]).norm(dim=1).max()) < 0.05   # still reaches the target
+
+
+def test_hysteresis_stops_the_steer_chattering_along_the_clear_set():
+    """Protocol episodes on the crawl model with estimates jittered within the sensors' radii
+    (seeded): without the hysteresis band the steer flips sign again and again along the boundary
+    of the clear set (measured on the MPM too); with it, it reverses less than half as often, and
+    the capsule stays clear of the inflated estimates."""
+    from bundlewarp.scenes.worm import PRIOR_YAW, TURN_RADIUS, GaitPrior
+
+    n = 4
+    s = make("worm", n, "cpu", seed=0, resolution="quick")
+    ep = s.reset(0)
+    plant = GaitPrior(speed=TURN_RADIUS * PRIOR_YAW)
+    env = ep.obstacles[:, :, :2].reshape(n, -1)
+    radius = torch.full((n, 1), 0.045)
+    jitter = torch.tensor([3e-3, 3e-3, 0.01, 0.01, 0.01, 0.02])    # pose and rate radii
+    flips = {}
+    for band in (0.0, None):
+        policy = WormGuidance(s) if band is None else WormGuidance(s, hysteresis=band)
+        policy.reset(ep.goal)
+        g = torch.Generator().manual_seed(1)
+        z, prev, count, worst = s.learn_state(ep.x0), torch.zeros(n), torch.zeros(n), math.inf
+        for _ in range(100):
+            noise = (2 * torch.rand(n, 6, generator=g) - 1) * jitter
+            u = policy.act(_observation(z + noise, env, radius, ep.goal))
+            sign = torch.sign(u[:, 1]) * (u[:, 1].abs() > 0.5)
+            count += ((sign * prev) < 0).float()
+            prev = torch.where(sign != 0, sign, prev)
+            z = z + s.spec.dt * plant(z, u)
+            worst = min(worst, float((s.barrier(z, env)[:, 0] - radius[:, 0]).min()))
+        flips[band] = count
+        assert worst > 0.0
+    assert flips[0.0].sum() >= 10, flips                           # the chatter is there without the band
+    assert flips[None].sum() <= 0.5 * flips[0.0].sum(), flips

@@ -344,7 +344,7 @@ def _stage_eval(cfg: RunConfig, out: str, method_name: str, model, process_var, 
     method = get_method(method_name)
     say(f"[eval:{method_name}] {cfg.trials} trials, nominal {nominal}")
     t0 = time.time()
-    policy = make_policy(nominal, scene, episode, checkpoint=cfg.policy_checkpoint)
+    policy = make_policy(nominal, scene, episode, checkpoint=cfg.policy_checkpoint, model_error=model_error)
     rec = run_episode(scene, episode, method, model, process_var, seed=cfg.seed + 2000,
                       faults=[parse_fault(f) for f in faults],
                       settings=FilterSettings(*cfg.gains()), steps=cfg.sizes()["horizon"],

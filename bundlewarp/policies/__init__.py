@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import importlib
+import inspect
 
 from ..scenes.base import Episode, Scene
 from .base import Policy, StraightPolicy, policy_observation
@@ -17,7 +18,8 @@ from .base import Policy, StraightPolicy, policy_observation
 __all__ = ["Policy", "StraightPolicy", "policy_observation", "GUIDANCE", "NOMINALS", "TRAINED_NOMINALS", "make_policy"]
 
 #: scene name -> ``"module:Class"`` (in this package) of its obstacle-aware guidance, a
-#: ``Policy`` built as ``Class(scene)``; imported when asked for
+#: ``Policy`` built as ``Class(scene)`` (plus ``model_error=`` where the class takes it); imported
+#: when asked for
 GUIDANCE: dict[str, str] = {
     "franka": "guidance_franka:FrankaGuidance",
     "quadrotor": "guidance_quadrotor:QuadrotorGuidance",
@@ -30,10 +32,13 @@ NOMINALS = ("straight", "guidance", "sac")
 TRAINED_NOMINALS = ("sac",)
 
 
-def make_policy(name: str, scene: Scene, episode: Episode, checkpoint: str | None = None) -> Policy:
+def make_policy(name: str, scene: Scene, episode: Episode, checkpoint: str | None = None,
+                model_error=None) -> Policy:
     """The nominal policy ``name`` (one of :data:`NOMINALS`) for ``scene``, reset to ``episode``'s goal.
 
-    ``checkpoint``: the SAC checkpoint file (required for ``sac``)."""
+    ``checkpoint``: the SAC checkpoint file (required for ``sac``). ``model_error [d]``: the
+    learned model's error bound (the filter's), handed to a guidance that plans with it (the
+    worm's: it keeps the body where the filter's rows accept a stop)."""
     if name not in NOMINALS:
         raise ValueError(f"nominal: unknown {name!r}; accepted: {list(NOMINALS)}")
     if name == "guidance" and scene.spec.name not in GUIDANCE:
@@ -42,8 +47,10 @@ def make_policy(name: str, scene: Scene, episode: Episode, checkpoint: str | Non
     if name == "straight":
         policy = StraightPolicy(scene, episode)
     elif name == "guidance":
-        module, cls = GUIDANCE[scene.spec.name].split(":")
-        policy = getattr(importlib.import_module(f"{__name__}.{module}"), cls)(scene)
+        module, name = GUIDANCE[scene.spec.name].split(":")
+        cls = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+        takes = model_error is not None and "model_error" in inspect.signature(cls).parameters
+        policy = cls(scene, model_error=model_error) if takes else cls(scene)
     else:
         if checkpoint is None:
             raise ValueError("checkpoint: the 'sac' nominal needs a policy checkpoint (bundlewarp train-policy)")
