@@ -42,6 +42,10 @@ class SafetyLayer:
         self.u_min = torch.tensor(spec.control_min, device=scene.device)
         self.u_max = torch.tensor(spec.control_max, device=scene.device)
 
+    def clamp(self, u: torch.Tensor) -> torch.Tensor:
+        """``u [N, m]`` clamped to the scene's input box (a nominal action before it is filtered)."""
+        return torch.minimum(torch.maximum(u, self.u_min), self.u_max)
+
     def reset(self, episode: Episode) -> None:
         """Called before the first ``act`` of an episode; default: nothing to reset."""
 
@@ -54,6 +58,6 @@ class PassThrough(SafetyLayer):
 
     def act(self, obs: Observation, u_nom: torch.Tensor) -> tuple[torch.Tensor, SafetyInfo]:
         n, dev = u_nom.shape[0], u_nom.device
-        u = torch.minimum(torch.maximum(u_nom, self.u_min), self.u_max)
+        u = self.clamp(u_nom)
         return u, SafetyInfo(torch.full((n,), -1, dtype=torch.int8, device=dev), torch.zeros(n, device=dev),
                              torch.zeros(n, len(self.scene.spec.constraint_names), device=dev))

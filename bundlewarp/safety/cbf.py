@@ -76,6 +76,6 @@ class CBFLayer(SafetyLayer):
         return u, SafetyInfo(info.status.to(torch.int8), info.slack.float(), margin)
 
     def act(self, obs: Observation, u_nom: torch.Tensor) -> tuple[torch.Tensor, SafetyInfo]:
-        u_nom = torch.minimum(torch.maximum(u_nom, self.u_min), self.u_max)
+        u_nom = self.clamp(u_nom)
         rows = self.rows(obs, u_nom)
         return self.solve(u_nom, rows.A, rows.l, rows.margin)

@@ -181,7 +181,7 @@ class MRCBFLayer(CBFLayer):
         self.constants = None
 
     def act(self, obs: Observation, u_nom: torch.Tensor) -> tuple[torch.Tensor, SafetyInfo]:
-        u_nom = torch.minimum(torch.maximum(u_nom, self.u_min), self.u_max)
+        u_nom = self.clamp(u_nom)
         if self.constants is None:
             z, env, env_radius = region_samples(self.region, obs)
             a, b = lipschitz_constants(self.scene, self.model, self.settings, z, env, chunk=obs.env.shape[0])

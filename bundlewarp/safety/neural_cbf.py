@@ -306,7 +306,7 @@ class NeuralCBFLayer(CBFLayer):
         return by_worlds(per_chunk, n, z, env)
 
     def act(self, obs: Observation, u_nom: torch.Tensor) -> tuple[torch.Tensor, SafetyInfo]:
-        u_nom = torch.minimum(torch.maximum(u_nom, self.u_min), self.u_max)
+        u_nom = self.clamp(u_nom)
         if self.barrier is None:
             self._fit(obs)
         fallback = self.rows(obs, u_nom, aware=False, fused=True)

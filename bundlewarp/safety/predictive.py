@@ -359,7 +359,7 @@ class PredictiveFilter(SafetyLayer):
     def act(self, obs: Observation, u_nom: torch.Tensor) -> tuple[torch.Tensor, SafetyInfo]:
         p, dev = self.predictive, u_nom.device
         n, m = u_nom.shape
-        u_nom = torch.minimum(torch.maximum(u_nom, self.u_min), self.u_max)
+        u_nom = self.clamp(u_nom)
         z0, env = obs.z_meas, obs.env
         prev = self.shifted()
         tail = u_nom[:, None].expand(n, p.blocks, m) if prev is None else prev

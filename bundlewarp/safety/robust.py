@@ -70,7 +70,7 @@ class RobustCBFLayer(CBFLayer):
         self.margin = None
 
     def act(self, obs: Observation, u_nom: torch.Tensor) -> tuple[torch.Tensor, SafetyInfo]:
-        u_nom = torch.minimum(torch.maximum(u_nom, self.u_min), self.u_max)
+        u_nom = self.clamp(u_nom)
         if self.margin is None:
             z, env, env_radius = region_samples(self.region, obs)
             self.margin = constant_margin(self.scene, self.model, self.settings, z, env,

@@ -125,7 +125,7 @@ class StructuredCBFLayer(CBFLayer):
         self._record = {"z": [], "u": []}
 
     def act(self, obs: Observation, u_nom: torch.Tensor) -> tuple[torch.Tensor, SafetyInfo]:
-        u_nom = torch.minimum(torch.maximum(u_nom, self.u_min), self.u_max)
+        u_nom = self.clamp(u_nom)
         s = self.settings
         rows = lie_rows(self.scene, self.model, obs.z_meas, obs.env, u_nom, s.alpha1, s.alpha2)
         with torch.no_grad():
