@@ -326,7 +326,9 @@ def _row_terms(barrier, model, z, env, u, row, config_dim, relative_degree, alph
         grad = lambda v: torch.autograd.grad(v.sum(), zz, create_graph=True)[0]  # noqa: E731
         h, gh = _lie_terms(b, gz, zz[:, config_dim:], grad, config_dim, relative_degree, alpha1)
         kin = used if relative_degree == 1 else torch.cat([zz[:, config_dim:], used], 1)
-        weight = gh if relative_degree == 1 else torch.cat([torch.zeros_like(zz[:, config_dim:]), gh[:, config_dim:]], 1)
+        # ∂C/∂ż: C reads the model's output through ∇h (degree 2: its q̈ part only)
+        weight = gh if relative_degree == 1 else torch.cat([torch.zeros_like(gh[:, :config_dim]),
+                                                             gh[:, config_dim:]], 1)
         c_val = (gh * kin).sum(-1) + (alpha1 if relative_degree == 1 else alpha2) * h
         coef = alpha1 if relative_degree == 1 else alpha1 * alpha2
         rest = c_val - coef * b

@@ -63,7 +63,7 @@ def lie_rows(scene, model, z: torch.Tensor, env: torch.Tensor, u0: torch.Tensor,
         gb = _world_row_grad(zz, create_graph=rd == 2)(b0)                  # [N, c, d]
         h, gz = _lie_terms(b0, gb, zz[:, None, cd:], _world_row_grad(zz, create_graph=False), cd, rd, alpha1)
     h, gz, grad = h.detach(), gz.detach(), (gb[..., :cd] if rd == 2 else gb).detach()
-    f, _, ju = _model_jacobians(model, z, u0, first, wrt_z=False)                         # [N, k], [N, k, m]
+    f, _, ju = _model_jacobians(model, z, u0, first, wrt_z=False)            # [N, k], [N, k, m]
     zdot = torch.cat([z[:, cd:], f], 1) if rd == 2 else f                   # ż_used at u0
     A = torch.einsum("nck,nkm->ncm", grad, ju)
     drift = (gz * zdot[:, None]).sum(-1) - (A * u0[:, None]).sum(-1)
