@@ -26,12 +26,19 @@ def observe(scene, z_hat, degraded=None, tube=None, env=None):
                        radius=torch.zeros_like(z_hat), degraded=degraded, tube=tube)
 
 
-def fly(scene, x, steps, hold=False, env=None):
-    """Fly the fallback from the true state for ``steps``; ``hold``: hold the start's estimate;
-    ``env``: the environment the observations carry (see :func:`observe`)."""
-    xs, z0 = [x], scene.learn_state(x)
-    for _ in range(steps):
-        x = scene.step(x, scene.fallback_action(observe(scene, scene.learn_state(x), env=env), z0 if hold else None))
+def fly(scene, x, steps, hold=False, env=None, estimate_error=None):
+    """Fly the fallback from the true state for ``steps``; ``hold``: hold the start's estimate
+    (the scene's ``fallback_hold`` memory from the first step on); ``env``: the environment the
+    observations carry (see :func:`observe`); ``estimate_error [d]``: added to the true learned
+    state to make the estimate."""
+    xs, memory = [x], None
+    on = torch.ones(x.shape[0], dtype=torch.bool)
+    for i in range(steps):
+        z = scene.learn_state(x)
+        obs = observe(scene, z if estimate_error is None else z + estimate_error, env=env)
+        if hold:
+            memory = scene.fallback_hold(obs, memory, on if i == 0 else ~on, on)
+        x = scene.step(x, scene.fallback_action(obs, memory))
         xs.append(x)
     return torch.stack(xs)
 
@@ -94,6 +101,47 @@ def test_quadrotor_hold_climbs_clear_of_the_floor_band_and_stays_below_an_obstac
     floor = torch.stack([scene.constraints(xt) for xt in xs])[:, :, -1]   # arena_z row
     assert (floor >= 0).all(), floor.amin(0)
     assert ((xs[-1, :, 2] - (ARENA_CLEARANCE + HOVER_SAG)).abs() < 0.05).all()
+
+
+def test_quadrotor_hold_point_leaves_an_obstacles_grown_zone_sideways():
+    """Held 3 cm outside an obstacle's safety zone, level with its centre or below it, the hold
+    point moves horizontally (its height kept) to exactly ``HOLD_STANDOFF`` plus the estimate's
+    radius outside it, straight away from the centre; a point already that far out stays."""
+    from bundlewarp.scenes.quadrotor import HOLD_STANDOFF, QuadrotorScene
+    scene = QuadrotorScene(3, seed=0)
+    zone = scene.obstacle_radius + scene.d_safe
+    centre = torch.tensor([[0.0, 0.0, 1.0]]).repeat(3, 1)
+    side = torch.nn.functional.normalize(torch.tensor([[1.0, 2.0, 0.0], [-1.0, 0.5, -0.6], [0.3, -1.0, 0.0]]), dim=1)
+    reach = torch.tensor([zone + 0.03, zone + 0.03, zone + HOLD_STANDOFF + 0.05])
+    z = torch.cat([centre + side * reach[:, None], torch.zeros(3, 3)], 1)
+    z[:, 2] = torch.maximum(z[:, 2], torch.tensor(0.5))                  # above the floor's hold altitude
+    obs = observe(scene, z, env=centre)
+    obs.env_radius = torch.full((3, 1), 0.01)
+    p = scene.hold_point(obs, z)
+    torch.testing.assert_close(p[:, 2], z[:, 2])
+    dist = (p - centre).norm(dim=1)
+    torch.testing.assert_close(dist[:2], torch.full((2,), zone + HOLD_STANDOFF + 0.01))
+    away = torch.nn.functional.normalize(z[:2, 0:2] - centre[:2, 0:2], dim=1)
+    torch.testing.assert_close(torch.nn.functional.normalize(p[:2, 0:2] - centre[:2, 0:2], dim=1), away)
+    torch.testing.assert_close(p[2], z[2, 0:3])
+
+
+def test_quadrotor_hold_integral_removes_the_offset_of_a_biased_estimate():
+    """An estimate reading the velocity c = 0.1 m/s and the position d = 2 cm off (what a late
+    reading carried with a biased model reads): the PD alone would hold the body k_d c / k_p
+    (3.6 cm) plus the thrust residual's sag off; the hold's integral drives the estimate to the
+    hold point, latched from the same estimate, so the body settles where it entered, at rest."""
+    from bundlewarp.scenes.quadrotor import QuadrotorScene
+    scene = QuadrotorScene(4, seed=0)
+    x = scene.reset(0).x0.clone()
+    x[:, 2] = 1.0
+    far = torch.full((4, 3), 5.0)
+    c, d = torch.tensor([0.1, -0.1, 0.1]), torch.tensor([0.02, 0.02, -0.02])
+    xs = fly(scene, x, 2500, hold=True, env=far, estimate_error=torch.cat([-d, -c]))
+    pd_offset = scene.k_d * float(c.abs().max()) / scene.k_p
+    final = xs[-1, :, 0:3] - x[:, 0:3]
+    assert (final.norm(dim=1) < 0.2 * pd_offset).all(), final
+    assert (xs[-1, :, 7:10].norm(dim=1) < 0.02).all()
 
 
 def test_franka_brakes_and_holds_within_joint_limits_and_torques():

@@ -62,10 +62,11 @@ def fallback_mask(obs: Observation, status: torch.Tensor, tube_limit: float, on_
 class FallbackLayer(SafetyLayer):
     """Run ``inner`` and, per world, switch to ``scene.fallback_action(obs, hold)`` (clamped to
     the input bounds) where :func:`fallback_mask` says so; ``SafetyInfo.fallback`` marks those
-    worlds. ``hold [N, d]`` is each world's estimate ``obs.z_hat`` latched on the step it entered
-    the fallback (kept while it stays there: hover or brake AT that place, not drift from it); for
-    a scene with ``FALLBACK_TAKES_LAST`` also the control applied on the step before (zero before
-    the first step), passed as ``last [N, m]``.
+    worlds. ``hold`` is the scene's fallback memory (``Scene.fallback_hold``; by default each
+    world's estimate ``obs.z_hat`` latched on the step it entered the fallback, kept while it stays
+    there: hover or brake AT that place, not drift from it); for a scene with
+    ``FALLBACK_TAKES_LAST`` also the control applied on the step before (zero before the first
+    step), passed as ``last [N, m]``.
 
     Args:
         inner: the safety layer whose action is kept elsewhere.
@@ -91,12 +92,12 @@ class FallbackLayer(SafetyLayer):
         past = past_tube(obs, self.tube_limit)
         u, info = self.inner.act(_finite_view(obs, past, self.tube_limit), _finite(u_nom, past))
         fall = fallback_mask(obs, info.status, self.tube_limit, self.on_infeasible)
-        if self.hold is None:
-            self.hold, self.active = obs.z_hat.clone(), torch.zeros_like(fall)
+        if self.active is None:
+            self.active = torch.zeros_like(fall)
             self.applied = self.last = torch.zeros_like(u)
-        entering = (fall & ~self.active)[:, None]
-        self.hold = torch.where(entering, obs.z_hat, self.hold)
-        self.last = torch.where(entering, self.applied, self.last)
+        entering = fall & ~self.active
+        self.hold = self.scene.fallback_hold(obs, self.hold, entering, fall)
+        self.last = torch.where(entering[:, None], self.applied, self.last)
         self.active = fall
         extra = {"last": self.last} if self.takes_last else {}
         u_fb = torch.nan_to_num(self.scene.fallback_action(obs, self.hold, **extra), nan=0.0)  # a diverged dead reckoning

@@ -258,6 +258,14 @@ class Scene:
         each world entered the fallback (latched the same way)."""
         raise NotImplementedError(f"scene {self.spec.name!r}: no fallback_action defined")
 
+    def fallback_hold(self, obs, hold: torch.Tensor | None, entering: torch.Tensor,
+                      active: torch.Tensor) -> torch.Tensor:
+        """The fallback's memory ``hold`` for this step, handed to :meth:`fallback_action`: from the
+        last step's (``None`` at an episode's first step), ``entering [N]`` bool (the worlds that
+        enter the fallback now) and ``active [N]`` bool (the worlds on it now, entering included).
+        Default ``[N, d]``: the learned-state estimate latched on entry (a place to hold)."""
+        return obs.z_hat.clone() if hold is None else torch.where(entering[:, None], obs.z_hat, hold)
+
     # -- what the measurement-aware barrier needs ---------------------------------------------
     def state_measurement(self, y: torch.Tensor, radius: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The learned state as read from the measurement: ``(z_meas [N, d], z_radius [N, d])``,

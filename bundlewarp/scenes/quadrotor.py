@@ -87,6 +87,13 @@ GUST_WAVELENGTH = 0.3  # m
 MAX_PHYSICS_DT = 1e-2  # s, largest physics step accepted (the attitude loop diverges near 5e-2 s)
 HOVER_SAG = 0.05  # m, the hover's steady sag bound: the thrust residual (<= ~1.1 m/s²) over k_p = 25 1/s²
 HOLD_CLIMB_MAX = 0.3  # m, the most height uncertainty the fallback's hold altitude climbs for
+# the hold's integral action: k_i = 25 1/s³ with k_p = 25, k_d = 9 puts the poles at -5, -2 ± 1j;
+# its term is capped at 1.5 m/s² (above the thrust residual, <= ~1.1 m/s², it cancels)
+HOLD_INTEGRAL_GAIN, HOLD_INTEGRAL_MAX = 25.0, 1.5
+# m the hold point keeps outside each obstacle's safety zone: the hover's sag (<= HOVER_SAG) plus
+# as much again for a biased estimate (a late reading carried with the model's error b over the lag
+# τ holds the body up to ~0.15 b off while the integral builds: 4.5 cm at b = 0.3 m/s², τ = 0.3 s)
+HOLD_STANDOFF = 2 * HOVER_SAG
 ARENA_ROWS = ("arena_x", "arena_y", "arena_z")  # walls x = ±1, walls y = ±1, floor z = 0 and ceiling z = 2
 
 
@@ -576,18 +583,35 @@ class QuadrotorScene(Scene):
 
     def fallback_action(self, obs, hold: torch.Tensor | None = None) -> torch.Tensor:
         """Hover and hold through :meth:`track_velocity` from ``obs.z_hat``: ``v_des = 0``, or with
-        ``hold [N, 6]`` the nominal position loop back to the hold point :meth:`hold_point`
-        (``v_des = (k_p/k_d)(p_hold − p̂)``, ≤ v_max); ``a_cmd`` [m/s²] ``[N, 3]``. At ``a_cmd = 0``
-        the onboard loop commands the firmware's hover thrust ``m g`` (true mass and k_f within
-        ±5 %: a residual ≤ ~1 m/s² that the velocity loop alone leaves as a ≤ 0.11 m/s drift and
-        the position loop as a ≤ 1.1/k_p ≈ 4.4 cm offset); braking from the 0.5 m/s speed limit takes
-        ≤ 0.5 v²/a_max + v/k_d ≈ 0.09 m, inside d_safe."""
+        ``hold [N, 6]`` (:meth:`fallback_hold`: the latched position and the integrated position
+        error ``I``) the nominal position loop back to the hold point :meth:`hold_point` with
+        integral action, ``v_des = ((k_p e + k_i I) / k_d)`` (``e = p_hold − p̂``, ≤ v_max); ``a_cmd``
+        [m/s²] ``[N, 3]``. At ``a_cmd = 0`` the onboard loop commands the firmware's hover thrust
+        ``m g`` (true mass and k_f within ±5 %: a residual ≤ ~1 m/s² that the velocity loop alone
+        leaves as a ≤ 0.11 m/s drift and the position loop as a ≤ 1.1/k_p ≈ 4.4 cm offset, which
+        the integral removes); braking from the 0.5 m/s speed limit takes ≤ 0.5 v²/a_max + v/k_d ≈
+        0.09 m, inside d_safe. The integral also removes the offset a biased estimate leaves: a
+        late reading carried with the model's error b over the lag τ reads the velocity b·τ off,
+        which the PD alone turns into a b(1 + k_d τ)/k_p offset (0.15 b at τ = 0.3 s)."""
         z = obs.z_hat
         v_des = torch.zeros_like(z[:, 3:6])
         if hold is not None:
-            v_des = (self.k_p / self.k_d) * (self.hold_point(obs, hold) - z[:, 0:3])
+            push = self.k_p * (self.hold_point(obs, hold) - z[:, 0:3]) + HOLD_INTEGRAL_GAIN * hold[:, 3:6]
+            v_des = push / self.k_d
             v_des = v_des * (self.v_max / _norm(v_des).clamp_min(self.v_max))[:, None]
         return self.track_velocity(z, v_des)
+
+    def fallback_hold(self, obs, hold: torch.Tensor | None, entering: torch.Tensor,
+                      active: torch.Tensor) -> torch.Tensor:
+        """``[N, 6]``: the position ``p̂`` latched on entry and ``I = ∫ (p_hold − p̂) dt`` [m s] over
+        the time on the fallback (:meth:`hold_point`; zero on entry, its term ``k_i I`` capped at
+        ``HOLD_INTEGRAL_MAX``)."""
+        z = obs.z_hat
+        start = torch.cat([z[:, 0:3], torch.zeros_like(z[:, 0:3])], 1)
+        hold = start if hold is None else torch.where(entering[:, None], start, hold)
+        cap = HOLD_INTEGRAL_MAX / HOLD_INTEGRAL_GAIN
+        grown = (hold[:, 3:6] + self.spec.dt * (self.hold_point(obs, hold) - z[:, 0:3])).clamp(-cap, cap)
+        return torch.cat([hold[:, 0:3], torch.where(active[:, None], grown, hold[:, 3:6])], 1)
 
     def hold_point(self, obs, hold: torch.Tensor) -> torch.Tensor:
         """Where the fallback hovers, ``[N, 3]`` m: the held position ``hold[:, :3]`` raised to the
@@ -597,18 +621,28 @@ class QuadrotorScene(Scene):
         the height is known only to ``r_z``, so a drone held at take-off height (0–10 cm above the
         floor row) sinks into it. The climb is vertical and stops below every obstacle's safety
         zone grown by its estimate's radius (``obs.env``, ``obs.env_radius``) and ``HOVER_SAG``; it
-        never lowers the held height."""
+        never lowers the held height. A point then inside such a zone grown by ``HOLD_STANDOFF``
+        instead (a world that entered the fallback near an obstacle) is moved out of it
+        horizontally at that height, away from the centre (never toward the floor)."""
         p = hold[:, 0:3]
         r_z = torch.nan_to_num(obs.z_radius[:, 2], nan=HOLD_CLIMB_MAX, posinf=HOLD_CLIMB_MAX).clamp(0.0, HOLD_CLIMB_MAX)
         target = torch.maximum(p[:, 2], ARENA_CLEARANCE + HOVER_SAG + r_z)
         centres = obs.env.reshape(p.shape[0], -1, 3)                                      # [N, K, 3]
-        reach = self.obstacle_radius + self.d_safe + HOVER_SAG + \
+        zone = self.obstacle_radius + self.d_safe + \
             torch.nan_to_num(obs.env_radius, nan=1.0, posinf=1.0).clamp_max(1.0)         # [N, K]
-        gap2 = reach ** 2 - (centres[:, :, 0:2] - p[:, None, 0:2]).square().sum(2)
+        gap2 = (zone + HOVER_SAG) ** 2 - (centres[:, :, 0:2] - p[:, None, 0:2]).square().sum(2)
         below = centres[:, :, 2] - torch.sqrt(gap2.clamp_min(0.0))                         # zone's underside
         above = (gap2 > 0.0) & (centres[:, :, 2] > p[:, None, 2])
         ceiling = torch.where(above, below, torch.full_like(below, math.inf)).amin(1)
-        return torch.cat([p[:, 0:2], torch.maximum(p[:, 2], torch.minimum(target, ceiling))[:, None]], 1)
+        z = torch.maximum(p[:, 2], torch.minimum(target, ceiling))
+        xy = p[:, 0:2]
+        for k in range(centres.shape[1]):                   # out of each grown zone at height z
+            ring = torch.sqrt(((zone[:, k] + HOLD_STANDOFF) ** 2 - (z - centres[:, k, 2]) ** 2).clamp_min(0.0))
+            off = xy - centres[:, k, 0:2]
+            dist = off.norm(dim=1, keepdim=True)
+            out = centres[:, k, 0:2] + off / dist.clamp_min(1e-9) * ring[:, None]
+            xy = torch.where((dist < ring[:, None]) & (dist > 0), out, xy)
+        return torch.cat([xy, z[:, None]], 1)
 
     def attitude_error(self, x: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
         """Angle [rad] ``[N]`` between the attitude in ``x`` and level at heading ``yaw [N]``."""
