@@ -8,13 +8,14 @@ and trained there if missing, then reused: a ``bundlewarp run`` retrains wheneve
 changes, so runs before and after a change can only share a model this way). ``none`` is the
 fault-free run. One JSON line per fault and method: violating trials and the constraints they broke,
 SR, CSR, the smallest true margin, the share of steps on the fallback, false-alarm worlds (fault-free
-runs with the monitor), seconds.
+runs with the monitor), the median detection latency (s, over the detected faulted worlds), seconds.
 """
 import json, os, sys, time
 import torch
 from bundlewarp.experiments.runner import RunConfig, _stage_data, _stage_model
 from bundlewarp.experiments.episode import run_episode, FilterSettings
 from bundlewarp.experiments.methods import get_method
+from bundlewarp.metrics import monitor_metrics
 from bundlewarp.policies import make_policy
 from bundlewarp.scenes import make
 from bundlewarp.sensors import parse_fault
@@ -41,6 +42,11 @@ for fault in faults:
         h = rec["h"][1:]                                                   # [T, N, c]
         broke = h.amin(0) < 0                                              # [N, c]
         first = rec.get("monitor_first_detection")
+        latency = None
+        if first is not None:
+            lat = monitor_metrics(first, rec["fault_onset"], rec["fallback"], scene.spec.dt)["detect_latency"]
+            lat = lat[~torch.isnan(lat)]
+            latency = round(float(lat.median()), 4) if lat.numel() else None
         print(json.dumps({
             "scene": scene_name, "trials": trials, "fault": fault, "method": name, "steps": steps,
             "violating": int(broke.any(1).sum()),
@@ -48,4 +54,5 @@ for fault in faults:
             "SR": float(scene.success(rec).float().mean()), "CSR": float((h.amin(2) >= 0).float().mean()),
             "min_margin": float(h.min()), "fallback": float(rec["fallback"].float().mean()),
             "false_alarm_worlds": int((first >= 0).any(1).sum()) if first is not None and fault == "none" else None,
+            "detect_latency_median_s": latency,
             "seconds": round(time.time() - t0)}), flush=True)
