@@ -98,7 +98,7 @@ def test_quadrotor_hold_climbs_clear_of_the_floor_band_and_stays_below_an_obstac
     cap = above[:, 2] - (scene.obstacle_radius + scene.d_safe + HOVER_SAG)
     torch.testing.assert_close(p[:, 2], torch.minimum(ARENA_CLEARANCE + HOVER_SAG + tube, cap))
     xs = fly(scene, x, 1000, hold=True, env=far)
-    floor = torch.stack([scene.constraints(xt) for xt in xs])[:, :, -1]   # arena_z row
+    floor = torch.stack([scene.constraints(xt) for xt in xs])[:, :, -1]   # the floor row
     assert (floor >= 0).all(), floor.amin(0)
     assert ((xs[-1, :, 2] - (ARENA_CLEARANCE + HOVER_SAG)).abs() < 0.05).all()
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from bundlewarp.scenes import make
-from bundlewarp.scenes.quadrotor import ARM, K_F, K_M, MASS, QuadrotorScene, quat_rotate, yaw_quat
+from bundlewarp.scenes.quadrotor import ARM, K_F, K_M, MASS, QuadrotorScene, braking_barrier, quat_rotate, yaw_quat
 from bundlewarp.sensors import MeasurementProcess, ball_noise
 
 # nominal constants == true constants, no drag, no gust
@@ -331,26 +331,31 @@ def test_state_measurement_and_obstacle_estimates_are_bounded(many):
     # noise-free: the barrier of the true state equals the true constraints, every row
     y0 = s.h(x)
     env0, _ = many.environment_estimate(y0, s.expand(s.block_radius_bound(y0)), z)
-    torch.testing.assert_close(many.barrier(z, env0), many.constraints(x), rtol=1e-4, atol=1e-5)
+    h, k = many.constraints(x), many.num_obstacles
+    expected = torch.cat([h[:, :k], braking_barrier(h[:, k:], many.brake_reach)], 1)
+    torch.testing.assert_close(many.barrier(z, env0), expected, rtol=1e-4, atol=1e-5)
 
 
 def test_barrier_gradients_are_unit_directions(many):
     z = torch.randn(256, 6, generator=torch.Generator().manual_seed(5)).requires_grad_()
     env = many.episode.obstacles[..., :3].reshape(256, 9).clone().requires_grad_()
     b = many.barrier(z, env)
-    assert b.shape == (256, 6)
+    assert b.shape == (256, 9)
     b[:, 1].sum().backward()  # the second obstacle's row
     n = (z[:, :3] - env[:, 3:6]).detach()
     n = n / n.norm(dim=1, keepdim=True)
     torch.testing.assert_close(z.grad[:, :3], n, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(env.grad[:, 3:6], -n, rtol=1e-4, atol=1e-5)
     assert z.grad[:, 3:].abs().max() == 0 and env.grad[:, :3].abs().max() == 0
-    # the arena rows: minus the outward unit normal of the nearer face
-    z.grad = None
-    b = many.barrier(z, env)
-    b[:, 3:].sum().backward()
-    expected = -torch.sign(z[:, :3].detach() - torch.tensor([0.0, 0.0, 1.0]))
-    torch.testing.assert_close(z.grad[:, :3], expected)
+    # each face's row: its shape's slope (by finite differences) times the face's inward normal
+    inward = torch.tensor([[-1.0, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1]])
+    d = many.constraints(torch.cat([z[:, :3].detach(), torch.zeros(256, 10)], 1))[:, 3:]
+    eps = 1e-3
+    slope = (braking_barrier(d + eps, many.brake_reach) - braking_barrier(d - eps, many.brake_reach)) / (2 * eps)
+    for j in range(6):
+        z.grad = None
+        many.barrier(z, env)[:, 3 + j].sum().backward()
+        torch.testing.assert_close(z.grad[:, :3], slope[:, j, None] * inward[j], rtol=2e-3, atol=1e-4)
 
 
 def test_arena_margins_by_hand():
@@ -358,8 +363,9 @@ def test_arena_margins_by_hand():
     p = torch.tensor([[0.0, 0.0, 0.05], [0.9, -0.2, 1.0], [-0.3, -0.99, 1.97]])
     x = _level(scene, p)
     torch.testing.assert_close(scene.constraints(x)[:, 1:], torch.tensor(
-        [[0.95, 0.95, 0.0], [0.05, 0.75, 0.95], [0.65, -0.04, -0.02]]), rtol=0, atol=1e-6)
-    assert scene.spec.constraint_names == ("obstacle_0", "arena_x", "arena_y", "arena_z")
+        [[0.95, 0.95, 0.95, 0.95, 1.9, 0.0], [0.05, 1.85, 1.15, 0.75, 0.95, 0.95],
+         [1.25, 0.65, 1.94, -0.04, -0.02, 1.92]]), rtol=0, atol=1e-6)
+    assert scene.spec.constraint_names == ("obstacle_0", "wall_+x", "wall_-x", "wall_+y", "wall_-y", "ceiling", "floor")
 
 
 # -- protocol ---------------------------------------------------------------------------------------
@@ -395,7 +401,7 @@ def test_several_obstacles_are_placed_apart_inside_the_arena(k):
     ep = scene.reset(23)
     centres = ep.obstacles[..., :3]
     assert ep.obstacles.shape == (256, k, 4) and (ep.obstacles[..., 3] == 0.07).all()
-    assert scene.constraints(ep.x0).shape == (256, k + 3) and scene.spec.measurement_dim == 10 + 16 * k
+    assert scene.constraints(ep.x0).shape == (256, k + 6) and scene.spec.measurement_dim == 10 + 16 * k
     # start and goal clear of every safety zone (by 4 cm), the arena's rows satisfied at both
     for p in (ep.x0, _level(scene, ep.goal[:, :3])):
         assert (scene.constraints(p)[:, :k] > 0.04 - 1e-5).all() and (scene.constraints(p) >= 0).all()
@@ -426,7 +432,7 @@ def test_nominal_controller_reaches_goal_without_obstacle():
     X = torch.stack(xs)
     assert scene.success({"x": X}).all()
     assert (X[:, :, 7:10].norm(dim=2).max() < 1.5)
-    h = torch.stack([scene.constraints(xt) for xt in X])  # [T+1, N, 4]
+    h = torch.stack([scene.constraints(xt) for xt in X])  # [T+1, N, 7]
     assert (h[..., 0].min(0).values < 0).all()  # straight at the goal: through the obstacle's safety zone
 
 
@@ -475,10 +481,12 @@ def test_bad_step_inputs_raise(default):
 
 
 # -- guidance and the arena under the filter -------------------------------------------------------
+from bundlewarp.certify import ControlAffine  # noqa: E402
 from bundlewarp.experiments.episode import run_episode  # noqa: E402
 from bundlewarp.experiments.methods import get_method  # noqa: E402
 from bundlewarp.loop import ClosedLoop  # noqa: E402
 from bundlewarp.policies import Policy, make_policy  # noqa: E402
+from bundlewarp.safety import FilterSettings  # noqa: E402
 from bundlewarp.scenes.base import Episode  # noqa: E402
 
 PROCESS_VAR = torch.full((6,), 1e-3)
@@ -487,7 +495,7 @@ MODEL_ERROR = torch.tensor([0.0, 0.0, 0.0, 0.5, 0.5, 0.5])  # m/s²: lag, drag, 
 
 def _fly(scene, episode, method, policy, steps):
     return run_episode(scene, episode, get_method(method), scene.nominal_model, PROCESS_VAR, seed=7, steps=steps,
-                       progress=False, policy=policy, model_error=MODEL_ERROR)
+                       progress=False, policy=policy, model_error=MODEL_ERROR, settings=FilterSettings(**scene.CBF_GAINS))
 
 
 def test_guidance_sees_only_the_observation():
@@ -536,7 +544,7 @@ class _ToTheCorner(Policy):
 def test_mcbf_keeps_every_trial_in_the_arena():
     scene = QuadrotorScene(12, seed=0, obstacles=2)
     ep = scene.reset(42)
-    arena = slice(2, 5)
+    arena = slice(2, 8)
     free = _fly(scene, ep, "none", _ToTheCorner(scene), steps=350)
     assert (free["h"][1:, :, arena] < 0).any(0).any(1).all()  # unfiltered: every trial leaves
     rec = _fly(scene, ep, "mcbf", _ToTheCorner(scene), steps=350)
@@ -544,3 +552,51 @@ def test_mcbf_keeps_every_trial_in_the_arena():
     assert (rec["h"][1:] >= 0).all()
     # pressed toward the boundary, not held far from it
     assert (rec["h"][1:, :, arena].amin(dim=(0, 2)) < 0.1).all()
+
+
+class _FullThrust(Policy):
+    """Full acceleration along a fixed sign pattern ``[N, 3]`` (one per world), whatever is measured."""
+
+    def __init__(self, scene, signs):
+        self.u = torch.tensor(scene.spec.control_max) * signs
+
+    def act(self, obs):
+        return self.u
+
+
+# driven toward each face (+x, −x, +y, −y, ceiling, floor), then two corners
+DRIVES = torch.tensor([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1],
+                       [1, -1, -1], [-1, 1, 1]], dtype=torch.float32)
+
+
+def _double_integrator():
+    """The scene's nominal model ``ż = [v, a_cmd]`` as a ControlAffine (the filter's stacked rows)."""
+    eye = torch.cat([torch.zeros(3, 3), torch.eye(3)])
+    return ControlAffine(lambda z: torch.cat([z[:, 3:6], torch.zeros_like(z[:, 3:6])], 1),
+                         lambda z: eye.expand(z.shape[0], 6, 3))
+
+
+def test_full_thrust_at_every_face_is_stopped_within_the_input_bound():
+    """Each world starts at rest 0.1 m from one face and accelerates at the full a_cmd bound toward
+    the opposite face (1.8 m away; two worlds toward a corner), so it arrives at > 1.2 m/s: mcbf
+    with the nominal model brakes it with no true violation, every QP feasible without slack, and
+    holds it within one braking reach of the driven face (of the corner's nearest face)."""
+    scene = QuadrotorScene(8, seed=0)
+    ep = scene.reset(43)
+    centre = torch.tensor([0.0, 0.0, 1.0])
+    side = torch.cross(DRIVES, torch.tensor([1.0, 2.0, 3.0]).expand(8, 3), dim=1)  # ⊥ the line of flight
+    obstacle = centre + 0.6 * side / side.norm(dim=1, keepdim=True)              # clear of it by 0.38 m
+    x0 = torch.cat([centre - 0.85 * DRIVES, ep.x0[:, 3:7], torch.zeros(8, 6)], 1)
+    episode = Episode(x0=x0, goal=ep.goal, obstacles=torch.cat([obstacle[:, None], ep.obstacles[..., 3:]], 2),
+                      params=ep.params, seed=ep.seed)
+    scene.set_episode(episode)
+    rec = run_episode(scene, episode, get_method("mcbf"), _double_integrator(), PROCESS_VAR, seed=7, steps=1100,
+                      progress=False, policy=_FullThrust(scene, DRIVES), model_error=MODEL_ERROR,
+                      settings=FilterSettings(**scene.CBF_GAINS))
+    assert (rec["h"][1:] >= 0).all()
+    assert (rec["slack"] == 0).all() and (rec["status"] == 0).all()
+    assert (rec["x"][:, :, 7:10].norm(dim=2).amax(0) > 1.2).all()
+    faces = DRIVES.repeat_interleave(2, dim=1) * torch.tensor([1.0, -1.0]).repeat(3) > 0  # [8, 6] driven faces
+    final = scene.constraints(rec["x"][-1])[:, 1:]
+    nearest = torch.where(faces, final, torch.full_like(final, math.inf)).amin(1)
+    assert (nearest < scene.brake_reach).all()

@@ -31,19 +31,24 @@ the first at 40-60 % of the straight path, offset ≤ 0.03 m sideways, at least 
 and goal (4 cm outside the safety zone), so the straight path is blocked; the others uniform near
 the path (see ``_place_obstacles``), as far from the start and goal, inside the arena and with at
 least a 0.1 m passage between any two safety zones.
-Constraints ``h(x) [N, K + 3]`` metres: ``‖p − p_k‖ − r_obs − d_safe`` per obstacle (d_safe = 0.15 m),
-then the arena: ``0.95 − |x|``, ``0.95 − |y|``, ``0.95 − |z − 1|``, i.e. the body's centre keeps
-ARENA_CLEARANCE = 0.05 m from the walls, the ceiling and the floor (the arm is 0.046 m). The
-paper's start range z ∈ [0.05, 0.15] m is kept: its lowest start lies on the floor row's boundary
-(h = 0 is safe, and the start itself is not scored), and every goal is above the start, so the
-take-off climbs away from it.
+Constraints ``h(x) [N, K + 6]`` metres: ``‖p − p_k‖ − r_obs − d_safe`` per obstacle (d_safe = 0.15 m),
+then one row per arena face (``ARENA_ROWS``): ``0.95 − x``, ``0.95 + x``, ``0.95 − y``, ``0.95 + y``,
+``1.95 − z``, ``z − 0.05``, i.e. the body's centre keeps ARENA_CLEARANCE = 0.05 m from the walls,
+the ceiling and the floor (the arm is 0.046 m). A row per face, not one for the nearer face of
+each pair: that row switched faces at mid-arena, where a drone under full thrust already flies
+~2.5 m/s toward the new face, too late for the a_cmd bound to stop it. The barrier rows pass each
+face's distance through :func:`braking_barrier` for the same reason (a plain HOCBF row on the
+distance asks ``α1² d`` of braking). The paper's start range z ∈ [0.05, 0.15] m is kept:
+its lowest start lies on the floor row's boundary (h = 0 is safe, and the start itself is not
+scored), and every goal is above the start, so the take-off climbs away from it.
 Learned state ``z = [p, v]`` (6): the closed-loop translational dynamics ``ż = [v, v̇(v, a_cmd)]``.
 Success: ``‖p(T) − p_goal‖ ≤ 0.10 m`` and the attitude within 5° of level at the goal yaw.
 
 Sensors (:class:`QuadrotorSensors`): localisation of p and v, exact IMU attitude, four depth
 sensors at the arm tips, each reading every obstacle. The barrier rows (:meth:`QuadrotorScene.barrier`)
-are the constraints on the measured state and the estimated centres, all relative degree 2 in
-a_cmd; their measurement margins come from the fiber radii through ``barrier_rows``.
+are the constraints on the measured state and the estimated centres (the face rows shaped),
+all relative degree 2 in a_cmd; their measurement margins come from the fiber radii through
+``barrier_rows``.
 """
 
 from __future__ import annotations
@@ -60,7 +65,7 @@ from ..symmetry import Translation
 from ..sim import WarpOp, torch_stream, warp_call
 from .base import Episode, Scene, SceneSpec, parse_device
 
-__all__ = ["QuadrotorScene", "QuadrotorSensors", "quat_rotate", "yaw_quat"]
+__all__ = ["QuadrotorScene", "QuadrotorSensors", "braking_barrier", "quat_rotate", "yaw_quat"]
 
 # Crazyflie 2.x, public figures (the firmware's nominal constants)
 MASS = 0.027  # kg
@@ -94,7 +99,8 @@ HOLD_INTEGRAL_GAIN, HOLD_INTEGRAL_MAX = 25.0, 1.5
 # as much again for a biased estimate (a late reading carried with the model's error b over the lag
 # τ holds the body up to ~0.15 b off while the integral builds: 4.5 cm at b = 0.3 m/s², τ = 0.3 s)
 HOLD_STANDOFF = 2 * HOVER_SAG
-ARENA_ROWS = ("arena_x", "arena_y", "arena_z")  # walls x = ±1, walls y = ±1, floor z = 0 and ceiling z = 2
+ARENA_ROWS = ("wall_+x", "wall_-x", "wall_+y", "wall_-y", "ceiling", "floor")  # one row per face
+BRAKE_SHARE = 0.5  # share of the a_cmd bound that holding an arena row may ask for braking (the rest: margins, lag)
 
 
 def quat_rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -108,6 +114,23 @@ def yaw_quat(yaw: torch.Tensor) -> torch.Tensor:
     """Level attitude with heading ``yaw [N]`` rad -> quaternion ``[N, 4]`` xyzw."""
     z = torch.zeros_like(yaw)
     return torch.stack([z, z, torch.sin(0.5 * yaw), torch.cos(0.5 * yaw)], dim=-1)
+
+
+def braking_barrier(d: torch.Tensor, reach: float) -> torch.Tensor:
+    """Barrier value of a face distance ``d`` [m] (any shape) for a relative-degree-2 HOCBF with
+    gain α1, ``reach = 2 a_brake / α1²`` [m]: with ``x = d / reach`` and ``s = √(1 + x) − 1``,
+    ``b = 4 reach · s e^{2s} / (s + 2)`` for d > 0 (``b = d + d²/(2 reach) + O(d³)``: metres near
+    the face) and ``b = d`` for d ≤ 0; increasing, b = 0 exactly where d = 0.
+
+    Why: ``b'/b = √(1 + x)/d``, so the first HOCBF condition ``ḃ + α1 b ≥ 0`` admits the approach
+    speed ``v̄(d) = α1 b/b' = α1 d / √(1 + d/reach)``, below ``√(2 a_brake d)`` (the speed from which
+    a_brake stops within d) and equal to the plain ``α1 d`` near the face. Riding the boundary
+    ``ḋ = −v̄(d)`` decelerates at ``½ d(v̄²)/dd = α1² reach · x(1 + x/2)/(1 + x)² < α1² reach / 2 =
+    a_brake`` [m/s²], so holding the row never asks more than a_brake; the plain ``b = d`` asks
+    ``α1² d`` (15 m/s² at mid-arena with α1 = 4 1/s)."""
+    x = d.clamp_min(0.0) / reach
+    s = x / (torch.sqrt(1.0 + x) + 1.0)  # √(1 + x) − 1 without the cancellation near 0
+    return torch.where(d > 0.0, 4.0 * reach * s * torch.exp(2.0 * s) / (s + 2.0), d)
 
 
 def _norm(v: torch.Tensor) -> torch.Tensor:
@@ -251,6 +274,8 @@ class QuadrotorScene(Scene):
     #: no better than the buffer around each obstacle cannot tell which side of it the body is on;
     #: hover there rather than fly on.
     FALLBACK_TUBE = 0.15
+    #: The HOCBF gains [1/s] the arena rows' braking shape is sized for (``brake_reach``).
+    CBF_GAINS = {"alpha1": 4.0, "alpha2": 4.0}
 
     def __init__(self, num_worlds: int, device="cpu", seed: int = 0, dt: float = 2e-3, substeps: int = 1,
                  horizon: int = 2000, gust_max: float = 0.2, mass_spread: float = 0.05, k_f_spread: float = 0.05,
@@ -293,6 +318,8 @@ class QuadrotorScene(Scene):
         self.obstacle_radius, self.d_safe = 0.07, 0.15
         # nominal translational PD (flies straight at the goal), speed limit
         self.k_p, self.k_d, self.v_max = 25.0, 9.0, 0.5
+        #: m, the arena rows' braking reach ``2 a_brake / α1²``, a_brake = BRAKE_SHARE · the smallest a_cmd bound
+        self.brake_reach = 2.0 * BRAKE_SHARE * min(accel_limit) / self.CBF_GAINS["alpha1"] ** 2
         self.spec = SceneSpec(
             name="quadrotor", state_dim=13, control_dim=3, measurement_dim=10 + 16 * obstacles, learn_dim=6,
             config_dim=3, dt=float(dt), horizon=horizon, control_min=tuple(-a for a in accel_limit),
@@ -539,16 +566,19 @@ class QuadrotorScene(Scene):
 
     # -- protocol -----------------------------------------------------------------------------
     def _margins(self, p: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
-        """``[N, K + 3]`` m: ``‖p − c_k‖ − r_obs − d_safe`` per obstacle, then the arena rows
-        (the distance to the nearer wall in x, in y, to the floor or ceiling, less ARENA_CLEARANCE)."""
+        """``[N, K + 6]`` m: ``‖p − c_k‖ − r_obs − d_safe`` per obstacle, then each face's distance
+        less ARENA_CLEARANCE, in ``ARENA_ROWS`` order (walls x = +1, −1, y = +1, −1, ceiling z = 2,
+        floor z = 0)."""
         obstacle = _norm(p[:, None, :] - centres) - self.obstacle_radius - self.d_safe
         half = torch.tensor([ARENA_HALF, ARENA_HALF, 0.5 * ARENA_HEIGHT], dtype=p.dtype, device=p.device)
         mid = torch.tensor([0.0, 0.0, 0.5 * ARENA_HEIGHT], dtype=p.dtype, device=p.device)
-        return torch.cat([obstacle, half - ARENA_CLEARANCE - (p - mid).abs()], dim=1)
+        off = p - mid                                                             # [N, 3]
+        faces = torch.stack([off, -off], 2).reshape(-1, 6)                        # +x, −x, +y, −y, +z, −z
+        return torch.cat([obstacle, half.repeat_interleave(2) - ARENA_CLEARANCE - faces], dim=1)
 
     def constraints(self, x: torch.Tensor) -> torch.Tensor:
-        """True margins ``h [N, K + 3]`` m (names in ``spec.constraint_names``): each obstacle's safety
-        zone, then the arena walls (x, y) and floor/ceiling (z ∈ [0.05, 1.95] m)."""
+        """True margins ``h [N, K + 6]`` m (names in ``spec.constraint_names``): each obstacle's safety
+        zone, then one row per arena face (walls x = ±1, y = ±1 m, ceiling, floor; z ∈ [0.05, 1.95] m)."""
         return self._margins(x[:, 0:3], self.episode.obstacles[..., :3])
 
     def obstacle_spheres(self, episode: Episode) -> tuple[torch.Tensor, torch.Tensor]:
@@ -682,9 +712,14 @@ class QuadrotorScene(Scene):
         return env, env_radius + radius[:, s.block_slice("loc_p").start, None]
 
     def barrier(self, z: torch.Tensor, env: torch.Tensor) -> torch.Tensor:
-        """``b0 [N, K + 3]`` metres: ``‖p − ô_k‖ − r_obs − d_safe`` per estimated obstacle centre
-        (``env [N, 3K]``), then the arena rows of :meth:`constraints`; differentiable in z and env."""
-        return self._margins(z[:, 0:3], env.reshape(env.shape[0], -1, 3))
+        """``b0 [N, K + 6]``: ``‖p − ô_k‖ − r_obs − d_safe`` [m] per estimated obstacle centre
+        (``env [N, 3K]``), then each arena face's distance of :meth:`constraints` through
+        :func:`braking_barrier` with ``brake_reach`` (metres only near the face: holding a face's
+        row under ``CBF_GAINS`` asks at most ``BRAKE_SHARE`` of the a_cmd bound for braking);
+        zero where the constraints are. Differentiable in z and env."""
+        h = self._margins(z[:, 0:3], env.reshape(env.shape[0], -1, 3))
+        k = self.num_obstacles
+        return torch.cat([h[:, :k], braking_barrier(h[:, k:], self.brake_reach)], dim=1)
 
     def nominal_model(self, z: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """The firmware's intended closed loop, ``ż = [v, a_cmd]`` ``[N, 6]`` (a double integrator:
