@@ -162,3 +162,44 @@ def test_gp_mpc_learns_the_drag_from_the_run_data_and_keeps_the_point_mass_safe(
     free, rec = go(get_method("none")), go(small)
     assert free["h"].amin() < -0.05 and rec["h"].amin() > -0.005
     assert (rec["u"] == rec["u_nom"]).all(-1).float().mean() > 0.3
+
+
+def autograd_mean(gp, x):
+    """The posterior mean by autograd through the kernel (the reference for the closed-form one)."""
+    return gp._mean(gp._cross(x)).to(x.dtype)
+
+
+def test_the_posterior_means_closed_form_gradient_is_autograds_and_leaves_gp_mpc_unchanged(monkeypatch):
+    """The GP mean's closed-form backward: the batched Jacobians the MPC takes equal autograd's
+    through the kernel (float64), and a seeded gp-mpc episode on the point mass (float32, as the
+    sweep runs) applies the same inputs either way."""
+    import sys
+
+    sys.path.insert(0, __file__.rsplit("/", 1)[0])
+    from point_scene import PointScene
+
+    from bundlewarp.experiments.episode import run_episode
+    from bundlewarp.experiments.methods import get_method
+    from bundlewarp.mcbf import _row_grads
+
+    x, y = samples(100, 0.05)
+    gp = ResidualGP(x, torch.cat([y, y ** 2], 1), iterations=20)
+    t = (torch.rand(30, 2, generator=torch.Generator().manual_seed(3)) * 2 - 1).requires_grad_(True)
+    fast, slow = (_row_grads(mean(t), (t,))[0] for mean in (gp.mean, lambda a: autograd_mean(gp, a)))
+    assert torch.allclose(fast, slow, rtol=1e-12, atol=1e-14) and fast.abs().amax() > 0.1
+
+    torch.set_default_dtype(torch.float32)
+    data = point_data(PointScene(4, gamma_max=0.05))
+    method = dataclasses.replace(get_method("gp-mpc"), safety=lambda s, m, ctx: gp_mpc_layer(
+        s, m, ctx.need_data("gp-mpc"), ctx.settings, samples=100))
+
+    def go():
+        scene = PointScene(2, gamma_max=0.05)
+        return run_episode(scene, scene.reset(0), method, no_drag, torch.full((6,), 1e-3), seed=1,
+                           settings=FilterSettings(4.0, 4.0), steps=60, progress=False, data=data)
+
+    new = go()
+    monkeypatch.setattr(ResidualGP, "mean", autograd_mean)
+    old = go()
+    assert (old["u"] != old["u_nom"]).any()  # the filter acted
+    assert torch.allclose(new["u"], old["u"], rtol=1e-6, atol=1e-6) and torch.equal(new["status"], old["status"])

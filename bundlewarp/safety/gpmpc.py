@@ -117,8 +117,12 @@ class ResidualGP:
         return self._kernel((x.double() - self.x_mean) / self.x_std)
 
     def mean(self, x: torch.Tensor) -> torch.Tensor:
-        """Posterior mean of the residual at ``x [M, p]``: ``[M, k]`` in the residual's units."""
-        return self._mean(self._cross(x)).to(x.dtype)
+        """Posterior mean of the residual at ``x [M, p]``: ``[M, k]`` in the residual's units,
+        differentiable in ``x`` by the closed-form gradient (:class:`_PosteriorMean`)."""
+        if x.ndim != 2 or x.shape[1] != self.xs.shape[1]:
+            raise ValueError(f"x: shape {tuple(x.shape)}; accepted: [M, {self.xs.shape[1]}] (the GP's inputs)")
+        a = (x.double() - self.x_mean) / self.x_std
+        return ((self.const[:, None] + _PosteriorMean.apply(a, self)).T * self.y_std + self.y_mean).to(x.dtype)
 
     def _mean(self, ks: torch.Tensor) -> torch.Tensor:
         return (self.const[:, None] + (ks @ self.alpha[..., None])[..., 0]).T * self.y_std + self.y_mean
@@ -133,6 +137,30 @@ class ResidualGP:
         if not latent:
             var = var + self.noise[:, None]
         return self._mean(ks).to(x.dtype), (var.T * self.y_std ** 2).to(x.dtype)
+
+
+class _PosteriorMean(torch.autograd.Function):
+    """``Σ_s α_js k_j(a, x_s) [k, M]`` at standardised inputs ``a [M, p]`` (the posterior mean less
+    its constant, standardised units), with the RBF's closed-form gradient
+    ``∂k_j(a, x_s)/∂a = k_j(a, x_s)·(x_s − a)/ℓ_j²`` as its backward: the same derivative autograd
+    takes through :meth:`ResidualGP._kernel`, without its ``[k, M, S]`` intermediates per output
+    direction (the predictive filter's batched Jacobians)."""
+
+    @staticmethod
+    def forward(ctx, a: torch.Tensor, gp: ResidualGP) -> torch.Tensor:
+        ks = gp._kernel(a)                                                          # [k, M, S]
+        ctx.save_for_backward(a, ks)
+        ctx.gp = gp
+        return (ks @ gp.alpha[..., None])[..., 0]
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: torch.Tensor):
+        a, ks = ctx.saved_tensors
+        gp = ctx.gp
+        w = ks * gp.alpha[:, None, :] * grad[..., None]                              # [k, M, S]
+        inv2 = gp.lengthscale.pow(-2)                                               # [k, 1, p]
+        return ((w @ gp.xs - w.sum(-1, keepdim=True) * a) * inv2).sum(-3), None
 
 
 class Corrected:
