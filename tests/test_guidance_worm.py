@@ -121,20 +121,27 @@ def test_bad_inputs(scene):
                                              torch.zeros(4, 3)))
 
 
+def _protocol_on_the_crawl_model(n):
+    """``n`` protocol episodes (seed 0) for a closed loop on the crawl model at the body's turning
+    speed: ``(scene, episode, plant, env [n, 2], radius [n, 1])``, the estimates exact up to 4.5 cm."""
+    from bundlewarp.scenes.worm import PRIOR_YAW, TURN_RADIUS, GaitPrior
+
+    s = make("worm", n, "cpu", seed=0, resolution="quick")
+    ep = s.reset(0)
+    return (s, ep, GaitPrior(speed=TURN_RADIUS * PRIOR_YAW), ep.obstacles[:, :, :2].reshape(n, -1),
+            torch.full((n, 1), 0.045))
+
+
 def test_reaches_protocol_targets_on_the_crawl_model():
     """Protocol episodes (the scene's reset) on the crawl model at the body's turning speed, the
     estimates exact up to 4.5 cm: the guidance goes round the obstacle with the capsule clear of
     the inflated estimate and stops at the target in most trials; the generic circulation field
     (the previous guidance) carries the body past these targets."""
     from bundlewarp.policies.guidance import GuidanceField
-    from bundlewarp.scenes.worm import PRIOR_SPEED, PRIOR_YAW, TURN_RADIUS, GaitPrior
+    from bundlewarp.scenes.worm import PRIOR_SPEED
 
     n = 6
-    s = make("worm", n, "cpu", seed=0, resolution="quick")
-    ep = s.reset(0)
-    plant = GaitPrior(speed=TURN_RADIUS * PRIOR_YAW)
-    env = ep.obstacles[:, :, :2].reshape(n, -1)
-    radius = torch.full((n, 1), 0.045)
+    s, ep, plant, env, radius = _protocol_on_the_crawl_model(n)
 
     def run(act):
         z = s.learn_state(ep.x0)
@@ -220,14 +227,8 @@ def test_hysteresis_stops_the_steer_chattering_along_the_clear_set():
     (seeded): without the hysteresis band the steer flips sign again and again along the boundary
     of the clear set (measured on the MPM too); with it, it reverses less than half as often, and
     the capsule stays clear of the inflated estimates."""
-    from bundlewarp.scenes.worm import PRIOR_YAW, TURN_RADIUS, GaitPrior
-
     n = 4
-    s = make("worm", n, "cpu", seed=0, resolution="quick")
-    ep = s.reset(0)
-    plant = GaitPrior(speed=TURN_RADIUS * PRIOR_YAW)
-    env = ep.obstacles[:, :, :2].reshape(n, -1)
-    radius = torch.full((n, 1), 0.045)
+    s, ep, plant, env, radius = _protocol_on_the_crawl_model(n)
     jitter = torch.tensor([3e-3, 3e-3, 0.01, 0.01, 0.01, 0.02])    # pose and rate radii
     flips = {}
     for band in (0.0, None):
