@@ -75,6 +75,9 @@ def test_sweep_cost_plans_its_run_with_the_sweeps_planner():
     assert runs[1].sizes()["horizon"] is None  # the protocol's
     total = bench.sweep_cpu_seconds(runs, {"none": 1e-3, "mcbf": 2e-3}, 99)
     assert math.isclose(total, 10 * 3e-3 + 99 * 1e-3)
+    # a method's one-time cost (its layer's construction) counts once per run it is in
+    total = bench.sweep_cpu_seconds(runs, {"none": 1e-3, "mcbf": 2e-3}, 99, once={"mcbf": 5.0, "gp-mpc": 7.0})
+    assert math.isclose(total, 10 * 3e-3 + 99 * 1e-3 + 5.0 + 7.0)
 
 
 def test_the_shared_timer_warms_up_then_takes_the_median_of_each_repeats_mean():
