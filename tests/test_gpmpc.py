@@ -166,7 +166,7 @@ def test_gp_mpc_learns_the_drag_from_the_run_data_and_keeps_the_point_mass_safe(
 
 def autograd_mean(gp, x):
     """The posterior mean by autograd through the kernel (the reference for the closed-form one)."""
-    return gp._mean(gp._cross(x)).to(x.dtype)
+    return gp._mean(gp._weighted(gp._cross(x))).to(x.dtype)
 
 
 def test_the_posterior_means_closed_form_gradient_is_autograds_and_leaves_gp_mpc_unchanged(monkeypatch):

@@ -110,22 +110,28 @@ class ResidualGP:
         d2 = d2.clamp_min(0.0)
         return self.outputscale[:, None, None] * torch.exp(-0.5 * d2)
 
-    def _cross(self, x: torch.Tensor) -> torch.Tensor:
-        """``[k, M, S]``: the kernel between inputs ``x [M, p]`` (checked) and the samples."""
+    def _standardised(self, x: torch.Tensor) -> torch.Tensor:
+        """Inputs ``x [M, p]`` (checked) standardised as the samples were, float64."""
         if x.ndim != 2 or x.shape[1] != self.xs.shape[1]:
             raise ValueError(f"x: shape {tuple(x.shape)}; accepted: [M, {self.xs.shape[1]}] (the GP's inputs)")
-        return self._kernel((x.double() - self.x_mean) / self.x_std)
+        return (x.double() - self.x_mean) / self.x_std
+
+    def _cross(self, x: torch.Tensor) -> torch.Tensor:
+        """``[k, M, S]``: the kernel between inputs ``x [M, p]`` (checked) and the samples."""
+        return self._kernel(self._standardised(x))
 
     def mean(self, x: torch.Tensor) -> torch.Tensor:
         """Posterior mean of the residual at ``x [M, p]``: ``[M, k]`` in the residual's units,
         differentiable in ``x`` by the closed-form gradient (:class:`_PosteriorMean`)."""
-        if x.ndim != 2 or x.shape[1] != self.xs.shape[1]:
-            raise ValueError(f"x: shape {tuple(x.shape)}; accepted: [M, {self.xs.shape[1]}] (the GP's inputs)")
-        a = (x.double() - self.x_mean) / self.x_std
-        return ((self.const[:, None] + _PosteriorMean.apply(a, self)).T * self.y_std + self.y_mean).to(x.dtype)
+        return self._mean(_PosteriorMean.apply(self._standardised(x), self)).to(x.dtype)
 
-    def _mean(self, ks: torch.Tensor) -> torch.Tensor:
-        return (self.const[:, None] + (ks @ self.alpha[..., None])[..., 0]).T * self.y_std + self.y_mean
+    def _weighted(self, ks: torch.Tensor) -> torch.Tensor:
+        """``Σ_s α_s k(·, x_s) [k, M]`` of a kernel ``ks [k, M, S]``."""
+        return (ks @ self.alpha[..., None])[..., 0]
+
+    def _mean(self, weighted: torch.Tensor) -> torch.Tensor:
+        """``[M, k]`` residual units from the kernel-weighted sum ``Σ_s α_s k(·, x_s) [k, M]``."""
+        return (self.const[:, None] + weighted).T * self.y_std + self.y_mean
 
     def mean_var(self, x: torch.Tensor, latent: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """Posterior mean and variance of the residual at ``x [M, p]``: ``([M, k], [M, k])`` in the
@@ -136,7 +142,7 @@ class ResidualGP:
         var = (self.outputscale[:, None] - v.pow(2).sum(1)).clamp_min(0.0)
         if not latent:
             var = var + self.noise[:, None]
-        return self._mean(ks).to(x.dtype), (var.T * self.y_std ** 2).to(x.dtype)
+        return self._mean(self._weighted(ks)).to(x.dtype), (var.T * self.y_std ** 2).to(x.dtype)
 
 
 class _PosteriorMean(torch.autograd.Function):
@@ -151,7 +157,7 @@ class _PosteriorMean(torch.autograd.Function):
         ks = gp._kernel(a)                                                          # [k, M, S]
         ctx.save_for_backward(a, ks)
         ctx.gp = gp
-        return (ks @ gp.alpha[..., None])[..., 0]
+        return gp._weighted(ks)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
