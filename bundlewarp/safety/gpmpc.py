@@ -148,25 +148,24 @@ class ResidualGP:
 class _PosteriorMean(torch.autograd.Function):
     """``Σ_s α_js k_j(a, x_s) [k, M]`` at standardised inputs ``a [M, p]`` (the posterior mean less
     its constant, standardised units), with the RBF's closed-form gradient
-    ``∂k_j(a, x_s)/∂a = k_j(a, x_s)·(x_s − a)/ℓ_j²`` as its backward: the same derivative autograd
-    takes through :meth:`ResidualGP._kernel`, without its ``[k, M, S]`` intermediates per output
-    direction (the predictive filter's batched Jacobians)."""
+    ``∂k_j(a, x_s)/∂a = k_j(a, x_s)·(x_s − a)/ℓ_j²``: the same derivative autograd takes through
+    :meth:`ResidualGP._kernel`. Where ``a`` needs a gradient the forward keeps the Jacobian
+    ``[k, M, p]``, so the backward of each output direction (the predictive filter's batched
+    Jacobians) is a product with it, not a pass over ``[k, M, S]``."""
 
     @staticmethod
     def forward(ctx, a: torch.Tensor, gp: ResidualGP) -> torch.Tensor:
         ks = gp._kernel(a)                                                          # [k, M, S]
-        ctx.save_for_backward(a, ks)
-        ctx.gp = gp
+        if ctx.needs_input_grad[0]:
+            w = ks * gp.alpha[:, None, :]
+            ctx.save_for_backward((w @ gp.xs - w.sum(-1, keepdim=True) * a) * gp.lengthscale.pow(-2))
         return gp._weighted(ks)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad: torch.Tensor):
-        a, ks = ctx.saved_tensors
-        gp = ctx.gp
-        w = ks * gp.alpha[:, None, :] * grad[..., None]                              # [k, M, S]
-        inv2 = gp.lengthscale.pow(-2)                                               # [k, 1, p]
-        return ((w @ gp.xs - w.sum(-1, keepdim=True) * a) * inv2).sum(-3), None
+        jac, = ctx.saved_tensors                                                    # [k, M, p]
+        return (grad[..., None] * jac).sum(-3), None
 
 
 class Corrected:
