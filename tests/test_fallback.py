@@ -126,6 +126,23 @@ def test_quadrotor_hold_point_leaves_an_obstacles_grown_zone_sideways():
     torch.testing.assert_close(p[2], z[2, 0:3])
 
 
+def test_quadrotor_hold_point_stays_inside_the_walls_and_ignores_a_diverged_estimate():
+    """A drone held between an obstacle and a wall is pushed toward the wall, but the hold point
+    stops ``HOLD_STANDOFF`` inside the wall's row; an obstacle estimate with a NaN or infinite
+    radius (a diverged estimate) moves the point nowhere sideways."""
+    from bundlewarp.scenes.quadrotor import ARENA_CLEARANCE, ARENA_HALF, HOLD_STANDOFF, QuadrotorScene
+    scene = QuadrotorScene(3, seed=0)
+    centre = torch.tensor([[0.6, 0.0, 1.0]]).repeat(3, 1)
+    z = torch.zeros(3, 6)
+    z[:, 0:3] = torch.tensor([0.75, 0.0, 1.0])                             # 15 cm wall-side of the centre
+    obs = observe(scene, z, env=centre)
+    obs.env_radius = torch.tensor([[0.01], [math.nan], [math.inf]])
+    p = scene.hold_point(obs, z)
+    wall = ARENA_HALF - ARENA_CLEARANCE - HOLD_STANDOFF
+    torch.testing.assert_close(p[0], torch.tensor([wall, 0.0, 1.0]))     # pushed, then held off the wall
+    torch.testing.assert_close(p[1:], z[1:, 0:3])                          # diverged: not pushed
+
+
 def test_quadrotor_hold_integral_removes_the_offset_of_a_biased_estimate():
     """An estimate reading the velocity c = 0.1 m/s and the position d = 2 cm off (what a late
     reading carried with a biased model reads): the PD alone would hold the body k_d c / k_p

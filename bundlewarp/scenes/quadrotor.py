@@ -653,7 +653,10 @@ class QuadrotorScene(Scene):
         zone grown by its estimate's radius (``obs.env``, ``obs.env_radius``) and ``HOVER_SAG``; it
         never lowers the held height. A point then inside such a zone grown by ``HOLD_STANDOFF``
         instead (a world that entered the fallback near an obstacle) is moved out of it
-        horizontally at that height, away from the centre (never toward the floor)."""
+        horizontally at that height, away from the centre (never toward the floor); an estimate
+        whose radius is not finite (diverged) only lowers the climb's ceiling, it pushes nothing.
+        The point's x, y are kept ``HOLD_STANDOFF`` inside the walls' rows (the fallback's action is
+        not filtered, so a push must never aim it at a wall)."""
         p = hold[:, 0:3]
         r_z = torch.nan_to_num(obs.z_radius[:, 2], nan=HOLD_CLIMB_MAX, posinf=HOLD_CLIMB_MAX).clamp(0.0, HOLD_CLIMB_MAX)
         target = torch.maximum(p[:, 2], ARENA_CLEARANCE + HOVER_SAG + r_z)
@@ -665,14 +668,16 @@ class QuadrotorScene(Scene):
         above = (gap2 > 0.0) & (centres[:, :, 2] > p[:, None, 2])
         ceiling = torch.where(above, below, torch.full_like(below, math.inf)).amin(1)
         z = torch.maximum(p[:, 2], torch.minimum(target, ceiling))
+        known = torch.isfinite(obs.env_radius)                                           # [N, K]
         xy = p[:, 0:2]
         for k in range(centres.shape[1]):                   # out of each grown zone at height z
             ring = torch.sqrt(((zone[:, k] + HOLD_STANDOFF) ** 2 - (z - centres[:, k, 2]) ** 2).clamp_min(0.0))
             off = xy - centres[:, k, 0:2]
             dist = off.norm(dim=1, keepdim=True)
             out = centres[:, k, 0:2] + off / dist.clamp_min(1e-9) * ring[:, None]
-            xy = torch.where((dist < ring[:, None]) & (dist > 0), out, xy)
-        return torch.cat([xy, z[:, None]], 1)
+            xy = torch.where((dist < ring[:, None]) & (dist > 0) & known[:, k:k + 1], out, xy)
+        wall = ARENA_HALF - ARENA_CLEARANCE - HOLD_STANDOFF
+        return torch.cat([xy.clamp(-wall, wall), z[:, None]], 1)
 
     def attitude_error(self, x: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
         """Angle [rad] ``[N]`` between the attitude in ``x`` and level at heading ``yaw [N]``."""
