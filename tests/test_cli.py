@@ -105,7 +105,9 @@ def test_train_policy_names_an_unreadable_model_run(tmp_path, capsys):
     assert "model-run" in err and "config.json is unreadable" in err and len(err.splitlines()) == 1
 
 
-def test_train_policy_reads_the_models_data_once_for_the_model_and_the_safety_layer(tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("method", [[], ["--method", "safe-rl"]])
+def test_train_policy_reads_the_models_data_once_for_the_model_and_the_safety_layer(tmp_path, monkeypatch, capsys,
+                                                                                   method):
     import torch
 
     from bundlewarp.experiments import episode, runner
@@ -127,7 +129,7 @@ def test_train_policy_reads_the_models_data_once_for_the_model_and_the_safety_la
                         (given.setdefault("model", data), None, None, None))
     monkeypatch.setattr(episode, "safety_layer", layer)
     monkeypatch.setattr(policy_training, "train_policy", lambda *args, **kwargs: {"updates": 0})
-    assert main(["train-policy", "grid", "--model-run", str(tmp_path), "--out", str(tmp_path / "p")]) == 0
+    assert main(["train-policy", "grid", "--model-run", str(tmp_path), "--out", str(tmp_path / "p")] + method) == 0
     assert [r for r in reads if r.endswith("data.pt")] == [str(tmp_path / "data.pt")]
     assert given["layer"] is given["model"] and torch.equal(given["layer"]["u"], torch.zeros(2, 1, 1))
 

@@ -62,7 +62,7 @@ def main(args) -> int:
     config = PolicyTrainConfig(**sizes, horizon=args.horizon, action_repeat=args.action_repeat, seed=args.seed)
     config.validate()
     run_cfg = RunConfig(scene=args.scene, methods=(method.name,), seed=args.seed, scale=args.scale, device=args.device)
-    run_cfg.validate()
+    run_cfg.validate(checkpoint=False)  # the checkpoint is what this command makes (safe-rl's policy is SAC)
     check_writable_folder(args.out, "out")
     out = os.path.join(args.out, f"policy-{args.scene}-{args.scale}-seed{args.seed}")
     model_dir = args.model_run or out

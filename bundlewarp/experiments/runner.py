@@ -98,7 +98,9 @@ class RunConfig:
     learning: str = "fd"  # how the bundle-loss models are fitted (training.learning.LEARNING)
     models: str | None = None  # an existing model folder to use instead of the keyed one (check_models)
 
-    def validate(self) -> None:
+    def validate(self, checkpoint: bool = True) -> None:
+        """Raise ``ValueError`` naming the first bad field. ``checkpoint=False`` skips the check
+        that a trained nominal's checkpoint exists (``train-policy`` validates the run that makes it)."""
         if self.scale not in SCALES:
             raise ValueError(f"scale: got {self.scale!r}; accepted: {sorted(SCALES)}")
         own = inspect.signature(scene_class(self.scene)).parameters
@@ -118,7 +120,7 @@ class RunConfig:
             raise ValueError(f"nominal: got {self.nominal!r}; accepted: None (the scene's default) or {list(NOMINALS)}")
         trained = [m for m in self.methods if get_method(m).needs_checkpoint]
         trained += ["--nominal"] if self.nominal_policy() in TRAINED_NOMINALS else []
-        if trained and not (self.policy_checkpoint and os.path.isfile(self.policy_checkpoint)):
+        if checkpoint and trained and not (self.policy_checkpoint and os.path.isfile(self.policy_checkpoint)):
             kinds = "/".join(repr(p) for p in TRAINED_NOMINALS)
             raise ValueError(f"policy_checkpoint: the {kinds} nominal ({', '.join(trained)}) needs an existing "
                              f"checkpoint file, got {self.policy_checkpoint!r} (make one with bundlewarp "
