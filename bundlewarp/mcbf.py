@@ -281,6 +281,10 @@ def _model_jacobians(model, z, u, first: int, wrt_z: bool = True):
         uu = u.detach().requires_grad_(True)
         f = model(zz, uu)[:, first:]
         k = f.shape[1]
+        if not f.requires_grad:                 # ż[:, first:] depends on neither input: zero Jacobians
+            ju = torch.zeros(f.shape[0], k, uu.shape[1], dtype=uu.dtype, device=uu.device)
+            jz = torch.zeros(f.shape[0], k, zz.shape[1], dtype=zz.dtype, device=zz.device) if wrt_z else None
+            return f.detach(), jz, ju
         eye = torch.eye(k, dtype=f.dtype, device=f.device)[:, None, :].expand(k, *f.shape)
         inputs = (zz, uu) if wrt_z else (uu,)
         grads = torch.autograd.grad(f, inputs, grad_outputs=eye, is_grads_batched=True, allow_unused=True)

@@ -72,12 +72,29 @@ def test_the_rows_regressor_is_the_row_gradient_times_the_models_regressor():
     z, u = torch.randn(3, 4, generator=g), torch.randn(3, 2, generator=g)
     rows = lie_rows(scene, plane, z, torch.zeros(3, 1), u, 2.0, 2.0)
     layout = ParameterLayout.of(spec)
-    _, _, ju = _model_jacobians(plane, z, u, 2)                                   # [N, k, m]
-    Y = layout.columns(ju * u[:, None], torch.eye(2).expand(3, 2, 2), z[:, None, 2:])  # [N, k, p]
+    ju = mix * (1.0 + z[:, :1, None] ** 2)                                         # ∂v̇/∂u by hand [N, k, m]
+    # by hand, in the layout's order: input gains, biases, damping (one per driven channel)
+    Y = torch.cat([ju * u[:, None], torch.eye(2).expand(3, 2, 2), torch.diag_embed(z[:, 2:])], -1)
+    torch.testing.assert_close(layout.columns(_model_jacobians(plane, z, u, 2)[2] * u[:, None],
+                                              torch.eye(2).expand(3, 2, 2), z[:, None, 2:]), Y)
     assert layout.size == 6 and Y.shape == (3, 2, 6)
     assert torch.allclose(regressor(rows, u), rows.grad @ Y)
     theta = torch.arange(6.0)
     assert torch.equal(layout.gains(theta), theta[:2])
+
+
+def test_model_jacobians_of_an_uncontrolled_model_are_zero():
+    """A model whose driven channels depend on neither input (drift only, or a constant) gives
+    zero Jacobians, with and without the state Jacobian, instead of an autograd error."""
+    from bundlewarp.mcbf import _model_jacobians
+    z, u = torch.randn(3, 4, generator=torch.Generator().manual_seed(1)), torch.zeros(3, 2)
+    for f in (lambda z, u: torch.cat([z[:, 2:], -z[:, 2:]], 1), lambda z, u: torch.ones(3, 4)):
+        for wrt_z in (False, True):
+            value, jz, ju = _model_jacobians(f, z, u, 2, wrt_z=wrt_z)
+            assert torch.equal(ju, torch.zeros(3, 2, 2)) and value.shape == (3, 2)
+            assert (jz is None) == (not wrt_z)
+    _, jz, _ = _model_jacobians(lambda z, u: torch.cat([z[:, 2:], -z[:, 2:]], 1), z, u, 2, wrt_z=True)
+    torch.testing.assert_close(jz, torch.cat([torch.zeros(2, 2), -torch.eye(2)], 1).expand(3, 2, 4))
 
 
 def test_parameter_set_recovers_known_constants_from_data():
