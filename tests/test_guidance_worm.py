@@ -212,14 +212,14 @@ def test_with_the_model_error_the_detour_keeps_a_stop_certifiable(scene):
     centres = torch.tensor([[[0.1, 0.02], [0.1, 0.9]]]).expand(n, 2, 2)
     model_error = torch.tensor([0.008, 0.01, 0.023, 0.052, 0.108, 0.098])   # the quick fd model's (README)
     rest = float(stop_margin(torch.zeros(1, 6), model_error, scene.CBF_GAINS["alpha1"], scene.CBF_GAINS["alpha2"]))
-    worst = {}
+    worst, final = {}, {}
     for given in (True, False):
         policy = WormGuidance(scene, model_error=model_error if given else None)
         policy.reset(goal)
-        z, worst[given] = _crawl(scene, policy, z0, centres, goal, 150, scene.spec.dt)
+        final[given], worst[given] = _crawl(scene, policy, z0, centres, goal, 150, scene.spec.dt)
     assert worst[True] - 0.035 >= rest, (worst, rest)
     assert worst[False] - 0.035 < rest
-    assert float((z[:, :2] - goal[:, :2]).norm(dim=1).max()) < 0.05   # still reaches the target
+    assert float((final[True][:, :2] - goal[:, :2]).norm(dim=1).max()) < 0.05   # the margin-aware one still arrives
 
 
 def test_hysteresis_stops_the_steer_chattering_along_the_clear_set():

@@ -184,7 +184,7 @@ class WormGuidance(Policy):
         if self.model_error is not None:
             gains = s.CBF_GAINS
             walls = stop_margin(obs.z_radius, self.model_error.to(z.device), gains["alpha1"], gains["alpha2"],
-                                lever=self.lever).clamp(max=2.0)  # an unbounded radius (dead reckoning): nothing clear
+                                lever=self.lever).nan_to_num(nan=2.0).clamp(max=2.0)  # unbounded or NaN: nothing clear
             margin = margin + walls[:, None]
         hold, side = plan_arcs(s, z, self.goal, obs.env, margin, last_steer=self.steer, hysteresis=self.hysteresis,
                                wall_margin=walls)

@@ -101,7 +101,7 @@ class FallbackLayer(SafetyLayer):
         self.active = fall
         extra = {"last": self.last} if self.takes_last else {}
         u_fb = torch.nan_to_num(self.scene.fallback_action(obs, self.hold, **extra), nan=0.0)  # a diverged dead reckoning
-        u_fb = torch.minimum(torch.maximum(u_fb, self.u_min), self.u_max)
+        u_fb = self.clamp(u_fb)
         u = torch.where(fall[:, None], u_fb.to(u.dtype), u)
         self.applied = u.detach()
         return u, SafetyInfo(info.status, info.slack, info.margin, fallback=fall | info.fallback)
