@@ -44,7 +44,7 @@ def main(argv=None) -> int:
     method = get_method("mcbf")
     for fault in faults:
         episode = scene.reset(cfg.seed + 1000)
-        policy = make_policy(cfg.nominal_policy(), scene, episode)
+        policy = make_policy(cfg.nominal_policy(), scene, episode, model_error=model_error)
         t0 = time.time()
         fl = [] if fault == "none" else [parse_fault(fault)]
         rec = run_episode(scene, episode, method, model, process_var, seed=cfg.seed + 2000, faults=fl,

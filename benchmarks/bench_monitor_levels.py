@@ -33,7 +33,7 @@ steps = sizes.get("horizon") or scene.spec.horizon
 for fault in faults:
     for name in methods:
         episode = scene.reset(cfg.seed)
-        policy = make_policy(cfg.nominal_policy(), scene, episode)
+        policy = make_policy(cfg.nominal_policy(), scene, episode, model_error=model_error)
         t0 = time.time()
         rec = run_episode(scene, episode, get_method(name), model, process_var, seed=cfg.seed + 2000,
                           faults=[] if fault == "none" else [parse_fault(fault)],

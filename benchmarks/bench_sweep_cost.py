@@ -91,7 +91,7 @@ def main(argv: list[str]) -> None:
                 models[method.model] = _stage_model(cfg, model_dir, data, method.model, scene, tensorboard=False)
             model, process_var, model_error, innovation_error = models[method.model]
             episode = scene.reset(0)
-            policy = make_policy(method.policy or cfg.nominal_policy(), scene, episode)
+            policy = make_policy(method.policy or cfg.nominal_policy(), scene, episode, model_error=model_error)
             c0 = time.process_time()
             layer = episode_module.safety_layer(scene, method, model, settings, model_error, region, data)
             build = time.process_time() - c0
