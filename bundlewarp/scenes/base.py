@@ -252,8 +252,9 @@ class Scene:
     def fallback_action(self, obs, hold: torch.Tensor | None = None) -> torch.Tensor:
         """``u [N, m]``: the scene's safe degradation (hover, brake, the safe-side input) from an
         :class:`~bundlewarp.loop.Observation` only (never the true state), for the worlds whose
-        sensors can no longer certify a step. ``hold [N, d]``: the learned-state estimate latched
-        when each world entered the fallback (a place to hold), or ``None``. A scene with
+        sensors can no longer certify a step. ``hold``: the fallback's memory from
+        :meth:`fallback_hold` (by default ``[N, d]``, the learned-state estimate latched when each
+        world entered the fallback; a scene that overrides it defines its layout), or ``None``. A scene with
         ``FALLBACK_TAKES_LAST`` also takes ``last [N, m]``, the control applied on the step before
         each world entered the fallback (latched the same way)."""
         raise NotImplementedError(f"scene {self.spec.name!r}: no fallback_action defined")

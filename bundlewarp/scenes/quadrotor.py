@@ -634,7 +634,7 @@ class QuadrotorScene(Scene):
     def fallback_hold(self, obs, hold: torch.Tensor | None, entering: torch.Tensor,
                       active: torch.Tensor) -> torch.Tensor:
         """``[N, 6]``: the position ``p̂`` latched on entry and ``I = ∫ (p_hold − p̂) dt`` [m s] over
-        the time on the fallback (:meth:`hold_point`; zero on entry, its term ``k_i I`` capped at
+        the time on the fallback (:meth:`hold_point`; ``dt·e`` after the entry step, its term ``k_i I`` capped at
         ``HOLD_INTEGRAL_MAX``)."""
         z = obs.z_hat
         start = torch.cat([z[:, 0:3], torch.zeros_like(z[:, 0:3])], 1)
