@@ -606,10 +606,7 @@ class QuadrotorScene(Scene):
     def track_velocity(self, z_hat: torch.Tensor, v_des: torch.Tensor) -> torch.Tensor:
         """The nominal velocity loop: ``a_cmd = k_d (v_des − v̂)`` [m/s²] ``[N, 3]`` clamped to the
         bounds, from the estimate ``z_hat [N, 6]`` and a desired velocity ``v_des [N, 3]`` m/s."""
-        a = self.k_d * (v_des - z_hat[:, 3:6])
-        lo = torch.tensor(self.spec.control_min, device=a.device)
-        hi = torch.tensor(self.spec.control_max, device=a.device)
-        return torch.maximum(torch.minimum(a, hi), lo)
+        return self.clamp_control(self.k_d * (v_des - z_hat[:, 3:6]))
 
     def fallback_action(self, obs, hold: torch.Tensor | None = None) -> torch.Tensor:
         """Hover and hold through :meth:`track_velocity` from ``obs.z_hat``: ``v_des = 0``, or with
