@@ -13,8 +13,8 @@ figure is the one to scale from. The reference measured in the same process: the
 ``step`` (the plant alone, no sensing, estimation or policy). A layer's one-time cost (its
 construction: fits, Lipschitz constants; ``build_cpu_s``) is timed on its own and the episode
 then runs on that layer, so the per-step figure holds none of it. One JSON line per method
-(``build_cpu_s``, ``cpu_ms_per_step``, ``wall_ms_per_step``, ``x_bare_step``) and a last line with the sweep's estimate for this scene:
-Σ over the plan's runs of this scene of its horizon × CPU per step plus the one-time cost of each
+(``build_cpu_s``, ``cpu_ms_per_step``, ``wall_ms_per_step``, ``x_bare_step``) and a last line
+with the sweep's estimate for this scene: Σ over the plan's runs of this scene of its horizon × CPU per step plus the one-time cost of each
 of its methods (a faulted run costed as the fault-free one), in CPU minutes.
 """
 import json

@@ -239,8 +239,9 @@ class _Workspace:
 
     def outputs(self, dtype: torch.dtype, fallback: torch.Tensor | None) -> tuple[torch.Tensor, "FilterInfo"]:
         """Fresh copies of the outputs: u [N,n] and a FilterInfo (float32 outputs were rounded in
-        the kernel; the float64 buffer is cast and copied in one step); fallback [N] bool, or None for no world re-solved. On CPU the packed buffers
-        are copied by numpy and wrapped (a torch clone per field costs twice as much at N = 1)."""
+        the kernel; the float64 buffer is cast and copied in one step); fallback [N] bool, or None
+        for no world re-solved. On CPU the packed buffers are copied by numpy and wrapped (a torch
+        clone per field costs twice as much at N = 1)."""
         N, n = self.N, self.n
         if self.host is not None:
             fout = self.host[0].astype(np.float64 if dtype is torch.float64 else np.float32)  # one copy, cast

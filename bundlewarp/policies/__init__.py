@@ -47,8 +47,8 @@ def make_policy(name: str, scene: Scene, episode: Episode, checkpoint: str | Non
     if name == "straight":
         policy = StraightPolicy(scene, episode)
     elif name == "guidance":
-        module, name = GUIDANCE[scene.spec.name].split(":")
-        cls = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+        module, cls_name = GUIDANCE[scene.spec.name].split(":")
+        cls = getattr(importlib.import_module(f"{__name__}.{module}"), cls_name)
         takes = model_error is not None and "model_error" in inspect.signature(cls).parameters
         policy = cls(scene, model_error=model_error) if takes else cls(scene)
     else:

@@ -100,8 +100,8 @@ class FallbackLayer(SafetyLayer):
         self.last = torch.where(entering[:, None], self.applied, self.last)
         self.active = fall
         extra = {"last": self.last} if self.takes_last else {}
-        u_fb = torch.nan_to_num(self.scene.fallback_action(obs, self.hold, **extra), nan=0.0)  # a diverged dead reckoning
-        u_fb = self.clamp(u_fb)
+        u_fb = self.scene.fallback_action(obs, self.hold, **extra)
+        u_fb = self.clamp(torch.nan_to_num(u_fb, nan=0.0))  # NaN: a diverged dead reckoning
         u = torch.where(fall[:, None], u_fb.to(u.dtype), u)
         self.applied = u.detach()
         return u, SafetyInfo(info.status, info.slack, info.margin, fallback=fall | info.fallback)
